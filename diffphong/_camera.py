@@ -1,0 +1,44 @@
+"""Primary rays of the pinhole camera (SPEC section 1)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._safe import safe_normalize
+from ._scene import Camera
+
+
+def camera_frame(camera: Camera):
+    """``(f, r, u)``: forward, right and up unit vectors of the camera."""
+    f = safe_normalize(camera.target - camera.eye)
+    r = safe_normalize(jnp.cross(f, camera.up))
+    u = jnp.cross(r, f)
+    return f, r, u
+
+
+def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
+    """The ``s x s`` grid of sub-pixel offsets ``((a + 0.5)/s, (b + 0.5)/s)``."""
+    g = (jnp.arange(samples, dtype=dtype) + 0.5) / samples
+    sy, sx = jnp.meshgrid(g, g, indexing="ij")
+    return jnp.stack([sx.ravel(), sy.ravel()], axis=-1)
+
+
+def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array, "h w k 3"]]:
+    """Ray origin ``(3,)`` and unit directions ``(H, W, s*s, 3)`` for every sub-pixel sample.
+
+    Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
+    ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
+    """
+    dtype = camera.eye.dtype
+    W, H = camera.width, camera.height
+    f, r, u = camera_frame(camera)
+    tan_half = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
+    off = sample_offsets(samples, dtype)  # (k, 2)
+    j = jnp.arange(W, dtype=dtype)[None, :, None] + off[None, None, :, 0]  # (1, W, k)
+    i = jnp.arange(H, dtype=dtype)[:, None, None] + off[None, None, :, 1]  # (H, 1, k)
+    x = (2 * j / W - 1) * tan_half * (W / H)
+    y = (1 - 2 * i / H) * tan_half
+    x, y = jnp.broadcast_arrays(x, y)  # (H, W, k)
+    d = x[..., None] * r + y[..., None] * u + f
+    return camera.eye, safe_normalize(d)

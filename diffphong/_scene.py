@@ -1,0 +1,236 @@
+"""The scene as an immutable pytree.
+
+Every float value of a scene is an array leaf (and so differentiable); everything that
+changes the structure of the traced program (image size, light kinds, which material each
+object uses, render switches) is a static field. Objects of one kind are stored together
+(struct-of-arrays): all sphere centres in one ``(n, 3)`` array, all planes in one ``(n, 4)``
+array of plane equations, so that one scene structure always traces to one program.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+LightKind = Literal["ambient", "point", "directional", "spot"]
+LIGHT_KINDS: tuple[str, ...] = ("ambient", "point", "directional", "spot")
+SHADING_MODELS: tuple[str, ...] = ("phong", "blinn-phong")
+
+
+def _f(x, shape=None) -> Array:
+    """A float array leaf in JAX's default float dtype (float32 unless x64 is on)."""
+    a = jnp.asarray(x, dtype=jnp.result_type(float))
+    if shape is not None:
+        a = jnp.broadcast_to(a, shape)
+    return a
+
+
+class Camera(eqx.Module):
+    """Pinhole camera (SPEC section 1). ``width`` and ``height`` are static."""
+
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
+    fov_y: Float[Array, ""]
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+    def __init__(self, eye, target, up, fov_y, width, height):
+        self.eye = _f(eye, (3,))
+        self.target = _f(target, (3,))
+        self.up = _f(up, (3,))
+        self.fov_y = _f(fov_y, ())
+        self.width = int(width)
+        self.height = int(height)
+
+
+class Materials(eqx.Module):
+    """Named materials, one row each. ``names`` is static."""
+
+    ka: Float[Array, "m 3"]
+    kd: Float[Array, "m 3"]
+    ks: Float[Array, "m 3"]
+    alpha: Float[Array, " m"]
+    ke: Float[Array, "m 3"]
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    def __init__(self, ka, kd, ks, alpha, ke, names):
+        m = len(names)
+        self.ka = _f(ka, (m, 3))
+        self.kd = _f(kd, (m, 3))
+        self.ks = _f(ks, (m, 3))
+        self.alpha = _f(alpha, (m,))
+        self.ke = _f(ke, (m, 3))
+        self.names = tuple(names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+class Spheres(eqx.Module):
+    """All spheres: centres ``(n, 3)``, radii ``(n,)``, static material indices."""
+
+    center: Float[Array, "n 3"]
+    radius: Float[Array, " n"]
+    material: tuple[int, ...] = eqx.field(static=True)
+
+    def __init__(self, center, radius, material):
+        n = len(material)
+        self.center = _f(center, (n, 3)) if n else jnp.zeros((0, 3), jnp.result_type(float))
+        self.radius = _f(radius, (n,)) if n else jnp.zeros((0,), jnp.result_type(float))
+        self.material = tuple(int(i) for i in material)
+
+    def __len__(self) -> int:
+        return len(self.material)
+
+
+class Planes(eqx.Module):
+    """All (infinite) planes as equations ``a x + b y + c z + d = 0``, shape ``(n, 4)``.
+
+    The three file forms (equation, three points, point + normal) are converted to an
+    equation when the scene is built; ``form`` (static) remembers which one the file used,
+    so that a scene saved back keeps its author's form where the values allow it.
+    """
+
+    equation: Float[Array, "n 4"]
+    material: tuple[int, ...] = eqx.field(static=True)
+    form: tuple[str, ...] = eqx.field(static=True)
+
+    def __init__(self, equation, material, form=None):
+        n = len(material)
+        self.equation = _f(equation, (n, 4)) if n else jnp.zeros((0, 4), jnp.result_type(float))
+        self.material = tuple(int(i) for i in material)
+        self.form = tuple(form) if form is not None else ("equation",) * n
+
+    def __len__(self) -> int:
+        return len(self.material)
+
+
+class Lights(eqx.Module):
+    """All lights, one row each, in file order; ``kind`` (static) says which fields matter.
+
+    Fields a kind does not use hold zeros (position of a directional light, for example).
+    Attenuation ``[a, b, c]`` is ``1 / (a + b q + c q^2)``; ``cutoff`` and ``smooth`` are in
+    degrees.
+    """
+
+    position: Float[Array, "l 3"]
+    direction: Float[Array, "l 3"]
+    ambient: Float[Array, "l 3"]
+    diffuse: Float[Array, "l 3"]
+    specular: Float[Array, "l 3"]
+    attenuation: Float[Array, "l 3"]
+    cutoff: Float[Array, " l"]
+    exponent: Float[Array, " l"]
+    smooth: Float[Array, " l"]
+    kind: tuple[str, ...] = eqx.field(static=True)
+
+    def __init__(
+        self,
+        kind,
+        position=None,
+        direction=None,
+        ambient=None,
+        diffuse=None,
+        specular=None,
+        attenuation=None,
+        cutoff=None,
+        exponent=None,
+        smooth=None,
+    ):
+        n = len(kind)
+
+        def arr(x, shape, default):
+            if x is None:
+                return jnp.full(shape, default, jnp.result_type(float))
+            if n == 0:
+                return jnp.zeros(shape, jnp.result_type(float))
+            return _f(x, shape)
+
+        self.kind = tuple(kind)
+        self.position = arr(position, (n, 3), 0.0)
+        self.direction = arr(direction, (n, 3), 0.0)
+        self.ambient = arr(ambient, (n, 3), 0.0)
+        self.diffuse = arr(diffuse, (n, 3), 0.0)
+        self.specular = arr(specular, (n, 3), 0.0)
+        if attenuation is None:
+            attenuation = np.tile([0.0, 0.0, 1.0], (n, 1)) if n else None
+        self.attenuation = arr(attenuation, (n, 3), 0.0)
+        self.cutoff = arr(cutoff, (n,), 90.0)
+        self.exponent = arr(exponent, (n,), 0.0)
+        self.smooth = arr(smooth, (n,), 0.0)
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+
+class RenderOptions(eqx.Module):
+    """Render switches (static) and the two colour values of ``[render]`` (leaves)."""
+
+    background: Float[Array, "3"]
+    global_ambient: Float[Array, "3"]
+    model: str = eqx.field(static=True, default="phong")
+    clamp: bool = eqx.field(static=True, default=True)
+    shadows: bool = eqx.field(static=True, default=False)
+    samples: int = eqx.field(static=True, default=1)
+    ambient_attenuation: bool = eqx.field(static=True, default=False)
+
+    def __init__(
+        self,
+        background=(0.0, 0.0, 0.0),
+        global_ambient=(0.0, 0.0, 0.0),
+        model="phong",
+        clamp=True,
+        shadows=False,
+        samples=1,
+        ambient_attenuation=False,
+    ):
+        if model not in SHADING_MODELS:
+            raise ValueError(f"render.model = {model!r}: must be one of {SHADING_MODELS}")
+        if int(samples) < 1:
+            raise ValueError(f"render.samples = {samples!r}: must be an integer >= 1")
+        self.background = _f(background, (3,))
+        self.global_ambient = _f(global_ambient, (3,))
+        self.model = model
+        self.clamp = bool(clamp)
+        self.shadows = bool(shadows)
+        self.samples = int(samples)
+        self.ambient_attenuation = bool(ambient_attenuation)
+
+
+class Scene(eqx.Module):
+    """A whole scene: camera, materials, spheres, planes, lights and render options."""
+
+    camera: Camera
+    materials: Materials
+    spheres: Spheres
+    planes: Planes
+    lights: Lights
+    options: RenderOptions
+
+    def replace_options(self, **changes) -> Scene:
+        """A copy of the scene with some render switches changed (``samples=4``...)."""
+        o = self.options
+        kw = dict(
+            background=o.background,
+            global_ambient=o.global_ambient,
+            model=o.model,
+            clamp=o.clamp,
+            shadows=o.shadows,
+            samples=o.samples,
+            ambient_attenuation=o.ambient_attenuation,
+        )
+        kw.update(changes)
+        return eqx.tree_at(lambda s: s.options, self, RenderOptions(**kw))
+
+    def astype(self, dtype) -> Scene:
+        """The same scene with every float leaf cast to ``dtype``."""
+        import jax
+
+        return jax.tree_util.tree_map(
+            lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self
+        )

@@ -92,19 +92,17 @@ class Planes(eqx.Module):
     """All (infinite) planes as equations ``a x + b y + c z + d = 0``, shape ``(n, 4)``.
 
     The three file forms (equation, three points, point + normal) are converted to an
-    equation when the scene is built; ``form`` (static) remembers which one the file used,
-    so that a scene saved back keeps its author's form where the values allow it.
+    equation when the scene file is read, with the orientation each form implies; the
+    normal is ``(a, b, c) / |(a, b, c)|``.
     """
 
     equation: Float[Array, "n 4"]
     material: tuple[int, ...] = eqx.field(static=True)
-    form: tuple[str, ...] = eqx.field(static=True)
 
-    def __init__(self, equation, material, form=None):
+    def __init__(self, equation, material):
         n = len(material)
         self.equation = _f(equation, (n, 4)) if n else jnp.zeros((0, 4), jnp.result_type(float))
         self.material = tuple(int(i) for i in material)
-        self.form = tuple(form) if form is not None else ("equation",) * n
 
     def __len__(self) -> int:
         return len(self.material)

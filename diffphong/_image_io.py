@@ -1,0 +1,442 @@
+"""Reading and writing images with OpenImageIO.
+
+In memory, diffphong images are ``(H, W, 3)`` arrays of *linear* RGB (sRGB /
+Rec. 709 primaries, D65).  On disk the representation depends on the extension:
+
+=====================  ===========================  =================================
+extension              stored values                pixel type
+=====================  ===========================  =================================
+``.exr``               linear                       float32 (default) or half
+``.pfm``               linear                       float32
+``.hdr``               linear (Radiance RGBE)       shared-exponent, ~1% precision,
+                                                    no negative values
+``.png``               sRGB-encoded                 uint8 (default) or uint16
+``.tif``, ``.tiff``    sRGB-encoded                 uint8 (default) or uint16
+``.jpg``, ``.jpeg``    sRGB-encoded (lossy)         uint8 only
+=====================  ===========================  =================================
+
+Integer files are written by clipping the linear values to ``[0, 1]``, applying
+the sRGB encoding (colour-science) and rounding to the nearest code value;
+reading decodes back to linear.  Metadata (``diffphong:*`` string attributes)
+round-trips through EXR and PNG (as text chunks); the other formats cannot hold
+arbitrary attributes and the metadata is silently skipped for them.
+
+OpenImageIO quirks handled here (OIIO 3.2):
+
+* OIIO's PFM writer stores rows bottom-to-top (the PFM convention) but its reader
+  does not flip them back by default; both directions are forced with the
+  ``pnm:pfmflip = 1`` hint so files are standard PFM and round trips are exact.
+* The Radiance HDR (RGBE) writer silently stores ``|x|`` for negative values;
+  :func:`save_image` refuses negative values for ``.hdr`` instead.
+* OpenEXR drops attributes whose value is the empty string, and PNG truncates
+  text-chunk keywords to 79 characters; metadata keys are therefore limited to
+  79 characters and empty values are skipped for every format.
+* The JPEG writer silently downgrades 16-bit data to 8 bits; ``bits=16`` is an
+  error for JPEG here.
+* When reading a PNG (or other unassociated-alpha file) with alpha, OIIO by
+  default premultiplies the colour by alpha; :func:`load_image` disables that with
+  the ``oiio:UnassociatedAlpha`` hint so the stored colour is returned.
+* OIIO 3.x names colour spaces with Color Interop Forum IDs; files are tagged
+  ``oiio:ColorSpace = "lin_rec709_scene"`` (float) or ``"srgb_rec709_scene"``
+  (integer), which is also what OIIO reports when reading them back.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from ._colour import srgb_decode, srgb_encode
+
+__all__ = [
+    "FLOAT_EXTENSIONS",
+    "INTEGER_EXTENSIONS",
+    "METADATA_PREFIX",
+    "SUPPORTED_EXTENSIONS",
+    "ImageIOError",
+    "load_image",
+    "load_metadata",
+    "save_image",
+]
+
+#: Prefix of the header attributes written from the ``metadata`` argument.
+METADATA_PREFIX = "diffphong:"
+
+#: Extensions holding linear float values.
+FLOAT_EXTENSIONS = (".exr", ".pfm", ".hdr")
+#: Extensions holding sRGB-encoded integer values.
+INTEGER_EXTENSIONS = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+#: All extensions :func:`save_image` can write.
+SUPPORTED_EXTENSIONS = FLOAT_EXTENSIONS + INTEGER_EXTENSIONS
+
+_JPEG_EXTENSIONS = (".jpg", ".jpeg")
+_HALF_EXTENSIONS = (".exr",)
+_METADATA_EXTENSIONS = (".exr", ".png")
+_SIXTEEN_BIT_EXTENSIONS = (".png", ".tif", ".tiff")
+
+_LINEAR_COLORSPACE = "lin_rec709_scene"
+_SRGB_COLORSPACE = "srgb_rec709_scene"
+# PNG text-chunk keywords are limited to 79 (Latin-1) characters.
+_MAX_ATTRIBUTE_NAME = 79
+_HALF_MAX = float(np.finfo(np.float16).max)
+
+
+class ImageIOError(ValueError):
+    """Raised when an image cannot be written or read; the message names the file."""
+
+
+# --------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------
+
+
+def _extension(path: Path) -> str:
+    return path.suffix.lower()
+
+
+def _oiio_error(obj=None) -> str:
+    """Collect pending OIIO error text from ``obj`` (if given) and the global state."""
+    messages = []
+    if obj is not None:
+        try:
+            msg = obj.geterror()
+        except Exception:  # pragma: no cover - defensive
+            msg = ""
+        if msg:
+            messages.append(msg.strip())
+    msg = oiio.geterror()
+    if msg:
+        messages.append(msg.strip())
+    return "; ".join(messages) if messages else "no error message from OpenImageIO"
+
+
+def _validate_image(path: Path, image) -> np.ndarray:
+    try:
+        arr = np.asarray(image)
+    except Exception as exc:
+        raise ImageIOError(f"{path}: cannot convert image to an array: {exc}") from exc
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ImageIOError(
+            f"{path}: image must have shape (H, W, 3) with H, W > 0, got shape {arr.shape}"
+        )
+    if arr.dtype.kind != "f":
+        raise ImageIOError(f"{path}: image must have a floating dtype, got {arr.dtype}")
+    bad = ~np.isfinite(arr).all(axis=-1)
+    n_bad = int(bad.sum())
+    if n_bad:
+        raise ImageIOError(
+            f"{path}: image has {n_bad} non-finite pixel(s) (NaN or inf) out of "
+            f"{bad.size}; refusing to save"
+        )
+    return arr
+
+
+def _validate_metadata(path: Path, metadata) -> dict[str, str]:
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, dict):
+        raise ImageIOError(f"{path}: metadata must be a dict[str, str], got {type(metadata)}")
+    out = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise ImageIOError(
+                f"{path}: metadata keys and values must be str, got {key!r}: {type(value)}"
+            )
+        name = key if key.startswith(METADATA_PREFIX) else METADATA_PREFIX + key
+        if (
+            name == METADATA_PREFIX
+            or len(name) > _MAX_ATTRIBUTE_NAME
+            or not all(c.isascii() and c.isprintable() and not c.isspace() for c in name)
+        ):
+            raise ImageIOError(
+                f"{path}: invalid metadata key {key!r}: keys must be non-empty printable "
+                f"ASCII without spaces, at most {_MAX_ATTRIBUTE_NAME} characters "
+                f"including the {METADATA_PREFIX!r} prefix"
+            )
+        if value:  # OpenEXR drops empty strings; skip them everywhere for consistency
+            out[name] = value
+    return out
+
+
+def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
+    """Return ``(pixels, oiio_format, colorspace)`` ready to hand to OIIO."""
+    if ext in FLOAT_EXTENSIONS:
+        if bits not in (None, 32):
+            raise ImageIOError(
+                f"{path}: bits={bits} is not valid for {ext} (float format); "
+                "use half=True for 16-bit half floats in EXR"
+            )
+        if half and ext not in _HALF_EXTENSIONS:
+            raise ImageIOError(f"{path}: half=True is only supported for .exr files")
+        if ext == ".hdr" and np.any(arr < 0):
+            raise ImageIOError(
+                f"{path}: Radiance .hdr cannot store negative values "
+                f"({int(np.sum(arr < 0))} negative channel value(s)); use .exr"
+            )
+        if half:
+            over = int(np.sum(np.abs(arr) > _HALF_MAX))
+            if over:
+                raise ImageIOError(
+                    f"{path}: {over} value(s) exceed the half-float range "
+                    f"(|x| > {_HALF_MAX}); save as float32 (half=False)"
+                )
+            return arr.astype(np.float16), "half", _LINEAR_COLORSPACE
+        pixels = arr.astype(np.float32)
+        n_bad = int((~np.isfinite(pixels).all(axis=-1)).sum())
+        if n_bad:
+            raise ImageIOError(f"{path}: {n_bad} pixel(s) overflow float32")
+        return pixels, "float", _LINEAR_COLORSPACE
+
+    # Integer, sRGB-encoded formats.
+    if half:
+        raise ImageIOError(f"{path}: half=True is only valid for .exr files, not {ext}")
+    if bits is None:
+        bits = 8
+    if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
+        raise ImageIOError(f"{path}: {ext} supports only 8 bits per channel, got bits=16")
+    if bits not in (8, 16):
+        raise ImageIOError(f"{path}: bits must be 8 or 16 for {ext}, got {bits}")
+    clipped = np.clip(arr.astype(np.float64), 0.0, 1.0)
+    encoded = srgb_encode(clipped)
+    maxval = (1 << bits) - 1
+    codes = np.rint(np.clip(encoded, 0.0, 1.0) * maxval)
+    dtype, fmt = (np.uint8, "uint8") if bits == 8 else (np.uint16, "uint16")
+    return codes.astype(dtype), fmt, _SRGB_COLORSPACE
+
+
+def _temp_path(path: Path) -> Path:
+    """Create (exclusively) and return an empty temporary file next to ``path``.
+
+    The name keeps the extension so OIIO picks the right writer:
+    ``.<name>.tmp-<hex><ext>``.  The file is created with mode 0o666 & ~umask.
+    """
+    directory = path.parent
+    for _ in range(100):
+        tmp = directory / f".{path.stem}.tmp-{secrets.token_hex(4)}{path.suffix}"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise ImageIOError(
+                f"{path}: cannot create a temporary file in {directory}: {exc}"
+            ) from exc
+        os.close(fd)
+        return tmp
+    raise ImageIOError(f"{path}: could not find a free temporary file name")  # pragma: no cover
+
+
+# --------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------
+
+
+def save_image(
+    path: str | os.PathLike,
+    image,
+    *,
+    bits: int | None = None,
+    half: bool = False,
+    metadata: dict[str, str] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Save a linear-RGB image, choosing the encoding from the file extension.
+
+    Args:
+        path: Destination file.  Its (case-insensitive) extension selects the format:
+            ``.exr``, ``.pfm``, ``.hdr`` store linear floats; ``.png``, ``.tif``,
+            ``.tiff``, ``.jpg``, ``.jpeg`` store sRGB-encoded integers.
+        image: Array ``(H, W, 3)`` of linear RGB, any floating dtype (NumPy or JAX).
+            All values must be finite.
+        bits: Integer formats: 8 (default) or 16 (PNG and TIFF only; JPEG is
+            8-bit only).  Float formats: ``None`` or 32.
+        half: Store half floats instead of float32 (EXR only).  Values beyond
+            the half range (65504) are an error.
+        metadata: Optional ``dict[str, str]`` written as string header attributes
+            named ``diffphong:<key>`` (a key already starting with ``diffphong:``
+            is used as is).  Stored in EXR headers and PNG text chunks; silently
+            skipped for PFM, HDR, TIFF and JPEG, which cannot hold arbitrary
+            attributes.  Keys must be printable ASCII without spaces, at most 79
+            characters including the prefix (the PNG keyword limit); values may be
+            any (Unicode, multi-line) text.  Empty values are not stored (OpenEXR
+            drops empty strings, so they are skipped for every format).  Read back
+            with :func:`load_metadata`.
+        overwrite: Replace an existing file.  Without it an existing ``path``
+            raises :class:`FileExistsError`.
+
+    Integer formats: values are clipped to ``[0, 1]``, sRGB-encoded and rounded to
+    the nearest code value.  Float formats store the values unchanged (float32,
+    or half), except ``.hdr`` (RGBE: ~1% relative precision, no negatives).
+    The file is tagged with ``oiio:ColorSpace`` (``lin_rec709_scene`` or
+    ``srgb_rec709_scene``).
+
+    The file is written atomically: first to a temporary file
+    ``.<name>.tmp-XXXXXXXX<ext>`` in the same directory, then moved into place
+    with :func:`os.replace`.  No temporary file is left behind on error.
+
+    Returns:
+        The destination path as a :class:`pathlib.Path`.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is false.
+        ImageIOError: Unsupported extension or options, bad image shape/dtype,
+            non-finite values, missing directory, or an OpenImageIO failure.
+    """
+    path = Path(path)
+    ext = _extension(path)
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise ImageIOError(
+            f"{path}: unsupported image extension {ext or '(none)'!r}; "
+            f"supported: {', '.join(SUPPORTED_EXTENSIONS)}"
+        )
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass --force (overwrite=True) to replace it")
+    if path.is_dir():
+        raise ImageIOError(f"{path}: is a directory")
+    if not path.parent.is_dir():
+        raise ImageIOError(f"{path}: directory {path.parent} does not exist")
+
+    arr = _validate_image(path, image)
+    attrs = _validate_metadata(path, metadata)
+    pixels, fmt, colorspace = _pixels_for(path, arr, ext, bits, half)
+    height, width, nchannels = pixels.shape
+
+    spec = oiio.ImageSpec(width, height, nchannels, fmt)
+    spec.attribute("oiio:ColorSpace", colorspace)
+    if ext == ".pfm":
+        spec.attribute("pnm:pfmflip", 1)
+    if ext in _JPEG_EXTENSIONS:
+        spec.attribute("Compression", "jpeg:95")
+        spec.attribute("jpeg:subsampling", "4:4:4")
+    if ext in _METADATA_EXTENSIONS:
+        for name, value in attrs.items():
+            spec.attribute(name, value)
+
+    tmp = _temp_path(path)
+    try:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise ImageIOError(f"{path}: OpenImageIO has no writer: {_oiio_error()}")
+        if not out.open(str(tmp), spec):
+            raise ImageIOError(f"{path}: cannot open for writing: {_oiio_error(out)}")
+        ok = out.write_image(pixels)
+        err = "" if ok else _oiio_error(out)
+        closed = out.close()
+        if not ok:
+            raise ImageIOError(f"{path}: writing pixels failed: {err}")
+        if not closed:
+            raise ImageIOError(f"{path}: closing the file failed: {_oiio_error(out)}")
+        if path.exists() and not overwrite:  # appeared while we were writing
+            raise FileExistsError(
+                f"{path} already exists; pass --force (overwrite=True) to replace it"
+            )
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def _open_input(path: Path, config: oiio.ImageSpec | None = None):
+    if not path.exists():
+        raise ImageIOError(f"{path}: file does not exist")
+    if not path.is_file():
+        raise ImageIOError(f"{path}: not a regular file")
+    if config is None:
+        config = oiio.ImageSpec()
+    # Return colour channels exactly as stored: without this hint OIIO premultiplies the
+    # colour of formats with unassociated alpha (PNG, some TIFFs) by alpha on reading.
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    if _extension(path) == ".pfm":
+        config.attribute("pnm:pfmflip", 1)
+    inp = oiio.ImageInput.open(str(path), config)
+    if inp is None:
+        raise ImageIOError(f"{path}: cannot read image: {_oiio_error()}")
+    return inp
+
+
+_FLOAT_BASETYPES = {oiio.HALF, oiio.FLOAT, oiio.DOUBLE}
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Load an image as a float32 ``(H, W, 3)`` array of linear RGB.
+
+    Float pixel formats (EXR, PFM, HDR, float TIFF...) are returned as stored.
+    Integer pixel formats (PNG, JPEG, TIFF...) are taken to be sRGB-encoded and
+    decoded to linear with colour-science (computed in float64).  Greyscale
+    (1 channel, or 2 with alpha) is replicated to three channels; alpha and any
+    further channels beyond the first three are dropped, leaving the colour
+    channels exactly as stored in the file (OIIO's automatic premultiplication
+    of unassociated-alpha formats such as PNG is disabled).  Only the first
+    subimage is read.
+
+    Raises:
+        ImageIOError: The file is missing, unreadable or has no channels.
+    """
+    path = Path(path)
+    inp = _open_input(path)
+    try:
+        spec = inp.spec()
+        basetype = spec.format.basetype
+        is_float = basetype in _FLOAT_BASETYPES
+        if is_float:
+            read_as = "float"
+        elif basetype == oiio.UINT8:
+            read_as = "uint8"
+        elif basetype == oiio.UINT16:
+            read_as = "uint16"
+        else:  # other integer types: let OIIO normalise to [0, 1]
+            read_as = "float"
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, read_as)
+        if pixels is None:
+            raise ImageIOError(f"{path}: reading pixels failed: {_oiio_error(inp)}")
+    finally:
+        inp.close()
+
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    nch = pixels.shape[-1]
+    if nch == 0:
+        raise ImageIOError(f"{path}: image has no channels")
+    rgb = np.repeat(pixels[..., :1], 3, axis=-1) if nch < 3 else pixels[..., :3]
+
+    if is_float:
+        return np.ascontiguousarray(rgb, dtype=np.float32)
+    if rgb.dtype == np.uint8:
+        encoded = rgb.astype(np.float64) / 255.0
+    elif rgb.dtype == np.uint16:
+        encoded = rgb.astype(np.float64) / 65535.0
+    else:
+        encoded = rgb.astype(np.float64)
+    return np.ascontiguousarray(srgb_decode(encoded), dtype=np.float32)
+
+
+def load_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """Return the ``diffphong:*`` string attributes of an image file.
+
+    Keys are returned without the ``diffphong:`` prefix.  Files written in a
+    format that cannot hold metadata (see :func:`save_image`) give ``{}``.
+
+    Raises:
+        ImageIOError: The file is missing or unreadable.
+    """
+    path = Path(path)
+    inp = _open_input(path)
+    try:
+        spec = inp.spec()
+        result = {}
+        for param in spec.extra_attribs:
+            name = param.name
+            if name.startswith(METADATA_PREFIX) and isinstance(param.value, str):
+                result[name[len(METADATA_PREFIX) :]] = param.value
+        return result
+    finally:
+        inp.close()

@@ -1,0 +1,449 @@
+"""Tests for diffphong._image_io.
+
+Expected code values are computed here from the IEC 61966-2-1 formula, and raw
+file contents are read back with OpenImageIO directly, independently of
+``load_image``.
+"""
+
+from __future__ import annotations
+
+import os
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from diffphong import _image_io
+from diffphong._image_io import (
+    SUPPORTED_EXTENSIONS,
+    ImageIOError,
+    load_image,
+    load_metadata,
+    save_image,
+)
+
+SCENE_TOML = '''# a scene
+[camera]
+name = "main \\"cam\\""
+fov = 45.0
+
+[[lights]]
+kind = 'point'
+position = [1.0, 2.0, 3.0]
+note = """multi
+line"""
+'''
+
+
+def _srgb_encode_ref(x):
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.abs(x) ** (1 / 2.4) - 0.055)
+
+
+def _raw(path, fmt=oiio.UNKNOWN):
+    """Read stored pixels and the spec with OIIO directly (native type by default)."""
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # no premultiplication on read
+    inp = oiio.ImageInput.open(str(path), config)
+    assert inp is not None, oiio.geterror()
+    spec = inp.spec()
+    pixels = inp.read_image(fmt)
+    inp.close()
+    return pixels, spec
+
+
+def _write_raw(path, pixels, fmt):
+    """Write pixels with OIIO directly, storing them unchanged (alpha unassociated)."""
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec), out.geterror()
+    assert out.write_image(pixels), out.geterror()
+    assert out.close()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def hdr_image(rng):
+    """Linear float32 image with negatives, values > 1 and tiny values."""
+    img = rng.uniform(-0.5, 4.0, size=(12, 16, 3)).astype(np.float32)
+    img[0, 0] = [0.0, 1e-30, -0.0]
+    img[0, 1] = [1e4, 0.5, 1.0]
+    return img
+
+
+@pytest.fixture
+def ldr_image(rng):
+    """Linear image inside [0, 1], with the ends and the sRGB breakpoint included."""
+    img = rng.random((16, 16, 3))
+    img[0, 0] = [0.0, 1.0, 0.0031308]
+    img[0, 1] = [0.5, 1e-5, 0.999]
+    return img
+
+
+# --------------------------------------------------------------------------------------
+# Float formats
+# --------------------------------------------------------------------------------------
+
+
+def test_exr_float32_round_trip_bit_exact_with_metadata(tmp_path, hdr_image):
+    path = tmp_path / "render.exr"
+    meta = {"scene": SCENE_TOML, "diffphong:version": "0.1.0", "note": "é ü 日本"}
+    returned = save_image(path, hdr_image, metadata=meta)
+    assert returned == path
+    loaded = load_image(path)
+    assert loaded.dtype == np.float32 and loaded.shape == hdr_image.shape
+    assert np.array_equal(loaded, hdr_image)
+    assert load_metadata(path) == {"scene": SCENE_TOML, "version": "0.1.0", "note": "é ü 日本"}
+
+    pixels, spec = _raw(path)
+    assert pixels.dtype == np.float32
+    assert spec.getattribute("diffphong:scene") == SCENE_TOML
+    assert oiio.equivalent_colorspace(spec.getattribute("oiio:ColorSpace"), "lin_rec709")
+
+
+def test_exr_accepts_float64_and_jax(tmp_path, hdr_image):
+    save_image(tmp_path / "a.exr", hdr_image.astype(np.float64))
+    assert np.array_equal(load_image(tmp_path / "a.exr"), hdr_image)
+    save_image(tmp_path / "b.exr", jnp.asarray(hdr_image))
+    assert np.array_equal(load_image(tmp_path / "b.exr"), hdr_image)
+
+
+def test_exr_half_round_trip(tmp_path, hdr_image):
+    path = tmp_path / "half.exr"
+    save_image(path, hdr_image, half=True)
+    pixels, spec = _raw(path)
+    assert spec.format == oiio.TypeDesc("half")
+    loaded = load_image(path)
+    assert loaded.dtype == np.float32
+    # Exactly the half-rounded values; and within half precision of the originals.
+    assert np.array_equal(loaded, hdr_image.astype(np.float16).astype(np.float32))
+    np.testing.assert_allclose(loaded, hdr_image, rtol=2**-11, atol=6e-8)
+
+
+def test_exr_half_overflow_rejected(tmp_path):
+    img = np.full((8, 8, 3), 1e5, dtype=np.float32)
+    with pytest.raises(ImageIOError, match="half"):
+        save_image(tmp_path / "big.exr", img, half=True)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pfm_round_trip_exact_and_standard_orientation(tmp_path, hdr_image):
+    path = tmp_path / "img.pfm"
+    save_image(path, hdr_image, metadata={"scene": "ignored"})
+    assert np.array_equal(load_image(path), hdr_image)
+    assert load_metadata(path) == {}
+    # PFM stores rows bottom-to-top: the last float triple in the file is the top-right
+    # pixel (little-endian, since the scale in the header is negative).
+    data = path.read_bytes()
+    tail = np.frombuffer(data[-12:], dtype="<f4")
+    assert np.array_equal(tail, hdr_image[0, -1])
+
+
+def test_hdr_round_trip_rgbe_precision(tmp_path, rng):
+    img = rng.uniform(0.05, 4.0, size=(8, 8, 3)).astype(np.float32)
+    path = tmp_path / "img.hdr"
+    save_image(path, img)
+    loaded = load_image(path)
+    # RGBE: 8-bit mantissas sharing the exponent of the largest channel.
+    assert np.all(np.abs(loaded - img) <= img.max(axis=-1, keepdims=True) / 128)
+    with pytest.raises(ImageIOError, match="negative"):
+        save_image(tmp_path / "neg.hdr", img - 1.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs", "match"),
+    [
+        ("a.pfm", {"half": True}, "half"),
+        ("a.hdr", {"half": True}, "half"),
+        ("a.exr", {"bits": 16}, "bits"),
+        ("a.png", {"half": True}, "half"),
+        ("a.jpg", {"bits": 16}, "8 bits"),
+        ("a.jpeg", {"bits": 16}, "8 bits"),
+        ("a.png", {"bits": 12}, "bits"),
+    ],
+)
+def test_invalid_options(tmp_path, ldr_image, name, kwargs, match):
+    with pytest.raises(ImageIOError, match=match) as info:
+        save_image(tmp_path / name, ldr_image, **kwargs)
+    assert str(tmp_path / name) in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------
+# Integer (sRGB-encoded) formats
+# --------------------------------------------------------------------------------------
+
+
+def test_png_8bit_round_trip_within_one_code(tmp_path, ldr_image):
+    path = tmp_path / "img.png"
+    save_image(path, ldr_image, metadata={"scene": SCENE_TOML})
+    pixels, spec = _raw(path)
+    assert pixels.dtype == np.uint8
+    assert oiio.equivalent_colorspace(spec.getattribute("oiio:ColorSpace"), "sRGB")
+    # Stored codes are the rounded IEC 61966-2-1 encoding.
+    np.testing.assert_array_equal(pixels, np.rint(255 * _srgb_encode_ref(ldr_image)))
+
+    loaded = load_image(path)
+    assert loaded.dtype == np.float32 and loaded.shape == ldr_image.shape
+    err = np.abs(_srgb_encode_ref(loaded) - _srgb_encode_ref(ldr_image))
+    assert err.max() <= 0.5 / 255 + 1e-6  # rounding to nearest: at most half a code
+    assert load_metadata(path) == {"scene": SCENE_TOML}
+
+
+def test_png_16bit_round_trip(tmp_path, ldr_image):
+    path = tmp_path / "img16.png"
+    save_image(path, ldr_image, bits=16)
+    pixels, _ = _raw(path)
+    assert pixels.dtype == np.uint16
+    np.testing.assert_array_equal(pixels, np.rint(65535 * _srgb_encode_ref(ldr_image)))
+    err = np.abs(_srgb_encode_ref(load_image(path)) - _srgb_encode_ref(ldr_image))
+    assert err.max() <= 1 / 65535
+
+
+def test_png_hand_checked_code_value(tmp_path):
+    expected = round(255 * (1.055 * 0.5 ** (1 / 2.4) - 0.055))
+    assert expected == 188
+    path = tmp_path / "half_grey.png"
+    save_image(path, np.full((8, 8, 3), 0.5, dtype=np.float32))
+    pixels, _ = _raw(path, "uint8")
+    assert pixels.dtype == np.uint8
+    assert np.all(pixels == 188)
+    # 16-bit: 65535 * 0.7353569830524495 = 48191.6...
+    save_image(tmp_path / "half_grey16.png", np.full((8, 8, 3), 0.5), bits=16)
+    pixels16, _ = _raw(tmp_path / "half_grey16.png", "uint16")
+    assert np.all(pixels16 == 48192)
+
+
+def test_integer_formats_clip(tmp_path):
+    img = np.zeros((8, 8, 3), dtype=np.float32)
+    img[..., 0] = -0.5
+    img[..., 1] = 7.0
+    img[..., 2] = 1.0
+    path = tmp_path / "clip.png"
+    save_image(path, img)
+    pixels, _ = _raw(path)
+    assert np.all(pixels[..., 0] == 0) and np.all(pixels[..., 1:] == 255)
+    loaded = load_image(path)
+    assert np.all(loaded[..., 0] == 0.0)
+    np.testing.assert_allclose(loaded[..., 1:], 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("ext", [".tif", ".tiff"])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_tiff_round_trip(tmp_path, ldr_image, ext, bits):
+    path = tmp_path / f"img{ext}"
+    save_image(path, ldr_image, bits=bits, metadata={"scene": "x"})
+    pixels, _ = _raw(path)
+    assert pixels.dtype == (np.uint8 if bits == 8 else np.uint16)
+    code = (1 << bits) - 1
+    err = np.abs(_srgb_encode_ref(load_image(path)) - _srgb_encode_ref(ldr_image))
+    assert err.max() <= 0.5 / code + 1e-6
+    assert load_metadata(path) == {}  # TIFF cannot hold arbitrary attributes
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".jpeg", ".JPG"])
+def test_jpeg_round_trip_smooth_image(tmp_path, ext):
+    # JPEG is lossy; a smooth gradient should survive to within a few code values.
+    yy, xx = np.mgrid[0:32, 0:32] / 31.0
+    img = np.stack([xx, yy, 0.5 * (xx + yy)], axis=-1) * 0.8 + 0.1
+    path = tmp_path / f"img{ext}"
+    save_image(path, img)
+    pixels, _ = _raw(path)
+    assert pixels.dtype == np.uint8
+    err = np.abs(_srgb_encode_ref(load_image(path)) - _srgb_encode_ref(img))
+    assert err.max() <= 6 / 255
+
+
+# --------------------------------------------------------------------------------------
+# Overwrite, atomicity, errors
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("ext", [".exr", ".png"])
+def test_overwrite_refused_without_flag(tmp_path, ldr_image, ext):
+    path = tmp_path / f"out{ext}"
+    save_image(path, ldr_image)
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError) as info:
+        save_image(path, 1.0 - ldr_image)
+    assert str(path) in str(info.value)
+    assert "--force" in str(info.value)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+    save_image(path, 1.0 - ldr_image, overwrite=True)
+    assert path.read_bytes() != before
+    np.testing.assert_allclose(load_image(path), 1.0 - ldr_image, atol=0.01)
+
+
+def test_no_temp_files_left(tmp_path, ldr_image):
+    names = [f"img{ext}" for ext in SUPPORTED_EXTENSIONS]
+    for name in names:
+        save_image(tmp_path / name, ldr_image)
+    save_image(tmp_path / names[0], ldr_image, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
+
+
+class _FailingOutput:
+    """Stand-in for an OIIO ImageOutput whose pixel write fails."""
+
+    opened: list[str] = []
+
+    @classmethod
+    def create(cls, filename):
+        return cls()
+
+    def open(self, filename, spec):
+        type(self).opened.append(filename)
+        assert os.path.exists(filename)  # the temp file was reserved beforehand
+        return True
+
+    def write_image(self, pixels):
+        return False
+
+    def geterror(self):
+        return "disk on fire"
+
+    def close(self):
+        return True
+
+
+def test_write_failure_reports_oiio_error_and_cleans_up(tmp_path, ldr_image, monkeypatch):
+    fake = types.SimpleNamespace(
+        ImageSpec=oiio.ImageSpec, ImageOutput=_FailingOutput, geterror=lambda: ""
+    )
+    monkeypatch.setattr(_image_io, "oiio", fake)
+    _FailingOutput.opened = []
+    path = tmp_path / "scene.exr"
+    with pytest.raises(ImageIOError, match="disk on fire") as info:
+        save_image(path, ldr_image)
+    assert str(path) in str(info.value)
+    (tmp_name,) = [os.path.basename(f) for f in _FailingOutput.opened]
+    assert os.path.dirname(_FailingOutput.opened[0]) == str(tmp_path)
+    assert tmp_name.startswith(".scene.tmp-") and tmp_name.endswith(".exr")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("shape", [(8, 8), (8, 8, 4), (8, 8, 1), (0, 8, 3), (2, 8, 8, 3)])
+def test_bad_shape(tmp_path, shape):
+    path = tmp_path / "bad.exr"
+    with pytest.raises(ImageIOError, match="shape") as info:
+        save_image(path, np.zeros(shape, dtype=np.float32))
+    assert str(shape) in str(info.value)
+    assert str(path) in str(info.value)
+    assert not path.exists()
+
+
+def test_non_float_dtype_rejected(tmp_path):
+    with pytest.raises(ImageIOError, match="floating dtype"):
+        save_image(tmp_path / "a.png", np.zeros((8, 8, 3), dtype=np.uint8))
+
+
+def test_non_finite_rejected(tmp_path, ldr_image):
+    img = ldr_image.copy()
+    img[1, 2, 0] = np.nan
+    img[1, 2, 1] = np.inf  # same pixel: counted once
+    img[3, 4, 2] = -np.inf
+    path = tmp_path / "nan.exr"
+    with pytest.raises(ImageIOError, match="2 non-finite pixel") as info:
+        save_image(path, img)
+    assert str(path) in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", ["img.bmp", "img.foo", "noext"])
+def test_unknown_extension(tmp_path, ldr_image, name):
+    with pytest.raises(ImageIOError, match="unsupported image extension") as info:
+        save_image(tmp_path / name, ldr_image)
+    msg = str(info.value)
+    assert str(tmp_path / name) in msg
+    for ext in (".exr", ".png", ".jpg", ".tif"):
+        assert ext in msg
+
+
+def test_missing_directory(tmp_path, ldr_image):
+    path = tmp_path / "nope" / "img.png"
+    with pytest.raises(ImageIOError, match="does not exist") as info:
+        save_image(path, ldr_image)
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "metadata", [{"": "x"}, {"has space": "x"}, {"k" * 80: "x"}, {"k": 3}, ["not", "a dict"]]
+)
+def test_bad_metadata(tmp_path, ldr_image, metadata):
+    with pytest.raises(ImageIOError, match="metadata"):
+        save_image(tmp_path / "m.exr", ldr_image, metadata=metadata)
+
+
+# --------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------
+
+
+def test_load_greyscale_replicated(tmp_path, rng):
+    grey = (rng.random((8, 10, 1)) * 255).astype(np.uint8)
+    path = tmp_path / "grey.png"
+    _write_raw(path, grey, "uint8")
+    loaded = load_image(path)
+    assert loaded.shape == (8, 10, 3) and loaded.dtype == np.float32
+    for c in range(3):
+        np.testing.assert_array_equal(loaded[..., c], loaded[..., 0])
+    # Independent decode of the stored codes.
+    v = grey[..., 0] / 255.0
+    expected = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(loaded[..., 0], expected, rtol=1e-6, atol=1e-7)
+
+
+def test_load_rgba_drops_alpha(tmp_path, rng):
+    rgba = rng.random((8, 8, 4)).astype(np.float32)
+    _write_raw(tmp_path / "rgba.exr", rgba, "float")
+    loaded = load_image(tmp_path / "rgba.exr")
+    assert loaded.shape == (8, 8, 3)
+    assert np.array_equal(loaded, rgba[..., :3])
+
+    rgba8 = (rng.random((8, 8, 4)) * 255).astype(np.uint8)
+    _write_raw(tmp_path / "rgba.png", rgba8, "uint8")
+    np.testing.assert_array_equal(_raw(tmp_path / "rgba.png")[0], rgba8)
+    loaded8 = load_image(tmp_path / "rgba.png")
+    assert loaded8.shape == (8, 8, 3)
+    np.testing.assert_array_equal(
+        np.rint(255 * _srgb_encode_ref(loaded8)).astype(np.uint8), rgba8[..., :3]
+    )
+
+
+def test_load_missing_file(tmp_path):
+    path = tmp_path / "missing.exr"
+    with pytest.raises(ImageIOError, match="does not exist") as info:
+        load_image(path)
+    assert str(path) in str(info.value)
+    with pytest.raises(ImageIOError, match=str(path).replace("\\", "\\\\")):
+        load_metadata(path)
+
+
+@pytest.mark.parametrize("name", ["corrupt.png", "corrupt.exr", "empty.jpg"])
+def test_load_unreadable_file(tmp_path, name):
+    path = tmp_path / name
+    path.write_bytes(b"" if name.startswith("empty") else b"definitely not an image")
+    with pytest.raises(ImageIOError) as info:
+        load_image(path)
+    assert str(path) in str(info.value)
+    with pytest.raises(ImageIOError):
+        load_metadata(path)
+
+
+def test_load_directory_rejected(tmp_path):
+    with pytest.raises(ImageIOError, match="not a regular file"):
+        load_image(tmp_path)
+
+
+def test_image_io_error_is_value_error():
+    assert issubclass(ImageIOError, ValueError)

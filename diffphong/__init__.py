@@ -19,3 +19,19 @@ from ._scene import Spheres as Spheres
 from ._shading import shade as shade
 
 __version__ = "0.1.0"
+
+from ._colour import srgb_decode as srgb_decode  # noqa: E402
+from ._colour import srgb_decode_jax as srgb_decode_jax  # noqa: E402
+from ._colour import srgb_encode as srgb_encode  # noqa: E402
+from ._colour import srgb_encode_jax as srgb_encode_jax  # noqa: E402
+from ._image_io import ImageIOError as ImageIOError  # noqa: E402
+from ._image_io import load_image as load_image  # noqa: E402
+from ._image_io import load_metadata as load_metadata  # noqa: E402
+from ._image_io import save_image as save_image  # noqa: E402
+from ._scene_io import SceneError as SceneError  # noqa: E402
+from ._scene_io import dumps_scene as dumps_scene  # noqa: E402
+from ._scene_io import load_scene as load_scene  # noqa: E402
+from ._scene_io import loads_scene as loads_scene  # noqa: E402
+from ._scene_io import save_scene as save_scene  # noqa: E402
+from ._scene_io import scene_from_dict as scene_from_dict  # noqa: E402
+from ._scene_io import scene_to_dict as scene_to_dict  # noqa: E402

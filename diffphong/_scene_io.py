@@ -1,0 +1,920 @@
+"""Reading and writing scene files (TOML, SPEC section 6) with strict validation.
+
+Reading: ``load_scene(path)``, ``loads_scene(text)`` and ``scene_from_dict(data)`` check the
+whole file against the schema below and build a :class:`~diffphong.Scene`. Every problem is
+a :class:`SceneError` whose message names the source, the table, the key and the value::
+
+    scene.toml: [materials.red] ka = 1.5: must be in [0, 1]
+    scene.toml: [[lights]] #1 (spot) cutoff = 120: must be in (0, 90]
+    scene.toml: [[spheres]] #0 material = "blue": no such material (defined: floor, red)
+    scene.toml: [camera] missing (required keys: eye, target, up, fov_y, width, height)
+
+Entries of an array of tables are numbered from 0 in file order (``[[lights]] #1`` is the
+second light, the one that parameter names call ``lights.1``).
+
+Schema (every key not listed is an error that lists the allowed keys):
+
+``[camera]`` (required)
+    ``eye``, ``target``, ``up`` (3-vectors; ``target != eye``; ``up`` not parallel to
+    ``target - eye``), ``fov_y`` (degrees, in (0, 180)), ``width``, ``height`` (integers
+    >= 1).
+``[render]`` (optional; every key optional)
+    ``model`` ("phong" | "blinn-phong", default "phong"), ``clamp`` (default true),
+    ``shadows`` (default false), ``samples`` (integer >= 1, default 1), ``background`` and
+    ``global_ambient`` (RGB >= 0, default 0), ``ambient_attenuation`` (default false).
+``[materials.<name>]``
+    ``ka``, ``kd``, ``ks`` (RGB in [0, 1], required), ``alpha`` (> 0, required), ``ke``
+    (RGB >= 0, default 0). Names must not contain "." (they appear in parameter names such
+    as ``materials.red.kd``). Materials are kept in file order, used or not.
+``[[spheres]]``
+    ``center`` (3-vector), ``radius`` (> 0), ``material`` (a material name).
+``[[planes]]``
+    ``material`` and exactly one of: ``equation = [a, b, c, d]`` ((a, b, c) not all zero);
+    ``points = [p0, p1, p2]`` (not collinear; stored as ``n = cross(p1 - p0, p2 - p0)``,
+    ``d = -n . p0``); ``point`` and ``normal`` (normal non-zero; ``d = -normal . point``).
+``[[lights]]``
+    ``type`` ("ambient" | "point" | "directional" | "spot") and the keys that type uses:
+    every type takes ``ambient``; all but "ambient" also take ``diffuse`` and ``specular``
+    (RGB >= 0, omitted -> 0). "point": ``position`` (required), ``attenuation``
+    ([a, b, c] >= 0, not all zero, default [0, 0, 1]). "directional": ``direction``
+    (required, non-zero). "spot": ``position``, ``direction`` (non-zero), ``cutoff``
+    (degrees, in (0, 90]) required; ``exponent`` (>= 0, default 0), ``smooth`` (degrees, in
+    [0, cutoff], default 0), ``attenuation`` as for "point".
+
+"RGB" means a number (broadcast to the three channels) or a list of three numbers. Integers
+are accepted wherever a float is expected; booleans, NaN and infinities are not.
+
+Fields a light type does not use get the defaults of :class:`~diffphong.Lights` (zero
+position and direction, attenuation [0, 0, 1], cutoff 90, exponent 0, smooth 0).
+
+Writing: ``scene_to_dict``, ``dumps_scene`` and ``save_scene`` write every float with full
+precision (Python's shortest round-trip ``repr``), so ``loads_scene(dumps_scene(s))`` has the
+same leaves as ``s`` bit for bit (for float64 and float32 scenes alike). The scene model
+stores planes only as equations, so planes are always written in ``equation`` form, whatever
+form the original file used. RGB values with three equal channels are written as a scalar,
+each light is written with only the keys its type uses, and ``[render]`` is written in full.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import os
+import re
+import secrets
+import tomllib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from ._scene import (
+    LIGHT_KINDS,
+    SHADING_MODELS,
+    Camera,
+    Lights,
+    Materials,
+    Planes,
+    RenderOptions,
+    Scene,
+    Spheres,
+)
+
+__all__ = [
+    "SceneError",
+    "dumps_scene",
+    "load_scene",
+    "loads_scene",
+    "save_scene",
+    "scene_from_dict",
+    "scene_to_dict",
+]
+
+
+class SceneError(ValueError):
+    """An invalid scene file or scene dictionary.
+
+    The message names the source (file name, ``<string>`` or ``<dict>``), the table, the key
+    and the offending value; ``source``, ``table`` and ``key`` are also attributes (``None``
+    where they do not apply).
+    """
+
+    def __init__(self, message: str, *, source=None, table=None, key=None):
+        super().__init__(message)
+        self.source = source
+        self.table = table
+        self.key = key
+
+
+# --------------------------------------------------------------------------------------
+# Schema
+# --------------------------------------------------------------------------------------
+
+TOP_LEVEL_KEYS = ("camera", "render", "materials", "spheres", "planes", "lights")
+CAMERA_KEYS = ("eye", "target", "up", "fov_y", "width", "height")
+RENDER_KEYS = (
+    "model",
+    "clamp",
+    "shadows",
+    "samples",
+    "background",
+    "global_ambient",
+    "ambient_attenuation",
+)
+MATERIAL_KEYS = ("ka", "kd", "ks", "alpha", "ke")
+MATERIAL_REQUIRED = ("ka", "kd", "ks", "alpha")
+SPHERE_KEYS = ("center", "radius", "material")
+PLANE_KEYS = ("equation", "points", "point", "normal", "material")
+LIGHT_KEYS: dict[str, tuple[str, ...]] = {
+    "ambient": ("type", "ambient"),
+    "point": ("type", "position", "ambient", "diffuse", "specular", "attenuation"),
+    "directional": ("type", "direction", "ambient", "diffuse", "specular"),
+    "spot": (
+        "type",
+        "position",
+        "direction",
+        "cutoff",
+        "exponent",
+        "smooth",
+        "ambient",
+        "diffuse",
+        "specular",
+        "attenuation",
+    ),
+}
+LIGHT_REQUIRED: dict[str, tuple[str, ...]] = {
+    "ambient": (),
+    "point": ("position",),
+    "directional": ("direction",),
+    "spot": ("position", "direction", "cutoff"),
+}
+_ALL_LIGHT_KEYS = tuple(dict.fromkeys(k for keys in LIGHT_KEYS.values() for k in keys))
+
+#: Two vectors whose cross product is below this fraction of the product of their lengths
+#: (the sine of the angle between them) count as parallel.
+PARALLEL_TOLERANCE = 1e-12
+
+_DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
+_DEFAULT_CUTOFF = 90.0
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Value formatting (for messages)
+# --------------------------------------------------------------------------------------
+
+_MAX_VALUE_CHARS = 120
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _fmt(v: Any) -> str:
+    """A value as it would appear in a TOML file (shortened if very long)."""
+    s = _fmt_full(v)
+    if len(s) > _MAX_VALUE_CHARS:
+        s = s[: _MAX_VALUE_CHARS - 3] + "..."
+    return s
+
+
+def _fmt_full(v: Any) -> str:
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, bool | np.bool_):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, numbers.Integral):
+        return str(int(v))
+    if isinstance(v, numbers.Real):
+        f = float(v)
+        if math.isnan(f):
+            return "nan"
+        if math.isinf(f):
+            return "inf" if f > 0 else "-inf"
+        return repr(f)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_fmt_full(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_key(k)} = {_fmt_full(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+def _key(name: Any) -> str:
+    """A TOML key, quoted where it is not a bare key."""
+    name = str(name)
+    return name if _BARE_KEY.match(name) else json.dumps(name, ensure_ascii=False)
+
+
+def _num(x: float) -> str:
+    """A bound in a message: ``90`` rather than ``90.0``."""
+    return str(int(x)) if float(x).is_integer() else repr(float(x))
+
+
+# --------------------------------------------------------------------------------------
+# Primitive parsers: return the value or raise _Bad(reason)
+# --------------------------------------------------------------------------------------
+
+
+class _Bad(Exception):
+    """Internal: a value does not fit; ``args[0]`` says why."""
+
+
+def _is_bool(v) -> bool:
+    return isinstance(v, bool | np.bool_)
+
+
+def _p_number(v) -> float:
+    if _is_bool(v):
+        raise _Bad("must be a number, not a boolean")
+    if not isinstance(v, numbers.Real):
+        raise _Bad(f"must be a number, not {_type_name(v)}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise _Bad("must be a finite number")
+    return f
+
+
+def _p_int(v) -> int:
+    if _is_bool(v):
+        raise _Bad("must be an integer, not a boolean")
+    if not isinstance(v, numbers.Integral):
+        raise _Bad(f"must be an integer, not {_type_name(v)}")
+    return int(v)
+
+
+def _p_bool(v) -> bool:
+    if not _is_bool(v):
+        raise _Bad(f"must be true or false, not {_type_name(v)}")
+    return bool(v)
+
+
+def _p_str(v) -> str:
+    if not isinstance(v, str):
+        raise _Bad(f"must be a string, not {_type_name(v)}")
+    return v
+
+
+def _as_list(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, list | tuple):
+        return list(v)
+    return None
+
+
+def _p_vec(n: int) -> Callable[[Any], tuple[float, ...]]:
+    what = f"must be a list of {n} numbers"
+
+    def parse(v) -> tuple[float, ...]:
+        items = _as_list(v)
+        if items is None:
+            raise _Bad(f"{what}, not {_type_name(v)}")
+        if len(items) != n:
+            raise _Bad(f"{what}, not {len(items)}")
+        out = []
+        for x in items:
+            if _is_bool(x) or not isinstance(x, numbers.Real):
+                raise _Bad(f"{what} (found {_type_name(x)} {_fmt(x)})")
+            f = float(x)
+            if not math.isfinite(f):
+                raise _Bad(f"{what}, all finite")
+            out.append(f)
+        return tuple(out)
+
+    return parse
+
+
+_p_vec3 = _p_vec(3)
+_p_vec4 = _p_vec(4)
+
+
+def _p_rgb(v) -> tuple[float, float, float]:
+    what = "must be a number or a list of 3 numbers (RGB)"
+    if _as_list(v) is None:
+        if _is_bool(v) or not isinstance(v, numbers.Real):
+            raise _Bad(f"{what}, not {_type_name(v)}")
+        f = _p_number(v)
+        return (f, f, f)
+    items = _as_list(v)
+    if len(items) != 3:
+        raise _Bad(f"{what}, not a list of {len(items)}")
+    try:
+        return _p_vec3(v)
+    except _Bad as e:
+        raise _Bad(f"{e.args[0]} (RGB)") from None
+
+
+def _p_points3(v) -> tuple[tuple[float, ...], ...]:
+    what = "must be a list of 3 points, each a list of 3 numbers"
+    items = _as_list(v)
+    if items is None or len(items) != 3:
+        raise _Bad(what)
+    try:
+        return tuple(_p_vec3(p) for p in items)
+    except _Bad:
+        raise _Bad(what) from None
+
+
+def _type_name(v) -> str:
+    if _is_bool(v):
+        return "a boolean"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, numbers.Integral):
+        return "an integer"
+    if isinstance(v, numbers.Real):
+        return "a number"
+    if isinstance(v, list | tuple | np.ndarray):
+        return "a list"
+    if isinstance(v, Mapping):
+        return "a table"
+    return f"a {type(v).__name__}"
+
+
+# --------------------------------------------------------------------------------------
+# Vector helpers (plain Python floats, so conversions are deterministic)
+# --------------------------------------------------------------------------------------
+
+
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _cross(a, b):
+    return (
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    )
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _norm(a):
+    return math.sqrt(_dot(a, a))
+
+
+def _parallel(a, b) -> bool:
+    """True if ``a`` or ``b`` is zero or they are (anti)parallel."""
+    na, nb = _norm(a), _norm(b)
+    if na == 0.0 or nb == 0.0:
+        return True
+    return _norm(_cross(a, b)) <= PARALLEL_TOLERANCE * na * nb
+
+
+# --------------------------------------------------------------------------------------
+# The reader
+# --------------------------------------------------------------------------------------
+
+
+class _Reader:
+    def __init__(self, source: str):
+        self.source = source
+
+    # -- errors ------------------------------------------------------------------------
+
+    def error(self, table: str | None, message: str, key: str | None = None) -> SceneError:
+        where = f"{self.source}: {table}" if table else f"{self.source}:"
+        return SceneError(f"{where} {message}", source=self.source, table=table, key=key)
+
+    def bad(self, table: str, key: str, value, reason: str) -> SceneError:
+        return self.error(table, f"{_key(key)} = {_fmt(value)}: {reason}", key=key)
+
+    # -- table checks ------------------------------------------------------------------
+
+    def check_keys(
+        self,
+        table: str,
+        data: Mapping,
+        allowed: tuple[str, ...],
+        required: tuple[str, ...] = (),
+        what: str = "unknown key",
+    ) -> None:
+        for k, v in data.items():
+            if k not in allowed:
+                raise self.bad(table, k, v, f"{what} (allowed: {', '.join(allowed)})")
+        for k in required:
+            if k not in data:
+                raise self.error(
+                    table, f"{k} missing (required keys: {', '.join(required)})", key=k
+                )
+
+    def get(self, table: str, data: Mapping, key: str, parse, default=None):
+        if key not in data:
+            return default
+        value = data[key]
+        try:
+            return parse(value)
+        except _Bad as e:
+            raise self.bad(table, key, value, e.args[0]) from None
+
+    def check(self, table, data, key, ok: bool, reason: str) -> None:
+        if not ok:
+            raise self.bad(table, key, data[key], reason)
+
+    def table(self, data: Mapping, name: str) -> Mapping | None:
+        if name not in data:
+            return None
+        value = data[name]
+        if not isinstance(value, Mapping):
+            raise self.bad_top(name, value, f"must be a table ([{name}])")
+        return value
+
+    def array_of_tables(self, data: Mapping, name: str) -> list[Mapping]:
+        if name not in data:
+            return []
+        value = data[name]
+        items = _as_list(value)
+        if items is None or not all(isinstance(x, Mapping) for x in items):
+            raise self.bad_top(name, value, f"must be an array of tables ([[{name}]])")
+        return items
+
+    def bad_top(self, name, value, reason) -> SceneError:
+        return self.error(None, f"{_key(name)} = {_fmt(value)}: {reason}", key=name)
+
+    # -- range checks --------------------------------------------------------------------
+
+    def in_unit(self, table, data, key, rgb):
+        self.check(table, data, key, all(0.0 <= x <= 1.0 for x in rgb), "must be in [0, 1]")
+
+    def nonneg(self, table, data, key, values):
+        self.check(table, data, key, all(x >= 0.0 for x in values), "must be >= 0")
+
+    # -- sections ------------------------------------------------------------------------
+
+    def scene(self, data) -> Scene:
+        if not isinstance(data, Mapping):
+            raise self.error(None, f"a scene must be a table (a dict), not {_type_name(data)}")
+        for k, v in data.items():
+            if k not in TOP_LEVEL_KEYS:
+                if isinstance(v, Mapping):
+                    label = f"[{_key(k)}]: unknown table"
+                elif _as_list(v) is not None and v and all(isinstance(x, Mapping) for x in v):
+                    label = f"[[{_key(k)}]]: unknown table"
+                else:
+                    label = f"{_key(k)} = {_fmt(v)}: unknown top-level key"
+                raise self.error(None, f"{label} (allowed: {', '.join(TOP_LEVEL_KEYS)})", key=k)
+        camera = self.camera(data)
+        options = self.render(data)
+        materials = self.materials(data)
+        spheres = self.spheres(data, materials.names)
+        planes = self.planes(data, materials.names)
+        lights = self.lights(data)
+        return Scene(camera, materials, spheres, planes, lights, options)
+
+    def camera(self, data) -> Camera:
+        t = "[camera]"
+        c = self.table(data, "camera")
+        if c is None:
+            raise self.error(t, f"missing (required keys: {', '.join(CAMERA_KEYS)})")
+        self.check_keys(t, c, CAMERA_KEYS, CAMERA_KEYS)
+        eye = self.get(t, c, "eye", _p_vec3)
+        target = self.get(t, c, "target", _p_vec3)
+        up = self.get(t, c, "up", _p_vec3)
+        fov_y = self.get(t, c, "fov_y", _p_number)
+        width = self.get(t, c, "width", _p_int)
+        height = self.get(t, c, "height", _p_int)
+        self.check(t, c, "target", target != eye, f"must differ from eye = {_fmt(eye)}")
+        forward = _sub(target, eye)
+        self.check(
+            t,
+            c,
+            "up",
+            not _parallel(forward, up),
+            f"must be non-zero and not parallel to target - eye = {_fmt(forward)}",
+        )
+        self.check(t, c, "fov_y", 0.0 < fov_y < 180.0, "must be in (0, 180)")
+        self.check(t, c, "width", width >= 1, "must be a positive integer")
+        self.check(t, c, "height", height >= 1, "must be a positive integer")
+        return Camera(eye, target, up, fov_y, width, height)
+
+    def render(self, data) -> RenderOptions:
+        t = "[render]"
+        r = self.table(data, "render")
+        if r is None:
+            return RenderOptions()
+        self.check_keys(t, r, RENDER_KEYS)
+        model = self.get(t, r, "model", _p_str, "phong")
+        if "model" in r:
+            self.check(
+                t,
+                r,
+                "model",
+                model in SHADING_MODELS,
+                "must be one of " + ", ".join(json.dumps(m) for m in SHADING_MODELS),
+            )
+        samples = self.get(t, r, "samples", _p_int, 1)
+        if "samples" in r:
+            self.check(t, r, "samples", samples >= 1, "must be an integer >= 1")
+        background = self.get(t, r, "background", _p_rgb, _ZERO3)
+        global_ambient = self.get(t, r, "global_ambient", _p_rgb, _ZERO3)
+        for key, rgb in (("background", background), ("global_ambient", global_ambient)):
+            if key in r:
+                self.nonneg(t, r, key, rgb)
+        return RenderOptions(
+            background=background,
+            global_ambient=global_ambient,
+            model=model,
+            clamp=self.get(t, r, "clamp", _p_bool, True),
+            shadows=self.get(t, r, "shadows", _p_bool, False),
+            samples=samples,
+            ambient_attenuation=self.get(t, r, "ambient_attenuation", _p_bool, False),
+        )
+
+    def materials(self, data) -> Materials:
+        ms = self.table(data, "materials")
+        names: list[str] = []
+        rows: dict[str, list] = {k: [] for k in MATERIAL_KEYS}
+        for name, m in (ms or {}).items():
+            if not isinstance(m, Mapping):
+                raise self.error(
+                    "[materials]",
+                    f"{_key(name)} = {_fmt(m)}: must be a table ([materials.{_key(name)}])",
+                    key=name,
+                )
+            if not name or "." in name:
+                raise self.error(
+                    f"[materials.{_key(name)}]",
+                    'invalid material name: it must be non-empty and must not contain "." '
+                    "(names appear in parameter names such as materials.<name>.kd)",
+                )
+            t = f"[materials.{_key(name)}]"
+            self.check_keys(t, m, MATERIAL_KEYS, MATERIAL_REQUIRED)
+            for key in ("ka", "kd", "ks"):
+                rgb = self.get(t, m, key, _p_rgb)
+                self.in_unit(t, m, key, rgb)
+                rows[key].append(rgb)
+            alpha = self.get(t, m, "alpha", _p_number)
+            self.check(t, m, "alpha", alpha > 0.0, "must be > 0")
+            rows["alpha"].append(alpha)
+            ke = self.get(t, m, "ke", _p_rgb, _ZERO3)
+            if "ke" in m:
+                self.nonneg(t, m, "ke", ke)
+            rows["ke"].append(ke)
+            names.append(name)
+        n = len(names)
+        return Materials(
+            ka=np.array(rows["ka"], dtype=np.float64).reshape(n, 3),
+            kd=np.array(rows["kd"], dtype=np.float64).reshape(n, 3),
+            ks=np.array(rows["ks"], dtype=np.float64).reshape(n, 3),
+            alpha=np.array(rows["alpha"], dtype=np.float64).reshape(n),
+            ke=np.array(rows["ke"], dtype=np.float64).reshape(n, 3),
+            names=tuple(names),
+        )
+
+    def material_ref(self, t: str, d: Mapping, names: tuple[str, ...]) -> int:
+        name = self.get(t, d, "material", _p_str)
+        if name not in names:
+            defined = ", ".join(sorted(names)) if names else "none"
+            raise self.bad(t, "material", name, f"no such material (defined: {defined})")
+        return names.index(name)
+
+    def spheres(self, data, names) -> Spheres:
+        centers, radii, mats = [], [], []
+        for i, s in enumerate(self.array_of_tables(data, "spheres")):
+            t = f"[[spheres]] #{i}"
+            self.check_keys(t, s, SPHERE_KEYS, SPHERE_KEYS)
+            centers.append(self.get(t, s, "center", _p_vec3))
+            radius = self.get(t, s, "radius", _p_number)
+            self.check(t, s, "radius", radius > 0.0, "must be > 0")
+            radii.append(radius)
+            mats.append(self.material_ref(t, s, names))
+        n = len(mats)
+        return Spheres(
+            np.array(centers, dtype=np.float64).reshape(n, 3),
+            np.array(radii, dtype=np.float64).reshape(n),
+            mats,
+        )
+
+    def planes(self, data, names) -> Planes:
+        eqs, mats = [], []
+        for i, p in enumerate(self.array_of_tables(data, "planes")):
+            t = f"[[planes]] #{i}"
+            self.check_keys(t, p, PLANE_KEYS, ("material",))
+            eqs.append(self.plane_equation(t, p))
+            mats.append(self.material_ref(t, p, names))
+        n = len(mats)
+        return Planes(np.array(eqs, dtype=np.float64).reshape(n, 4), mats)
+
+    def plane_equation(self, t: str, p: Mapping) -> tuple[float, float, float, float]:
+        forms = [k for k in ("equation", "points", "point", "normal") if k in p]
+        one_of = "give exactly one of equation, points, or point + normal"
+        if not forms:
+            raise self.error(t, f"no plane given: {one_of}")
+        if forms == ["point"] or forms == ["normal"]:
+            k = forms[0]
+            other = "normal" if k == "point" else "point"
+            raise self.bad(t, k, p[k], f"needs {other} as well ({one_of})")
+        if len(forms) > 1 and forms != ["point", "normal"]:
+            raise self.error(t, f"{one_of} (got {', '.join(forms)})")
+        if forms == ["equation"]:
+            eq = self.get(t, p, "equation", _p_vec4)
+            self.check(
+                t, p, "equation", any(x != 0.0 for x in eq[:3]), "(a, b, c) must not be all zero"
+            )
+            return eq
+        if forms == ["points"]:
+            p0, p1, p2 = self.get(t, p, "points", _p_points3)
+            e1, e2 = _sub(p1, p0), _sub(p2, p0)
+            self.check(
+                t,
+                p,
+                "points",
+                not _parallel(e1, e2),
+                "the three points are collinear (they span no plane)",
+            )
+            n = _cross(e1, e2)
+        else:
+            point = self.get(t, p, "point", _p_vec3)
+            n = self.get(t, p, "normal", _p_vec3)
+            self.check(t, p, "normal", any(x != 0.0 for x in n), "must not be zero")
+            p0 = point
+        return (n[0], n[1], n[2], -_dot(n, p0))
+
+    def lights(self, data) -> Lights:
+        kinds: list[str] = []
+        cols: dict[str, list] = {
+            k: []
+            for k in (
+                "position",
+                "direction",
+                "ambient",
+                "diffuse",
+                "specular",
+                "attenuation",
+                "cutoff",
+                "exponent",
+                "smooth",
+            )
+        }
+        for i, d in enumerate(self.array_of_tables(data, "lights")):
+            t0 = f"[[lights]] #{i}"
+            if "type" not in d:
+                raise self.error(
+                    t0,
+                    f"type missing (required keys: type; one of {', '.join(LIGHT_KINDS)})",
+                    key="type",
+                )
+            kind = self.get(t0, d, "type", _p_str)
+            self.check(
+                t0,
+                d,
+                "type",
+                kind in LIGHT_KINDS,
+                "must be one of " + ", ".join(json.dumps(k) for k in LIGHT_KINDS),
+            )
+            t = f"{t0} ({kind})"
+            allowed = LIGHT_KEYS[kind]
+            for k, v in d.items():
+                if k not in allowed:
+                    a_kind = f"{'an' if kind[0] in 'aeiou' else 'a'} {kind} light"
+                    what = f"not used by {a_kind}" if k in _ALL_LIGHT_KEYS else "unknown key"
+                    raise self.bad(t, k, v, f"{what} (allowed for {a_kind}: {', '.join(allowed)})")
+            self.check_keys(t, d, allowed, LIGHT_REQUIRED[kind])
+
+            for key in ("ambient", "diffuse", "specular"):
+                rgb = self.get(t, d, key, _p_rgb, _ZERO3)
+                if key in d:
+                    self.nonneg(t, d, key, rgb)
+                cols[key].append(rgb)
+            cols["position"].append(self.get(t, d, "position", _p_vec3, _ZERO3))
+            direction = self.get(t, d, "direction", _p_vec3, _ZERO3)
+            if "direction" in d:
+                self.check(t, d, "direction", any(x != 0.0 for x in direction), "must not be zero")
+            cols["direction"].append(direction)
+            att = self.get(t, d, "attenuation", _p_vec3, _DEFAULT_ATTENUATION)
+            if "attenuation" in d:
+                self.nonneg(t, d, "attenuation", att)
+                self.check(t, d, "attenuation", any(x != 0.0 for x in att), "must not be all zero")
+            cols["attenuation"].append(att)
+            cutoff = self.get(t, d, "cutoff", _p_number, _DEFAULT_CUTOFF)
+            if "cutoff" in d:
+                self.check(t, d, "cutoff", 0.0 < cutoff <= 90.0, "must be in (0, 90]")
+            cols["cutoff"].append(cutoff)
+            exponent = self.get(t, d, "exponent", _p_number, 0.0)
+            if "exponent" in d:
+                self.check(t, d, "exponent", exponent >= 0.0, "must be >= 0")
+            cols["exponent"].append(exponent)
+            smooth = self.get(t, d, "smooth", _p_number, 0.0)
+            if "smooth" in d:
+                self.check(
+                    t,
+                    d,
+                    "smooth",
+                    0.0 <= smooth <= cutoff,
+                    f"must be in [0, cutoff] = [0, {_num(cutoff)}]",
+                )
+            cols["smooth"].append(smooth)
+            kinds.append(kind)
+        n = len(kinds)
+        shapes = {"cutoff": (n,), "exponent": (n,), "smooth": (n,)}
+        arrays = {
+            k: np.array(v, dtype=np.float64).reshape(shapes.get(k, (n, 3))) for k, v in cols.items()
+        }
+        return Lights(tuple(kinds), **arrays)
+
+
+# --------------------------------------------------------------------------------------
+# Public reading API
+# --------------------------------------------------------------------------------------
+
+
+def scene_from_dict(data: Mapping, source: str = "<dict>") -> Scene:
+    """Validate a scene dictionary (the parsed TOML document) and build the ``Scene``.
+
+    Vectors may be lists, tuples or NumPy arrays. Raises :class:`SceneError` (naming
+    ``source``, the table, the key and the value) on any problem; see the module docstring
+    for the schema.
+    """
+    return _Reader(source).scene(data)
+
+
+def loads_scene(text: str, source: str = "<string>") -> Scene:
+    """Parse a scene from TOML text; ``source`` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{source}: TOML syntax error: {e}", source=source) from e
+    return scene_from_dict(data, source=source)
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read and validate a scene file (TOML). Errors name the file as given in ``path``."""
+    source = os.fspath(path)
+    try:
+        raw = Path(source).read_bytes()
+    except FileNotFoundError:
+        raise SceneError(f"{source}: no such file", source=source) from None
+    except IsADirectoryError:
+        raise SceneError(f"{source}: is a directory, not a scene file", source=source) from None
+    except OSError as e:
+        raise SceneError(f"{source}: cannot read: {e.strerror or e}", source=source) from e
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{source}: not UTF-8 text ({e})", source=source) from None
+    return loads_scene(text, source=source)
+
+
+# --------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------
+
+
+def _floats(a) -> list[float]:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+def _scalar(a) -> float:
+    return float(np.asarray(a, dtype=np.float64))
+
+
+def _rgb_out(a) -> float | list[float]:
+    v = _floats(a)
+    # repr comparison keeps -0.0 and 0.0 apart, so the round trip stays bit-exact.
+    return v[0] if repr(v[0]) == repr(v[1]) == repr(v[2]) else v
+
+
+def _all_zero(a) -> bool:
+    return all(repr(x) == "0.0" for x in _floats(a))
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """The scene as a TOML-ready dictionary of plain Python values (the inverse of
+    :func:`scene_from_dict`).
+
+    Floats are Python floats (exact copies of the leaves, widened to float64). Planes are
+    written as ``equation`` (the model keeps only equations); RGB values with three equal
+    channels become a scalar; each light gets only the keys its type uses; ``[render]`` is
+    complete; ``ke`` is omitted where it is zero; empty object lists are omitted.
+    """
+    cam = scene.camera
+    opts = scene.options
+    out: dict[str, Any] = {
+        "camera": {
+            "eye": _floats(cam.eye),
+            "target": _floats(cam.target),
+            "up": _floats(cam.up),
+            "fov_y": _scalar(cam.fov_y),
+            "width": int(cam.width),
+            "height": int(cam.height),
+        },
+        "render": {
+            "model": opts.model,
+            "clamp": bool(opts.clamp),
+            "shadows": bool(opts.shadows),
+            "samples": int(opts.samples),
+            "background": _rgb_out(opts.background),
+            "global_ambient": _rgb_out(opts.global_ambient),
+            "ambient_attenuation": bool(opts.ambient_attenuation),
+        },
+    }
+    m = scene.materials
+    names = m.names
+    if names:
+        mats: dict[str, Any] = {}
+        for i, name in enumerate(names):
+            entry: dict[str, Any] = {
+                "ka": _rgb_out(m.ka[i]),
+                "kd": _rgb_out(m.kd[i]),
+                "ks": _rgb_out(m.ks[i]),
+                "alpha": _scalar(m.alpha[i]),
+            }
+            if not _all_zero(m.ke[i]):
+                entry["ke"] = _rgb_out(m.ke[i])
+            mats[name] = entry
+        out["materials"] = mats
+    sp = scene.spheres
+    if len(sp):
+        out["spheres"] = [
+            {
+                "center": _floats(sp.center[i]),
+                "radius": _scalar(sp.radius[i]),
+                "material": names[mi],
+            }
+            for i, mi in enumerate(sp.material)
+        ]
+    pl = scene.planes
+    if len(pl):
+        out["planes"] = [
+            {"equation": _floats(pl.equation[i]), "material": names[mi]}
+            for i, mi in enumerate(pl.material)
+        ]
+    L = scene.lights
+    if len(L):
+        lights = []
+        for i, kind in enumerate(L.kind):
+            if kind not in LIGHT_KEYS:
+                raise ValueError(f"lights.{i}: unknown light kind {kind!r}")
+            values = {
+                "type": kind,
+                "position": _floats(L.position[i]),
+                "direction": _floats(L.direction[i]),
+                "cutoff": _scalar(L.cutoff[i]),
+                "exponent": _scalar(L.exponent[i]),
+                "smooth": _scalar(L.smooth[i]),
+                "ambient": _rgb_out(L.ambient[i]),
+                "diffuse": _rgb_out(L.diffuse[i]),
+                "specular": _rgb_out(L.specular[i]),
+                "attenuation": _floats(L.attenuation[i]),
+            }
+            lights.append({k: values[k] for k in LIGHT_KEYS[kind]})
+        out["lights"] = lights
+    return out
+
+
+_HEADER = "# diffphong scene (planes are stored and written as equations a x + b y + c z + d = 0)\n"
+
+# tomli_w writes every array one item per line; numeric arrays are joined onto one line.
+_NUMERIC_ARRAY = re.compile(r"\[\n((?:[ ]*[-+0-9.eEinfa]+,\n)+)[ ]*\]")
+
+
+def _join_array(match: re.Match) -> str:
+    items = [line.strip().rstrip(",") for line in match.group(1).splitlines()]
+    return "[" + ", ".join(items) + "]"
+
+
+def dumps_scene(scene: Scene) -> str:
+    """The scene as TOML text; ``loads_scene(dumps_scene(s))`` reproduces every leaf exactly.
+
+    Planes are written in ``equation`` form (see :func:`scene_to_dict`). The values are not
+    re-validated: a scene holding, say, ``ka = 1.2`` is written, and reading it back fails.
+    """
+    text = tomli_w.dumps(scene_to_dict(scene))
+    return _HEADER + _NUMERIC_ARRAY.sub(_join_array, text)
+
+
+def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False) -> None:
+    """Write the scene to ``path`` as TOML (see :func:`dumps_scene`).
+
+    An existing file is refused (``FileExistsError``) unless ``overwrite`` is true. The
+    file is written atomically: to a temporary file in the same directory, then renamed
+    over ``path``, so a reader never sees a partial file and a failure leaves none behind.
+    """
+    target = os.fspath(path)
+    if not overwrite and os.path.lexists(target):
+        raise FileExistsError(
+            f"{target} already exists; pass overwrite=True (--force on the command line) "
+            "to replace it"
+        )
+    text = dumps_scene(scene)
+    directory = os.path.dirname(target) or "."
+    tmp = os.path.join(directory, f".{os.path.basename(target)}.{secrets.token_hex(6)}.tmp")
+    # os.open with mode 0o666 lets the umask set the permissions, as a plain open() would.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise

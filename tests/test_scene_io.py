@@ -1,0 +1,877 @@
+"""Scene files: the SPEC section 6 example, plane forms, exact round trips, every error."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import diffphong as dp
+from diffphong._scene_io import (
+    SceneError,
+    dumps_scene,
+    load_scene,
+    loads_scene,
+    save_scene,
+    scene_from_dict,
+    scene_to_dict,
+)
+from tests import helpers
+
+EXAMPLE = """\
+[camera]
+eye = [0, 1.5, 5]
+target = [0, 0.5, 0]
+up = [0, 1, 0]
+fov_y = 45
+width = 160
+height = 120
+
+[render]                 # every key optional
+model = "phong"          # or "blinn-phong"
+clamp = true
+shadows = false
+samples = 1
+background = [0, 0, 0]
+global_ambient = [0.05, 0.05, 0.05]
+ambient_attenuation = false
+
+[materials.red]
+ka = 0.1
+kd = [0.7, 0.2, 0.2]
+ks = 0.5
+alpha = 32
+
+[materials.floor]
+ka = 0.1
+kd = [0.3, 0.6, 0.3]
+ks = 0.1
+alpha = 8
+
+[[spheres]]
+center = [0, 0.5, 0]
+radius = 1.0
+material = "red"
+
+[[planes]]
+equation = [0, 1, 0, 0.5]
+material = "floor"
+
+[[lights]]
+type = "point"
+position = [3, 4, 3]
+ambient = 0.1
+diffuse = 20
+specular = 20
+attenuation = [0, 0, 1]
+
+[[lights]]
+type = "directional"
+direction = [-1, -1, -0.5]
+diffuse = [0.3, 0.3, 0.4]
+specular = 0.2
+"""
+
+CAMERA = """\
+[camera]
+eye = [0, 1.5, 5]
+target = [0, 0.5, 0]
+up = [0, 1, 0]
+fov_y = 45
+width = 16
+height = 12
+"""
+
+MATERIAL = """\
+[materials.red]
+ka = 0.1
+kd = [0.7, 0.2, 0.2]
+ks = 0.5
+alpha = 32
+"""
+
+
+def a(x):
+    return np.asarray(x)
+
+
+def assert_leaves_identical(s1, s2):
+    """Same tree structure (static fields included) and bit-identical float64 leaves."""
+    l1, t1 = jax.tree_util.tree_flatten(s1)
+    l2, t2 = jax.tree_util.tree_flatten(s2)
+    assert t1 == t2
+    assert len(l1) == len(l2)
+    for x, y in zip(l1, l2):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype == np.float64
+        assert x.shape == y.shape
+        assert x.tobytes() == y.tobytes()
+
+
+def light_scene(light_toml: str) -> dp.Scene:
+    return loads_scene(CAMERA + "[[lights]]\n" + light_toml, "scene.toml")
+
+
+def plane_scene(plane_toml: str) -> dp.Scene:
+    return loads_scene(
+        CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\n' + plane_toml, "scene.toml"
+    )
+
+
+def fails(text: str, pattern: str, source="scene.toml"):
+    """Loading ``text`` raises a SceneError whose message contains ``pattern`` (literally)."""
+    with pytest.raises(SceneError, match=re.escape(pattern)) as info:
+        loads_scene(text, source)
+    return str(info.value)
+
+
+# --------------------------------------------------------------------------------------
+# The SPEC example, value by value
+# --------------------------------------------------------------------------------------
+
+
+def test_example_every_value():
+    s = loads_scene(EXAMPLE, "scene.toml")
+    c = s.camera
+    np.testing.assert_array_equal(a(c.eye), [0, 1.5, 5])
+    np.testing.assert_array_equal(a(c.target), [0, 0.5, 0])
+    np.testing.assert_array_equal(a(c.up), [0, 1, 0])
+    assert float(c.fov_y) == 45.0
+    assert (c.width, c.height) == (160, 120)
+    assert isinstance(c.width, int) and isinstance(c.height, int)
+
+    o = s.options
+    assert o.model == "phong"
+    assert o.clamp is True and o.shadows is False and o.ambient_attenuation is False
+    assert o.samples == 1
+    np.testing.assert_array_equal(a(o.background), [0, 0, 0])
+    np.testing.assert_array_equal(a(o.global_ambient), [0.05, 0.05, 0.05])
+
+    m = s.materials
+    assert m.names == ("red", "floor")
+    np.testing.assert_array_equal(a(m.ka), [[0.1] * 3, [0.1] * 3])
+    np.testing.assert_array_equal(a(m.kd), [[0.7, 0.2, 0.2], [0.3, 0.6, 0.3]])
+    np.testing.assert_array_equal(a(m.ks), [[0.5] * 3, [0.1] * 3])
+    np.testing.assert_array_equal(a(m.alpha), [32, 8])
+    np.testing.assert_array_equal(a(m.ke), np.zeros((2, 3)))
+
+    assert len(s.spheres) == 1
+    np.testing.assert_array_equal(a(s.spheres.center), [[0, 0.5, 0]])
+    np.testing.assert_array_equal(a(s.spheres.radius), [1.0])
+    assert s.spheres.material == (0,)
+
+    assert len(s.planes) == 1
+    np.testing.assert_array_equal(a(s.planes.equation), [[0, 1, 0, 0.5]])
+    assert s.planes.material == (1,)
+
+    L = s.lights
+    assert L.kind == ("point", "directional")
+    np.testing.assert_array_equal(a(L.position), [[3, 4, 3], [0, 0, 0]])
+    np.testing.assert_array_equal(a(L.direction), [[0, 0, 0], [-1, -1, -0.5]])
+    np.testing.assert_array_equal(a(L.ambient), [[0.1] * 3, [0, 0, 0]])
+    np.testing.assert_array_equal(a(L.diffuse), [[20] * 3, [0.3, 0.3, 0.4]])
+    np.testing.assert_array_equal(a(L.specular), [[20] * 3, [0.2] * 3])
+    np.testing.assert_array_equal(a(L.attenuation), [[0, 0, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(a(L.cutoff), [90, 90])
+    np.testing.assert_array_equal(a(L.exponent), [0, 0])
+    np.testing.assert_array_equal(a(L.smooth), [0, 0])
+
+
+def test_example_matches_python_api_scene():
+    """The file and the scene built by hand in tests/helpers.py are the same pytree."""
+    s = loads_scene(EXAMPLE)
+    assert_leaves_identical(s, helpers.example_scene(width=160, height=120))
+
+
+def test_example_renders():
+    s = loads_scene(
+        EXAMPLE.replace("width = 160", "width = 16").replace("height = 120", "height = 12")
+    )
+    img = np.asarray(dp.render(s))
+    assert img.shape == (12, 16, 3)
+    assert np.all(np.isfinite(img)) and img.max() > 0
+    np.testing.assert_array_equal(img, np.asarray(dp.render(helpers.example_scene(16, 12))))
+
+
+def test_defaults():
+    s = loads_scene(
+        CAMERA
+        + MATERIAL
+        + '[[lights]]\ntype = "point"\nposition = [1, 2, 3]\n'
+        + '[[lights]]\ntype = "spot"\nposition = [0, 5, 0]\ndirection = [0, -1, 0]\n'
+        + "cutoff = 30\n"
+        + '[[lights]]\ntype = "ambient"\nambient = [0.1, 0.2, 0.3]\n'
+    )
+    o = s.options
+    assert (o.model, o.clamp, o.shadows, o.samples, o.ambient_attenuation) == (
+        "phong",
+        True,
+        False,
+        1,
+        False,
+    )
+    np.testing.assert_array_equal(a(o.background), [0, 0, 0])
+    np.testing.assert_array_equal(a(o.global_ambient), [0, 0, 0])
+    np.testing.assert_array_equal(a(s.materials.ke), [[0, 0, 0]])
+    L = s.lights
+    assert L.kind == ("point", "spot", "ambient")
+    np.testing.assert_array_equal(a(L.attenuation), [[0, 0, 1]] * 3)
+    np.testing.assert_array_equal(a(L.ambient), [[0, 0, 0], [0, 0, 0], [0.1, 0.2, 0.3]])
+    np.testing.assert_array_equal(a(L.diffuse), np.zeros((3, 3)))
+    np.testing.assert_array_equal(a(L.specular), np.zeros((3, 3)))
+    np.testing.assert_array_equal(a(L.cutoff), [90, 30, 90])
+    np.testing.assert_array_equal(a(L.exponent), [0, 0, 0])
+    np.testing.assert_array_equal(a(L.smooth), [0, 0, 0])
+    assert len(s.spheres) == 0 and len(s.planes) == 0
+
+
+def test_render_options_read():
+    s = loads_scene(
+        CAMERA
+        + '[render]\nmodel = "blinn-phong"\nclamp = false\nshadows = true\nsamples = 3\n'
+        + "background = 0.25\nglobal_ambient = [0.1, 0.2, 0.3]\nambient_attenuation = true\n"
+    )
+    o = s.options
+    assert (o.model, o.clamp, o.shadows, o.samples, o.ambient_attenuation) == (
+        "blinn-phong",
+        False,
+        True,
+        3,
+        True,
+    )
+    np.testing.assert_array_equal(a(o.background), [0.25] * 3)
+    np.testing.assert_array_equal(a(o.global_ambient), [0.1, 0.2, 0.3])
+
+
+def test_spot_light_values():
+    s = light_scene(
+        'type = "spot"\nposition = [1, 2, 3]\ndirection = [0, -1, 0]\ncutoff = 40\n'
+        "exponent = 2.5\nsmooth = 10\nattenuation = [1, 0.5, 0.25]\ndiffuse = 3\n"
+    )
+    L = s.lights
+    np.testing.assert_array_equal(a(L.position), [[1, 2, 3]])
+    np.testing.assert_array_equal(a(L.direction), [[0, -1, 0]])
+    np.testing.assert_array_equal(a(L.cutoff), [40])
+    np.testing.assert_array_equal(a(L.exponent), [2.5])
+    np.testing.assert_array_equal(a(L.smooth), [10])
+    np.testing.assert_array_equal(a(L.attenuation), [[1, 0.5, 0.25]])
+    np.testing.assert_array_equal(a(L.diffuse), [[3, 3, 3]])
+
+
+def test_materials_kept_in_file_order_even_unused():
+    s = loads_scene(
+        CAMERA
+        + "[materials.zeta]\nka = 0\nkd = 0\nks = 0\nalpha = 1\nke = [0.5, 0, 2]\n"
+        + MATERIAL
+        + "[materials.alpha]\nka = 1\nkd = 1\nks = 1\nalpha = 0.5\n"
+        + '[[spheres]]\ncenter = [0, 0, 0]\nradius = 1\nmaterial = "alpha"\n'
+    )
+    assert s.materials.names == ("zeta", "red", "alpha")
+    assert s.spheres.material == (2,)
+    np.testing.assert_array_equal(a(s.materials.ke[0]), [0.5, 0, 2])
+
+
+def test_empty_scene_no_objects_no_materials():
+    s = loads_scene(CAMERA)
+    assert len(s.spheres) == len(s.planes) == len(s.lights) == 0
+    assert s.materials.names == ()
+    assert a(s.materials.kd).shape == (0, 3)
+    assert a(s.planes.equation).shape == (0, 4)
+    assert_leaves_identical(loads_scene(dumps_scene(s)), s)
+
+
+def test_scene_from_dict_accepts_tuples_and_arrays():
+    d = {
+        "camera": {
+            "eye": (0, 0, 5),
+            "target": np.array([0.0, 0.0, 0.0]),
+            "up": [0, 1, 0],
+            "fov_y": 60,
+            "width": 8,
+            "height": 6,
+        }
+    }
+    s = scene_from_dict(d)
+    np.testing.assert_array_equal(a(s.camera.eye), [0, 0, 5])
+
+
+# --------------------------------------------------------------------------------------
+# Plane forms
+# --------------------------------------------------------------------------------------
+
+
+def test_plane_equation_form_as_is():
+    s = plane_scene("equation = [1, -2, 0.5, 3]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[1, -2, 0.5, 3]])
+
+
+def test_plane_points_form():
+    # p1 - p0 = (1, 0, 0), p2 - p0 = (0, 0, -1); cross = (0*-1 - 0*0, 0*0 - 1*-1, 1*0 - 0*0)
+    # = (0, 1, 0): the +y floor through y = 0.
+    s = plane_scene("points = [[0, 0, 0], [1, 0, 0], [0, 0, -1]]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[0, 1, 0, 0]])
+    # The same, lifted to y = 2: n = (0, 1, 0), d = -n . p0 = -2.
+    s = plane_scene("points = [[0, 2, 0], [1, 2, 0], [0, 2, -1]]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[0, 1, 0, -2]])
+
+
+def test_plane_points_order_sets_orientation():
+    # Swapping p1 and p2 flips the normal to (0, -1, 0); d = -n . p0 = 2.
+    s = plane_scene("points = [[0, 2, 0], [0, 2, -1], [1, 2, 0]]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[0, -1, 0, 2]])
+
+
+def test_plane_points_unnormalised_general():
+    # p0 = (1, 0, 0), p1 = (0, 2, 0), p2 = (0, 0, 3): e1 = (-1, 2, 0), e2 = (-1, 0, 3);
+    # cross = (2*3 - 0*0, 0*-1 - -1*3, -1*0 - 2*-1) = (6, 3, 2); d = -(6*1) = -6.
+    s = plane_scene("points = [[1, 0, 0], [0, 2, 0], [0, 0, 3]]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[6, 3, 2, -6]])
+
+
+def test_plane_point_normal_form():
+    # n = (0, 0, 2), d = -n . (1, 2, 3) = -6.
+    s = plane_scene("point = [1, 2, 3]\nnormal = [0, 0, 2]\n")
+    np.testing.assert_array_equal(a(s.planes.equation), [[0, 0, 2, -6]])
+
+
+def test_plane_points_written_back_as_equation():
+    s = plane_scene("points = [[0, 2, 0], [1, 2, 0], [0, 2, -1]]\n")
+    d = scene_to_dict(s)
+    assert d["planes"] == [{"equation": [0.0, 1.0, 0.0, -2.0], "material": "red"}]
+    assert "points" not in dumps_scene(s)
+
+
+# --------------------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------------------
+
+
+def awkward_scene() -> dp.Scene:
+    """Every light type, equal and unequal channels, floats that need all 17 digits."""
+    third = 1.0 / 3.0
+    return dp.Scene(
+        dp.Camera(
+            [0.1 + 0.2, 1e-300, 5.000000000000001], [0, 0.5, -0.0], [0, 1, 0], math.pi * 10, 33, 17
+        ),
+        dp.Materials(
+            ka=[[third] * 3, [0.1, 0.2, 0.30000000000000004]],
+            kd=[[0.7, 0.2, 0.2], [2**-1074, 0.5, 1.0]],
+            ks=[[0.5] * 3, [0.0, -0.0, 0.0]],
+            alpha=[32.000000000000004, 1e-7],
+            ke=[[0, 0, 0], [1e30, 0.25, third]],
+            names=("red", "floor"),
+        ),
+        dp.Spheres([[0, 0.5, 0], [third, -third, 2 * third]], [1.0, 0.1 + 0.7], [0, 1]),
+        dp.Planes([[0, 1, 0, 0.5], [third, 0.0, -2.0, 1e-12]], [1, 0]),
+        dp.Lights(
+            ("point", "directional", "spot", "ambient"),
+            position=[[3, 4, 3], [0, 0, 0], [1.1, 2.2, 3.3], [0, 0, 0]],
+            direction=[[0, 0, 0], [-1, -1, -0.5], [0, -1, third], [0, 0, 0]],
+            ambient=[[0.1] * 3, [0] * 3, [third] * 3, [0.01, 0.02, 0.03]],
+            diffuse=[[20] * 3, [0.3, 0.3, 0.4], [7.000000000000001] * 3, [0] * 3],
+            specular=[[20] * 3, [0.2] * 3, [1e-5, 2e-5, 3e-5], [0] * 3],
+            attenuation=[[0.1, 0.2, 0.7], [0, 0, 1], [1, 0, 1e-3], [0, 0, 1]],
+            cutoff=[90, 90, 33.333333333333336, 90],
+            exponent=[0, 0, 2.2, 0],
+            smooth=[0, 0, third * 10, 0],
+        ),
+        dp.RenderOptions(
+            background=[0.1, 0.2, 0.3],
+            global_ambient=third,
+            model="blinn-phong",
+            clamp=False,
+            shadows=True,
+            samples=2,
+            ambient_attenuation=True,
+        ),
+    )
+
+
+def test_round_trip_bit_exact():
+    s = awkward_scene()
+    text = dumps_scene(s)
+    back = loads_scene(text)
+    assert_leaves_identical(back, s)
+    assert dumps_scene(back) == text
+
+
+def test_round_trip_through_dict_and_example():
+    s = loads_scene(EXAMPLE)
+    assert_leaves_identical(scene_from_dict(scene_to_dict(s)), s)
+    assert_leaves_identical(loads_scene(dumps_scene(s)), s)
+
+
+def test_round_trip_float32_scene():
+    s32 = awkward_scene().astype(np.float32)
+    text = dumps_scene(s32)
+    back = loads_scene(text).astype(np.float32)
+    for x, y in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(s32)):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+def test_written_form():
+    text = dumps_scene(loads_scene(EXAMPLE))
+    d = scene_to_dict(loads_scene(EXAMPLE))
+    # Equal channels become a scalar; unequal stay a list.
+    assert d["materials"]["red"]["ka"] == 0.1
+    assert d["materials"]["red"]["kd"] == [0.7, 0.2, 0.2]
+    # Lights carry only the keys of their type; [render] is complete.
+    assert set(d["lights"][0]) == {
+        "type",
+        "position",
+        "ambient",
+        "diffuse",
+        "specular",
+        "attenuation",
+    }
+    assert set(d["lights"][1]) == {"type", "direction", "ambient", "diffuse", "specular"}
+    assert set(d["render"]) == {
+        "model",
+        "clamp",
+        "shadows",
+        "samples",
+        "background",
+        "global_ambient",
+        "ambient_attenuation",
+    }
+    assert "kd = [0.7, 0.2, 0.2]" in text
+    assert isinstance(d["camera"]["width"], int)
+    for v in jax.tree_util.tree_leaves(d):
+        assert type(v) in (float, int, bool, str)
+    ambient_only = scene_to_dict(light_scene('type = "ambient"\nambient = 0.5\n'))
+    assert ambient_only["lights"] == [{"type": "ambient", "ambient": 0.5}]
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+unit = st.floats(0.0, 1.0)
+positive = st.floats(min_value=1e-300, max_value=1e300)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    eye=st.tuples(finite, finite, finite),
+    ka=st.tuples(unit, unit, unit),
+    alpha=positive,
+    center=st.tuples(finite, finite, finite),
+    radius=positive,
+    eq=st.tuples(st.floats(0.5, 2.0), finite, finite, finite),
+    position=st.tuples(finite, finite, finite),
+    att=st.tuples(positive, unit, unit),
+    cutoff=st.floats(1e-6, 90.0),
+)
+def test_round_trip_property(eye, ka, alpha, center, radius, eq, position, att, cutoff):
+    s = dp.Scene(
+        dp.Camera(eye, [eye[0] + 1.0, eye[1], eye[2]], [0, 1, 0], 40, 4, 3),
+        dp.Materials(ka=[ka], kd=[ka], ks=[ka], alpha=[alpha], ke=[ka], names=("m",)),
+        dp.Spheres([center], [radius], [0]),
+        dp.Planes([eq], [0]),
+        dp.Lights(
+            ("spot",),
+            position=[position],
+            direction=[[0, -1, 0]],
+            attenuation=[att],
+            cutoff=[cutoff],
+            smooth=[cutoff / 2],
+        ),
+        dp.RenderOptions(),
+    )
+    if s.camera.target[0] == s.camera.eye[0]:  # eye so large that + 1 is lost
+        return
+    assert_leaves_identical(loads_scene(dumps_scene(s)), s)
+
+
+# --------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------
+
+
+def test_save_and_load(tmp_path):
+    s = awkward_scene()
+    path = tmp_path / "scene.toml"
+    save_scene(s, path)
+    assert_leaves_identical(load_scene(path), s)
+    assert os.listdir(tmp_path) == ["scene.toml"]
+
+
+def test_save_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text("keep me")
+    with pytest.raises(FileExistsError, match=re.escape(str(path))) as info:
+        save_scene(loads_scene(EXAMPLE), path)
+    assert "--force" in str(info.value)
+    assert path.read_text() == "keep me"
+    save_scene(loads_scene(EXAMPLE), path, overwrite=True)
+    assert_leaves_identical(load_scene(str(path)), loads_scene(EXAMPLE))
+    assert os.listdir(tmp_path) == ["scene.toml"]
+
+
+def test_save_failure_leaves_no_temp_file(tmp_path, monkeypatch):
+    path = tmp_path / "scene.toml"
+
+    def broken_replace(src, dst):
+        raise OSError("disk on fire")
+
+    monkeypatch.setattr(os, "replace", broken_replace)
+    with pytest.raises(OSError, match="disk on fire"):
+        save_scene(loads_scene(EXAMPLE), path)
+    assert os.listdir(tmp_path) == []
+
+
+def test_missing_file(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(SceneError, match=re.escape(f"{path}: no such file")):
+        load_scene(path)
+
+
+def test_file_errors_name_the_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(EXAMPLE.replace("ka = 0.1\nkd = [0.7", "ka = 1.5\nkd = [0.7"))
+    with pytest.raises(SceneError, match=re.escape(f"{path}: [materials.red] ka = 1.5")):
+        load_scene(path)
+
+
+# --------------------------------------------------------------------------------------
+# Errors: one test each; the message names the table, the key and the value
+# --------------------------------------------------------------------------------------
+
+
+def test_error_toml_syntax():
+    msg = fails("[camera\neye = [0, 0, 0]\n", "scene.toml: TOML syntax error: ")
+    assert "line 1" in msg
+
+
+def test_error_unknown_key_lists_allowed():
+    fails(
+        EXAMPLE.replace("alpha = 32", "alpha = 32\nshine = 3"),
+        "scene.toml: [materials.red] shine = 3: unknown key (allowed: ka, kd, ks, alpha, ke)",
+    )
+    fails(
+        EXAMPLE.replace("fov_y = 45", "fov_y = 45\nfov = 3"),
+        "[camera] fov = 3: unknown key (allowed: eye, target, up, fov_y, width, height)",
+    )
+    fails(
+        EXAMPLE.replace("samples = 1", "samples = 1\nspp = 4"),
+        "[render] spp = 4: unknown key (allowed: model, clamp, shadows, samples,",
+    )
+    fails(
+        EXAMPLE.replace("radius = 1.0", "radius = 1.0\nradii = 2"),
+        "[[spheres]] #0 radii = 2: unknown key (allowed: center, radius, material)",
+    )
+
+
+def test_error_unknown_top_level_table():
+    fails(
+        EXAMPLE + "\n[cameras]\nx = 1\n",
+        "scene.toml: [cameras]: unknown table (allowed: camera, render, materials, spheres,"
+        " planes, lights)",
+    )
+    fails(EXAMPLE + "\n[[sphere]]\nx = 1\n", "[[sphere]]: unknown table (allowed: camera")
+
+
+def test_error_key_not_used_by_light_type():
+    fails(
+        light_scene_text('type = "directional"\ndirection = [0, -1, 0]\nposition = [1, 2, 3]\n'),
+        "[[lights]] #2 (directional) position = [1, 2, 3]: not used by a directional light "
+        "(allowed for a directional light: type, direction, ambient, diffuse, specular)",
+    )
+
+
+def test_error_ambient_light_rejects_diffuse():
+    fails(
+        light_scene_text('type = "ambient"\nambient = 0.2\ndiffuse = 1\n'),
+        "[[lights]] #2 (ambient) diffuse = 1: not used by an ambient light "
+        "(allowed for an ambient light: type, ambient)",
+    )
+
+
+def test_error_wrong_type_string_for_number():
+    fails(
+        EXAMPLE.replace("radius = 1.0", 'radius = "big"'),
+        '[[spheres]] #0 radius = "big": must be a number, not a string',
+    )
+
+
+def test_error_wrong_type_2_vector():
+    fails(
+        EXAMPLE.replace("eye = [0, 1.5, 5]", "eye = [0, 1.5]"),
+        "[camera] eye = [0, 1.5]: must be a list of 3 numbers, not 2",
+    )
+    fails(
+        EXAMPLE.replace("kd = [0.7, 0.2, 0.2]", 'kd = "red"'),
+        '[materials.red] kd = "red": must be a number or a list of 3 numbers (RGB)',
+    )
+
+
+def test_error_wrong_type_table():
+    fails("spheres = 3\n" + CAMERA, "scene.toml: spheres = 3: must be an array of tables")
+    fails('camera = "here"\n', 'scene.toml: camera = "here": must be a table ([camera])')
+
+
+def test_error_ka_above_one():
+    fails(
+        EXAMPLE.replace("ka = 0.1\nkd = [0.7", "ka = 1.5\nkd = [0.7"),
+        "scene.toml: [materials.red] ka = 1.5: must be in [0, 1]",
+    )
+    fails(
+        EXAMPLE.replace("kd = [0.7, 0.2, 0.2]", "kd = [0.7, -0.2, 0.2]"),
+        "[materials.red] kd = [0.7, -0.2, 0.2]: must be in [0, 1]",
+    )
+
+
+def test_error_alpha_not_positive():
+    fails(EXAMPLE.replace("alpha = 32", "alpha = 0"), "[materials.red] alpha = 0: must be > 0")
+    fails(
+        EXAMPLE.replace("alpha = 8", "alpha = -1.5"), "[materials.floor] alpha = -1.5: must be > 0"
+    )
+
+
+def test_error_missing_material_key():
+    fails(
+        EXAMPLE.replace("alpha = 32\n", ""),
+        "[materials.red] alpha missing (required keys: ka, kd, ks, alpha)",
+    )
+
+
+def test_error_radius_not_positive():
+    fails(EXAMPLE.replace("radius = 1.0", "radius = 0"), "[[spheres]] #0 radius = 0: must be > 0")
+    fails(
+        EXAMPLE.replace("radius = 1.0", "radius = -2.5"),
+        "[[spheres]] #0 radius = -2.5: must be > 0",
+    )
+
+
+def test_error_attenuation_all_zero():
+    fails(
+        EXAMPLE.replace("attenuation = [0, 0, 1]", "attenuation = [0, 0, 0]"),
+        "[[lights]] #0 (point) attenuation = [0, 0, 0]: must not be all zero",
+    )
+
+
+def test_error_attenuation_negative():
+    fails(
+        EXAMPLE.replace("attenuation = [0, 0, 1]", "attenuation = [1, -0.5, 1]"),
+        "[[lights]] #0 (point) attenuation = [1, -0.5, 1]: must be >= 0",
+    )
+
+
+def test_error_negative_light_component():
+    fails(
+        EXAMPLE.replace("specular = 0.2", "specular = -0.2"),
+        "[[lights]] #1 (directional) specular = -0.2: must be >= 0",
+    )
+
+
+SPOT = 'type = "spot"\nposition = [0, 5, 0]\ndirection = [0, -1, 0]\n'
+
+
+def light_scene_text(light: str) -> str:
+    return EXAMPLE + "\n[[lights]]\n" + light  # the new light is #2
+
+
+def test_error_cutoff_out_of_range():
+    fails(
+        light_scene_text(SPOT + "cutoff = 120\n"),
+        "scene.toml: [[lights]] #2 (spot) cutoff = 120: must be in (0, 90]",
+    )
+    fails(light_scene_text(SPOT + "cutoff = 0\n"), "[[lights]] #2 (spot) cutoff = 0: must be in")
+    # 90 itself is allowed.
+    s = loads_scene(light_scene_text(SPOT + "cutoff = 90\n"))
+    assert float(s.lights.cutoff[2]) == 90.0
+
+
+def test_error_cutoff_missing():
+    fails(
+        light_scene_text(SPOT),
+        "[[lights]] #2 (spot) cutoff missing (required keys: position, direction, cutoff)",
+    )
+
+
+def test_error_smooth_above_cutoff():
+    fails(
+        light_scene_text(SPOT + "cutoff = 20\nsmooth = 30\n"),
+        "[[lights]] #2 (spot) smooth = 30: must be in [0, cutoff] = [0, 20]",
+    )
+
+
+def test_error_exponent_negative():
+    fails(
+        light_scene_text(SPOT + "cutoff = 20\nexponent = -1\n"),
+        "[[lights]] #2 (spot) exponent = -1: must be >= 0",
+    )
+
+
+def test_error_zero_light_direction():
+    fails(
+        EXAMPLE.replace("direction = [-1, -1, -0.5]", "direction = [0, 0, 0]"),
+        "[[lights]] #1 (directional) direction = [0, 0, 0]: must not be zero",
+    )
+
+
+def test_error_dangling_material():
+    fails(
+        EXAMPLE.replace('material = "red"', 'material = "blue"'),
+        'scene.toml: [[spheres]] #0 material = "blue": no such material (defined: floor, red)',
+    )
+    fails(
+        EXAMPLE.replace('material = "floor"', 'material = "wood"'),
+        '[[planes]] #0 material = "wood": no such material (defined: floor, red)',
+    )
+
+
+def test_error_collinear_plane_points():
+    fails(
+        CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\n'
+        "points = [[0, 0, 0], [1, 1, 1], [2, 2, 2]]\n",
+        "[[planes]] #0 points = [[0, 0, 0], [1, 1, 1], [2, 2, 2]]: the three points are collinear",
+    )
+    fails(
+        CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\n'
+        "points = [[1, 0, 0], [1, 0, 0], [0, 0, 1]]\n",
+        "[[planes]] #0 points = [[1, 0, 0], [1, 0, 0], [0, 0, 1]]: the three points are collinear",
+    )
+
+
+def test_error_zero_plane_normal():
+    fails(
+        CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\npoint = [0, 0, 0]\nnormal = [0, 0, 0]\n',
+        "[[planes]] #0 normal = [0, 0, 0]: must not be zero",
+    )
+    fails(
+        EXAMPLE.replace("equation = [0, 1, 0, 0.5]", "equation = [0, 0, 0, 1]"),
+        "[[planes]] #0 equation = [0, 0, 0, 1]: (a, b, c) must not be all zero",
+    )
+
+
+def test_error_plane_forms_not_exactly_one():
+    fails(
+        EXAMPLE.replace(
+            "equation = [0, 1, 0, 0.5]",
+            "equation = [0, 1, 0, 0.5]\npoint = [0, 0, 0]\nnormal = [0, 1, 0]",
+        ),
+        "[[planes]] #0 give exactly one of equation, points, or point + normal "
+        "(got equation, point, normal)",
+    )
+    fails(
+        EXAMPLE.replace("equation = [0, 1, 0, 0.5]", "point = [0, 0, 0]"),
+        "[[planes]] #0 point = [0, 0, 0]: needs normal as well",
+    )
+    fails(
+        EXAMPLE.replace("equation = [0, 1, 0, 0.5]\n", ""),
+        "[[planes]] #0 no plane given: give exactly one of",
+    )
+
+
+def test_error_missing_camera():
+    fails(
+        EXAMPLE[EXAMPLE.index("[render]") :],
+        "scene.toml: [camera] missing (required keys: eye, target, up, fov_y, width, height)",
+    )
+    fails(MATERIAL, "scene.toml: [camera] missing (required keys: eye, target, up,")
+
+
+def test_error_missing_camera_key():
+    fails(
+        EXAMPLE.replace("fov_y = 45\n", ""),
+        "[camera] fov_y missing (required keys: eye, target, up, fov_y, width, height)",
+    )
+
+
+def test_error_camera_eye_equals_target():
+    fails(
+        EXAMPLE.replace("target = [0, 0.5, 0]", "target = [0, 1.5, 5]"),
+        "[camera] target = [0, 1.5, 5]: must differ from eye = [0.0, 1.5, 5.0]",
+    )
+
+
+def test_error_camera_up_parallel():
+    fails(
+        EXAMPLE.replace("up = [0, 1, 0]", "up = [0, -2, -10]"),
+        "[camera] up = [0, -2, -10]: must be non-zero and not parallel to target - eye",
+    )
+
+
+def test_error_camera_fov_and_size():
+    fails(EXAMPLE.replace("fov_y = 45", "fov_y = 180"), "[camera] fov_y = 180: must be in (0, 180)")
+    fails(EXAMPLE.replace("width = 160", "width = 0"), "[camera] width = 0: must be a positive")
+    fails(
+        EXAMPLE.replace("height = 120", "height = 120.0"),
+        "[camera] height = 120.0: must be an integer, not a number",
+    )
+
+
+def test_error_bad_light_type():
+    fails(
+        EXAMPLE.replace('type = "point"', 'type = "area"'),
+        '[[lights]] #0 type = "area": must be one of "ambient", "point", "directional", "spot"',
+    )
+    fails(
+        EXAMPLE.replace('type = "point"\n', ""),
+        "[[lights]] #0 type missing (required keys: type;",
+    )
+
+
+def test_error_bool_as_number():
+    fails(
+        EXAMPLE.replace("fov_y = 45", "fov_y = true"),
+        "[camera] fov_y = true: must be a number, not a boolean",
+    )
+    fails(
+        EXAMPLE.replace("width = 160", "width = true"),
+        "[camera] width = true: must be an integer, not a boolean",
+    )
+    fails(
+        EXAMPLE.replace("center = [0, 0.5, 0]", "center = [0, true, 0]"),
+        "[[spheres]] #0 center = [0, true, 0]: must be a list of 3 numbers",
+    )
+    fails(
+        EXAMPLE.replace("ks = 0.5", "ks = false"),
+        "[materials.red] ks = false: must be a number or a list of 3 numbers (RGB)",
+    )
+
+
+def test_error_nan_and_inf():
+    fails(
+        EXAMPLE.replace("ks = 0.5", "ks = nan"),
+        "[materials.red] ks = nan: must be a finite number",
+    )
+    fails(
+        EXAMPLE.replace("position = [3, 4, 3]", "position = [3, inf, 3]"),
+        "[[lights]] #0 (point) position = [3, inf, 3]: must be a list of 3 numbers, all finite",
+    )
+
+
+def test_error_render_values():
+    fails(
+        EXAMPLE.replace('model = "phong"', 'model = "lambert"'),
+        '[render] model = "lambert": must be one of "phong", "blinn-phong"',
+    )
+    fails(EXAMPLE.replace("samples = 1", "samples = 0"), "[render] samples = 0: must be an integer")
+    fails(
+        EXAMPLE.replace("clamp = true", "clamp = 1"),
+        "[render] clamp = 1: must be true or false, not an integer",
+    )
+
+
+def test_error_bad_material_name():
+    fails(
+        CAMERA + '[materials."a.b"]\nka = 0\nkd = 0\nks = 0\nalpha = 1\n',
+        '[materials."a.b"] invalid material name',
+    )
+
+
+def test_error_source_names():
+    with pytest.raises(SceneError, match=re.escape("<string>: [camera] missing")):
+        loads_scene("")
+    with pytest.raises(SceneError, match=re.escape("<dict>: [camera] missing")):
+        scene_from_dict({})
+    with pytest.raises(SceneError) as info:
+        loads_scene(EXAMPLE.replace("radius = 1.0", "radius = 0"), "x.toml")
+    e = info.value
+    assert isinstance(e, ValueError)
+    assert (e.source, e.table, e.key) == ("x.toml", "[[spheres]] #0", "radius")

@@ -5,15 +5,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._safe import safe_normalize
+from ._safe import col, cross, safe_normalize
 from ._scene import Camera
 
 
 def camera_frame(camera: Camera):
-    """``(f, r, u)``: forward, right and up unit vectors of the camera."""
+    """``(f, r, u)``: forward, right and up unit vectors ``(3,)`` of the camera."""
     f = safe_normalize(camera.target - camera.eye)
-    r = safe_normalize(jnp.cross(f, camera.up))
-    u = jnp.cross(r, f)
+    r = safe_normalize(cross(f, camera.up))
+    u = cross(r, f)
     return f, r, u
 
 
@@ -24,12 +24,8 @@ def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
     return jnp.stack([sx.ravel(), sy.ravel()], axis=-1)
 
 
-def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array, "h w k 3"]]:
-    """Ray origin ``(3,)`` and unit directions ``(H, W, s*s, 3)`` for every sub-pixel sample.
-
-    Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
-    ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
-    """
+def primary_rays(camera: Camera, samples: int = 1) -> Float[Array, "3 h w k"]:
+    """Channel-first unit ray directions ``(3, H, W, s*s)`` (origin: ``camera.eye``)."""
     dtype = camera.eye.dtype
     W, H = camera.width, camera.height
     f, r, u = camera_frame(camera)
@@ -40,5 +36,14 @@ def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array,
     x = (2 * j / W - 1) * tan_half * (W / H)
     y = (1 - 2 * i / H) * tan_half
     x, y = jnp.broadcast_arrays(x, y)  # (H, W, k)
-    d = x[..., None] * r + y[..., None] * u + f
-    return camera.eye, safe_normalize(d)
+    d = x[None] * col(r, 3) + y[None] * col(u, 3) + col(f, 3)
+    return safe_normalize(d)
+
+
+def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array, "h w k 3"]]:
+    """Ray origin ``(3,)`` and unit directions ``(H, W, s*s, 3)`` for every sub-pixel sample.
+
+    Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
+    ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
+    """
+    return camera.eye, jnp.moveaxis(primary_rays(camera, samples), 0, -1)

@@ -1,8 +1,10 @@
 """Ray intersection with spheres and planes (SPEC section 2).
 
 Following pbrt and Mitsuba, the hit test is cheap and returns only distances; the shading
-frame (point, normal) is built once, for the nearest hit. All functions take rays as
-origins ``(..., 3)`` and unit directions ``(..., 3)`` and broadcast over leading axes.
+frame (point, normal) is built once, for the nearest hit. Objects are visited in a loop
+unrolled at trace time (scenes hold a handful of analytic shapes), so every operation is
+elementwise over the rays. Internally rays are channel-first ``(3, ...)``; the public
+functions take and return the usual ``(..., 3)`` layout.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._safe import dot, safe_div, safe_normalize
+from ._safe import col, dot, safe_div, safe_normalize
 from ._scene import Planes, Spheres
 
 #: Hits closer than this (scene units) are ignored ("t > epsilon" of SPEC section 2).
@@ -20,19 +22,21 @@ T_EPSILON = 1e-4
 DISC_EPSILON = 1e-12
 
 
-def sphere_distances(origin, direction, center, radius) -> Float[Array, "... n"]:
-    """Distance to the nearest hit with ``t > T_EPSILON`` for every sphere, ``inf`` if none.
+def _as_cf(origin, nd):
+    o = jnp.asarray(origin)
+    return col(o, nd) if o.ndim == 1 else o
 
-    ``origin``/``direction``: ``(..., 3)``; ``center``: ``(n, 3)``; ``radius``: ``(n,)``.
-    Solves ``a t^2 + 2 b t + c = 0`` with the cancellation-free form
-    ``q = -(b + sign(b) sqrt(b^2 - a c))``, ``t0 = q / a``, ``t1 = c / q``.
+
+def sphere_t(o, d, center, radius):
+    """Distance to the nearest hit with ``t > T_EPSILON`` of one sphere, ``inf`` if none.
+
+    ``o``, ``d``: channel-first ``(3, ...)``. Solves ``a t^2 + 2 b t + c = 0`` with the
+    cancellation-free ``q = -(b + sign(b) sqrt(b^2 - a c))``, ``t0 = q / a``, ``t1 = c / q``.
     """
-    o = origin[..., None, :]
-    d = direction[..., None, :]
-    oc = o - center
+    oc = o - col(center, d.ndim - 1)
     a = dot(d, d)
     b = dot(d, oc)
-    c = dot(oc, oc) - radius**2
+    c = dot(oc, oc) - radius * radius
     disc = b * b - a * c
     ok = disc > DISC_EPSILON
     root = jnp.sqrt(jnp.where(ok, disc, 1.0))
@@ -44,87 +48,97 @@ def sphere_distances(origin, direction, center, radius) -> Float[Array, "... n"]
     return jnp.where(ok, t, jnp.inf)
 
 
-def plane_distances(origin, direction, equation) -> Float[Array, "... n"]:
-    """Distance to every plane ``a x + b y + c z + d = 0`` along the ray, ``inf`` if none."""
-    n = equation[:, :3]
-    o = origin[..., None, :]
-    dr = direction[..., None, :]
-    denom = dot(dr, n)
-    num = -(dot(o, n) + equation[:, 3])
-    scale = jnp.sqrt(dot(n, n))
+def plane_t(o, d, equation):
+    """Distance along the ray to the plane ``a x + b y + c z + d = 0``, ``inf`` if none."""
+    n = col(equation[:3], d.ndim - 1)
+    denom = dot(d, n)
+    num = -(dot(o, n) + equation[3])
+    scale = jnp.sqrt(jnp.sum(equation[:3] ** 2))
     ok = jnp.abs(denom) > 1e-9 * scale
-    t = safe_div(num, jnp.where(ok, denom, 1.0))
+    t = num / jnp.where(ok, denom, 1.0)
     return jnp.where(ok & (t > T_EPSILON), t, jnp.inf)
 
 
+def object_distances(o, d, spheres: Spheres, planes: Planes) -> list:
+    """Per-object distance arrays (spheres first, then planes), channel-first rays."""
+    ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i]) for i in range(len(spheres))]
+    ts += [plane_t(o, d, planes.equation[i]) for i in range(len(planes))]
+    return ts
+
+
 def all_distances(origin, direction, spheres: Spheres, planes: Planes):
-    """Distances ``(..., n_spheres + n_planes)``: spheres first, then planes, in file order."""
-    parts = []
-    if len(spheres):
-        parts.append(sphere_distances(origin, direction, spheres.center, spheres.radius))
-    if len(planes):
-        parts.append(plane_distances(origin, direction, planes.equation))
-    if not parts:
+    """Distances ``(..., n_spheres + n_planes)`` for rays in ``(..., 3)`` layout."""
+    d = jnp.moveaxis(direction, -1, 0)
+    o = _as_cf(jnp.moveaxis(jnp.asarray(origin), -1, 0), d.ndim - 1)
+    ts = object_distances(o, d, spheres, planes)
+    if not ts:
         return jnp.full(direction.shape[:-1] + (0,), jnp.inf, direction.dtype)
-    return jnp.concatenate(parts, axis=-1)
+    return jnp.stack(ts, axis=-1)
 
 
 class Hit(eqx.Module):
     """The nearest hit of each ray: distance, object index, point and viewer-facing normal.
 
     ``object_id`` counts spheres first, then planes (``-1`` where nothing was hit); ``t``,
-    ``point`` and ``normal`` hold 0 where ``hit`` is False.
+    ``point`` and ``normal`` hold 0 where ``hit`` is False. ``point`` and ``normal`` are
+    channel-first ``(3, ...)`` inside the renderer and ``(..., 3)`` from :func:`intersect`.
     """
 
-    t: Float[Array, "..."]
-    object_id: Int[Array, "..."]
-    hit: Bool[Array, "..."]
-    point: Float[Array, "... 3"]
-    normal: Float[Array, "... 3"]
+    t: Float[Array, ...]
+    object_id: Int[Array, ...]
+    hit: Bool[Array, ...]
+    point: Float[Array, ...]
+    normal: Float[Array, ...]
+
+
+def nearest_hit(o, d, spheres: Spheres, planes: Planes) -> Hit:
+    """Nearest hit for channel-first rays ``o`` ``(3, ...)`` or ``(3,)``, ``d`` ``(3, ...)``."""
+    o = _as_cf(o, d.ndim - 1)
+    shape = d.shape[1:]
+    ts = object_distances(o, d, spheres, planes)
+    t_best = jnp.full(shape, jnp.inf, d.dtype)
+    idx = jnp.full(shape, -1, jnp.int32)
+    for i, t in enumerate(ts):
+        closer = t < t_best
+        t_best = jnp.where(closer, t, t_best)
+        idx = jnp.where(closer, i, idx)
+    hit = idx >= 0
+    t = jnp.where(hit, t_best, 0.0)
+    p = o + t * d
+
+    ns = len(spheres)
+    normal = jnp.zeros_like(d)
+    for i in range(ns):
+        r = spheres.radius[i]
+        n_i = (p - col(spheres.center[i], d.ndim - 1)) / jnp.where(r > 0, r, 1.0)
+        normal = jnp.where(idx == i, n_i, normal)
+    for i in range(len(planes)):
+        n_i = col(safe_normalize(planes.equation[i, :3]), d.ndim - 1)
+        normal = jnp.where(idx == ns + i, n_i, normal)
+    # Two-sided shading: the normal faces the viewer (n . v >= 0 with v = -direction).
+    normal = jnp.where(dot(normal, d) <= 0, normal, -normal)
+    return Hit(t=t, object_id=idx, hit=hit, point=p, normal=normal)
 
 
 def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
-    """The nearest surface along each ray, with its exact, viewer-facing normal."""
-    ts = all_distances(origin, direction, spheres, planes)
-    shape = direction.shape[:-1]
-    if ts.shape[-1] == 0:
-        zeros = jnp.zeros(shape + (3,), direction.dtype)
-        return Hit(
-            t=jnp.zeros(shape, direction.dtype),
-            object_id=jnp.full(shape, -1, jnp.int32),
-            hit=jnp.zeros(shape, bool),
-            point=zeros,
-            normal=zeros,
-        )
-    idx = jnp.argmin(ts, axis=-1)
-    t_near = jnp.take_along_axis(ts, idx[..., None], axis=-1)[..., 0]
-    hit = jnp.isfinite(t_near)
-    t = jnp.where(hit, t_near, 0.0)
-    p = origin + t[..., None] * direction
-
-    ns = len(spheres)
-    normal = jnp.zeros(shape + (3,), direction.dtype)
-    if ns:
-        k = jnp.clip(idx, 0, ns - 1)
-        c = spheres.center[k]
-        r = spheres.radius[k]
-        n_sphere = (p - c) / jnp.where(r > 0, r, 1.0)[..., None]
-        normal = n_sphere
-    if len(planes):
-        k = jnp.clip(idx - ns, 0, len(planes) - 1)
-        n_plane = safe_normalize(planes.equation[k, :3])
-        normal = n_plane if not ns else jnp.where((idx >= ns)[..., None], n_plane, normal)
-    # Two-sided shading: the normal faces the viewer (n . v >= 0 with v = -direction).
-    facing = dot(normal, direction) <= 0
-    normal = jnp.where(facing[..., None], normal, -normal)
-    normal = jnp.where(hit[..., None], normal, 0.0)
-    object_id = jnp.where(hit, idx, -1).astype(jnp.int32)
-    return Hit(t=t, object_id=object_id, hit=hit, point=p, normal=normal)
+    """The nearest surface along each ray ``(..., 3)``, with its exact, viewer-facing normal."""
+    d = jnp.moveaxis(direction, -1, 0)
+    o = jnp.moveaxis(jnp.asarray(origin), -1, 0)
+    h = nearest_hit(o, d, spheres, planes)
+    return Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=jnp.moveaxis(h.point, 0, -1),
+               normal=jnp.moveaxis(h.normal, 0, -1))
 
 
-def occluded(origin, direction, t_max, spheres: Spheres, planes: Planes) -> Bool[Array, "..."]:
+def occluded_cf(o, d, t_max, spheres: Spheres, planes: Planes):
+    """Channel-first :func:`occluded`."""
+    blocked = jnp.zeros(d.shape[1:], bool)
+    for t in object_distances(o, d, spheres, planes):
+        blocked = blocked | (t < t_max)
+    return blocked
+
+
+def occluded(origin, direction, t_max, spheres: Spheres, planes: Planes) -> Bool[Array, ...]:
     """Whether any surface lies on the segment ``origin + t direction``, ``0 < t < t_max``."""
-    ts = all_distances(origin, direction, spheres, planes)
-    if ts.shape[-1] == 0:
-        return jnp.zeros(direction.shape[:-1], bool)
-    return jnp.any(ts < t_max[..., None], axis=-1)
+    d = jnp.moveaxis(direction, -1, 0)
+    o = _as_cf(jnp.moveaxis(jnp.asarray(origin), -1, 0), d.ndim - 1)
+    return occluded_cf(o, d, t_max, spheres, planes)

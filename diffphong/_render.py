@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._camera import generate_rays
-from ._geometry import intersect
+from ._camera import primary_rays
+from ._geometry import Hit, nearest_hit
+from ._safe import col
 from ._scene import Scene
-from ._shading import shade
+from ._shading import shade_cf
 
 
 class RenderOutput(eqx.Module):
@@ -29,42 +29,56 @@ class RenderOutput(eqx.Module):
     hit: Bool[Array, "h w"]
 
 
-def _object_materials(scene: Scene) -> np.ndarray:
+def _material_index(scene: Scene, object_id):
     mats = scene.spheres.material + scene.planes.material
-    return np.asarray(mats if mats else (0,), dtype=np.int32)
+    idx = jnp.zeros(object_id.shape, jnp.int32)
+    for obj, m in enumerate(mats):
+        if m:
+            idx = jnp.where(object_id == obj, m, idx)
+    return idx
 
 
-def radiance(scene: Scene, origin, direction):
-    """Shaded, clamped (if enabled) radiance ``(..., 3)`` and the hits of the given rays."""
-    hit = intersect(origin, direction, scene.spheres, scene.planes)
-    obj_mat = jnp.asarray(_object_materials(scene))
-    mat = obj_mat[jnp.clip(hit.object_id, 0, None)]
+def radiance_cf(scene: Scene, o, d):
+    """Channel-first shaded (and, if enabled, clamped) radiance and hits of rays ``d``."""
+    hit = nearest_hit(o, d, scene.spheres, scene.planes)
+    nd = d.ndim - 1
     if len(scene.materials.names) == 0:
-        colour = jnp.zeros(direction.shape, direction.dtype)
+        colour = jnp.zeros_like(d)
     else:
-        colour = shade(scene, hit, direction, mat)
-    colour = jnp.where(hit.hit[..., None], colour, scene.options.background)
+        colour = shade_cf(scene, hit, d, _material_index(scene, hit.object_id))
+    colour = jnp.where(hit.hit, colour, col(scene.options.background, nd))
     if scene.options.clamp:
         colour = jnp.clip(colour, 0.0, 1.0)
     return colour, hit
 
 
+def radiance(scene: Scene, origin, direction):
+    """Radiance ``(..., 3)`` and hits of arbitrary rays ``direction`` ``(..., 3)``."""
+    d = jnp.moveaxis(direction, -1, 0)
+    o = jnp.moveaxis(jnp.asarray(origin), -1, 0)
+    colour, h = radiance_cf(scene, o, d)
+    mv = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
+    return mv(colour), Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=mv(h.point),
+                           normal=mv(h.normal))
+
+
 def _render(scene: Scene, aux: bool):
     s = scene.options.samples
-    origin, dirs = generate_rays(scene.camera, s)  # (H, W, k, 3)
-    colour, hit = radiance(scene, origin, dirs)
-    image = jnp.mean(colour, axis=2)
+    d = primary_rays(scene.camera, s)  # (3, H, W, k)
+    colour, hit = radiance_cf(scene, scene.camera.eye, d)
+    image = jnp.moveaxis(jnp.mean(colour, axis=-1), 0, -1)
     if not aux:
         return image
-    k = s * s // 2 if s % 2 else None
-    if k is not None:
-        depth, normal = hit.t[:, :, k], hit.normal[:, :, k]
-        oid, mask = hit.object_id[:, :, k], hit.hit[:, :, k]
+    if s % 2:
+        k = s * s // 2
+        depth, normal = hit.t[..., k], hit.normal[..., k]
+        oid, mask = hit.object_id[..., k], hit.hit[..., k]
     else:
-        _, centre = generate_rays(scene.camera, 1)
-        c = intersect(origin, centre[:, :, 0], scene.spheres, scene.planes)
+        c = nearest_hit(scene.camera.eye, primary_rays(scene.camera, 1)[..., 0],
+                        scene.spheres, scene.planes)
         depth, normal, oid, mask = c.t, c.normal, c.object_id, c.hit
-    return RenderOutput(image=image, depth=depth, normal=normal, object_id=oid, hit=mask)
+    return RenderOutput(image=image, depth=depth, normal=jnp.moveaxis(normal, 0, -1),
+                        object_id=oid, hit=mask)
 
 
 @eqx.filter_jit

@@ -3,7 +3,7 @@
     I = ke + ka G_a + sum_i [ ka La_i + f_i spot_i (kd Ld_i max(l.n, 0) + ks Ls_i S_i) ]
 
 Each light is shaded by its own code path, chosen by its static ``kind``; the loop over
-lights is unrolled at trace time. All quantities broadcast over leading (pixel) axes.
+lights is unrolled at trace time. Vectors and colours are channel-first ``(3, ...)``.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._geometry import T_EPSILON, Hit, occluded
-from ._safe import dot, safe_div, safe_norm, safe_normalize, safe_pow
+from ._geometry import T_EPSILON, Hit, occluded_cf
+from ._safe import col, dot, safe_div, safe_norm, safe_normalize, safe_pow
 from ._scene import Scene
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
@@ -23,8 +23,7 @@ ATTENUATION_FLOOR = 1e-8
 
 def attenuation(coeffs, q):
     """``1 / (a + b q + c q^2)``; the denominator is floored at ``ATTENUATION_FLOOR``."""
-    a, b, c = coeffs[0], coeffs[1], coeffs[2]
-    den = a + b * q + c * q * q
+    den = coeffs[0] + coeffs[1] * q + coeffs[2] * q * q
     return 1.0 / jnp.maximum(den, ATTENUATION_FLOOR)
 
 
@@ -38,80 +37,90 @@ def smoothstep(e0, e1, x):
 def spot_factor(l, axis, cutoff_deg, exponent, smooth_deg):
     """``max(-l.s, 0)^exponent`` inside the cone ``-l.s >= cos(cutoff)``, 0 outside.
 
+    ``l``: channel-first unit vectors to the light; ``axis``: the spot direction ``(3,)``.
     With ``smooth > 0`` the edge fades by a smoothstep in cosine from ``cos(cutoff)`` (0) to
     ``cos(cutoff - smooth)`` (1), as in GLSL spotlights, so that gradients reach the cone.
     """
-    s = safe_normalize(axis)
+    s = col(safe_normalize(axis), l.ndim - 1)
     cos_t = -dot(l, s)
     cos_cut = jnp.cos(jnp.deg2rad(cutoff_deg))
     cos_in = jnp.cos(jnp.deg2rad(cutoff_deg - smooth_deg))
     falloff = safe_pow(cos_t, exponent)
     edge = smoothstep(cos_cut, cos_in, cos_t)
     hard = jnp.where(cos_t >= cos_cut, 1.0, 0.0)
-    edge = jnp.where(smooth_deg > 0, edge, hard)
-    return falloff * edge
+    return falloff * jnp.where(smooth_deg > 0, edge, hard)
 
 
 def specular_lobe(model: str, l, n, v, ln, alpha):
     """``S``: Phong ``max(r.v, 0)^alpha`` or Blinn-Phong ``max(n.h, 0)^alpha``; 0 if l.n <= 0."""
     if model == "phong":
-        r = 2.0 * ln[..., None] * n - l
-        c = dot(r, v)
+        c = 2.0 * ln * dot(n, v) - dot(l, v)  # r.v with r = 2 (l.n) n - l
     else:
-        h = safe_normalize(l + v)
-        c = dot(n, h)
-    c = jnp.where(ln > 0, c, 0.0)
-    return safe_pow(c, alpha)
+        c = dot(n, safe_normalize(l + v))
+    return safe_pow(jnp.where(ln > 0, c, 0.0), alpha)
 
 
-def shade(scene: Scene, hit: Hit, view_dir, material_index) -> jax.Array:
-    """Radiance ``(..., 3)`` at the hit points; ``view_dir`` is the unit ray direction.
+def _select(values, index, n_rows, nd):
+    """Per-point rows of ``values`` ``(m, 3)`` or ``(m,)`` chosen by ``index``."""
+    pick = (lambda k: col(values[k], nd)) if values.ndim == 2 else (lambda k: values[k])
+    out = pick(0)
+    for k in range(1, n_rows):
+        out = jnp.where(index == k, pick(k), out)
+    return out
 
-    ``material_index`` ``(...)`` selects each point's material. Misses are not handled here.
-    """
+
+def shade_cf(scene: Scene, hit: Hit, d, material_index):
+    """Channel-first radiance ``(3, ...)`` at the hits of rays ``d`` ``(3, ...)``."""
     m = scene.materials
     opts = scene.options
-    ka = m.ka[material_index]
-    kd = m.kd[material_index]
-    ks = m.ks[material_index]
-    ke = m.ke[material_index]
-    alpha = m.alpha[material_index]
+    nd = d.ndim - 1
+    nm = len(m.names)
+    ka = _select(m.ka, material_index, nm, nd)
+    kd = _select(m.kd, material_index, nm, nd)
+    ks = _select(m.ks, material_index, nm, nd)
+    ke = _select(m.ke, material_index, nm, nd)
+    alpha = _select(m.alpha, material_index, nm, nd)
     p, n = hit.point, hit.normal
-    v = -view_dir
+    v = -d
 
-    out = ke + ka * opts.global_ambient
+    out = ke + ka * col(opts.global_ambient, nd)
     L = scene.lights
     for i, kind in enumerate(L.kind):
-        ambient_term = ka * L.ambient[i]
+        ambient_term = ka * col(L.ambient[i], nd)
         if kind == "ambient":
             out = out + ambient_term
             continue
         if kind == "directional":
-            l = jnp.broadcast_to(-safe_normalize(L.direction[i]), p.shape)
-            f = jnp.ones(p.shape[:-1] + (1,), p.dtype)
-            dist = jnp.full(p.shape[:-1], jnp.inf, p.dtype)
+            l = jnp.broadcast_to(col(-safe_normalize(L.direction[i]), nd), p.shape)
+            f = 1.0
+            dist = jnp.inf
         else:
-            to_light = L.position[i] - p
+            to_light = col(L.position[i], nd) - p
             dist = safe_norm(to_light)
             l = safe_normalize(to_light)
-            f = attenuation(L.attenuation[i], dist)[..., None]
+            f = attenuation(L.attenuation[i], dist)
             if kind == "spot":
-                f = f * spot_factor(
-                    l, L.direction[i], L.cutoff[i], L.exponent[i], L.smooth[i]
-                )[..., None]
+                f = f * spot_factor(l, L.direction[i], L.cutoff[i], L.exponent[i],
+                                    L.smooth[i])
         ln = dot(l, n)
-        diffuse = kd * L.diffuse[i] * jnp.maximum(ln, 0.0)[..., None]
-        spec = ks * L.specular[i] * specular_lobe(opts.model, l, n, v, ln, alpha)[
-            ..., None
-        ]
+        diffuse = kd * col(L.diffuse[i], nd) * jnp.maximum(ln, 0.0)
+        spec = ks * col(L.specular[i], nd) * specular_lobe(opts.model, l, n, v, ln, alpha)
         direct = diffuse + spec
         if opts.shadows:
-            origin = p + SHADOW_OFFSET * n
-            blocked = occluded(
-                origin, l, dist - T_EPSILON, scene.spheres, scene.planes
-            )
-            direct = jnp.where(jax.lax.stop_gradient(blocked)[..., None], 0.0, direct)
+            t_max = jnp.broadcast_to(dist - T_EPSILON, ln.shape)
+            blocked = occluded_cf(p + SHADOW_OFFSET * n, l, t_max, scene.spheres,
+                                  scene.planes)
+            direct = jnp.where(jax.lax.stop_gradient(blocked), 0.0, direct)
         if opts.ambient_attenuation:
             ambient_term = ambient_term * f
         out = out + ambient_term + f * direct
     return out
+
+
+def shade(scene: Scene, hit: Hit, view_dir, material_index):
+    """Radiance ``(..., 3)`` at hit points given in the ``(..., 3)`` layout of
+    :func:`diffphong.intersect`; ``view_dir`` is the unit ray direction ``(..., 3)``."""
+    mv = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
+    h = Hit(t=hit.t, object_id=hit.object_id, hit=hit.hit, point=mv(hit.point),
+            normal=mv(hit.normal))
+    return jnp.moveaxis(shade_cf(scene, h, mv(view_dir), jnp.asarray(material_index)), 0, -1)

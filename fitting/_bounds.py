@@ -1,0 +1,92 @@
+"""Bounds by reparameterisation: the solver works on unconstrained ``u``, the renderer
+sees natural values ``x = T(u)`` inside their bounds, so nothing is clamped in the renderer.
+
+- ``unit`` [0, 1] and ``box`` [lo, hi]: ``x = lo + (hi - lo) sigmoid(u)``;
+- ``scaled`` (0, hi]: ``x = hi sigmoid(u)`` (log-like near 0, so shininess is well scaled);
+- ``positive`` (0, inf): ``x = exp(u)``;  ``nonneg`` [0, inf): ``x = softplus(u)``;
+- ``free``: ``x = u``.
+
+An initial value exactly on a closed bound (ks = 0, say) starts ``NUDGE`` of the range
+inside it, since the transform reaches the bound only in the limit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._params import Bound, FitError, ParamView
+
+NUDGE = 1e-4
+
+
+def _forward(bound: Bound, u):
+    k = bound.kind
+    if k in ("unit", "box"):
+        return bound.lo + (bound.hi - bound.lo) * jax.nn.sigmoid(u)
+    if k == "scaled":
+        return bound.hi * jax.nn.sigmoid(u)
+    if k == "positive":
+        return jnp.exp(u)
+    if k == "nonneg":
+        return jax.nn.softplus(u)
+    return u
+
+
+def _inverse(bound: Bound, x: np.ndarray) -> np.ndarray:
+    k = bound.kind
+    x = np.asarray(x, dtype=np.float64)
+    if k in ("unit", "box", "scaled"):
+        lo = 0.0 if k == "scaled" else bound.lo
+        w = bound.hi - lo
+        z = np.clip((x - lo) / w, NUDGE, 1 - NUDGE)
+        return np.log(z) - np.log1p(-z)
+    if k == "positive":
+        return np.log(x)
+    if k == "nonneg":
+        x = np.maximum(x, NUDGE)
+        return x + np.log(-np.expm1(-x))  # inverse softplus, stable for large x
+    return x
+
+
+def check_initial(view: ParamView, theta0: np.ndarray) -> None:
+    """Raise :class:`FitError` naming any initial value outside its bounds."""
+    for spec, sl in view.slices():
+        x = np.asarray(theta0[sl])
+        if not spec.bound.contains(x):
+            raise FitError(
+                f"initial value of {spec.name} = {np.round(x, 6).tolist()} is outside its "
+                f"bounds {spec.bound.describe()}"
+            )
+
+
+def to_natural(view: ParamView, u):
+    """Unconstrained vector -> natural values (JAX, differentiable)."""
+    parts = [_forward(spec.bound, u[..., sl]) for spec, sl in view.slices()]
+    return jnp.concatenate(parts, axis=-1) if parts else u
+
+
+def to_unconstrained(view: ParamView, theta: np.ndarray) -> np.ndarray:
+    """Natural values -> unconstrained vector (numpy, on the host)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    return np.concatenate([_inverse(spec.bound, theta[..., sl]) for spec, sl in view.slices()],
+                          axis=-1)
+
+
+def random_natural(view: ParamView, theta0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random start within bounds: uniform in bounded ranges (log-uniform for shininess in
+    [1, hi]), and within +-(|x0| + 1) of the initial value for unbounded ones."""
+    out = np.array(theta0, dtype=np.float64)
+    for spec, sl in view.slices():
+        b, x0 = spec.bound, out[sl]
+        n = x0.shape
+        if b.kind in ("unit", "box"):
+            out[sl] = rng.uniform(b.lo, b.hi, n)
+        elif b.kind == "scaled":
+            out[sl] = np.exp(rng.uniform(0.0, np.log(b.hi), n))
+        elif b.kind in ("positive", "nonneg"):
+            out[sl] = x0 * np.exp(rng.uniform(-1.0, 1.0, n)) + (x0 == 0) * rng.uniform(0, 1, n)
+        else:
+            out[sl] = x0 + rng.uniform(-1.0, 1.0, n) * (np.abs(x0) + 1.0)
+    return out

@@ -1,0 +1,209 @@
+"""Named free parameters (SPEC section 8) as a view onto the scene pytree.
+
+A parameter name is a dotted path into the scene file (``materials.red.kd``,
+``lights.0.position``). Many names select one row of a struct-of-arrays leaf (the ``kd``
+of material ``red`` is row 0 of ``Materials.kd``), so the free set is held as a list of
+:class:`ParamSpec` — leaf selector, row index, bounds — rather than a per-leaf mask; the
+scene itself is never mutated: :meth:`ParamView.inject` returns a new scene with the free
+values written in (``eqx.tree_at``), and everything else stays fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from diffphong import Scene
+
+
+class FitError(ValueError):
+    """Bad input to a fit: names, targets, bounds. The message says what to change."""
+
+
+RGB = ("r", "g", "b")
+XYZ = ("x", "y", "z")
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """``kind`` is one of ``unit`` ([0, 1]), ``scaled`` ((0, hi]), ``positive`` (> 0),
+    ``nonneg`` (>= 0), ``box`` ([lo, hi]) or ``free`` (unbounded)."""
+
+    kind: str
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def contains(self, x: np.ndarray) -> bool:
+        if self.kind == "free":
+            return bool(np.all(np.isfinite(x)))
+        lo_ok = x >= self.lo if self.kind in ("unit", "nonneg", "box") else x > self.lo
+        return bool(np.all(lo_ok & (x <= self.hi)))
+
+    def describe(self) -> str:
+        return {
+            "unit": "[0, 1]",
+            "scaled": f"(0, {self.hi:g}]",
+            "positive": "(0, inf)",
+            "nonneg": "[0, inf)",
+            "box": f"[{self.lo:g}, {self.hi:g}]",
+            "free": "(-inf, inf)",
+        }[self.kind]
+
+
+UNIT = Bound("unit", 0.0, 1.0)
+NONNEG = Bound("nonneg", 0.0)
+POSITIVE = Bound("positive", 0.0)
+FREE = Bound("free")
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """One named free parameter: ``size`` scalars at ``leaf(scene)[index]``."""
+
+    name: str
+    leaf: Callable[[Scene], jnp.ndarray] = dataclasses.field(compare=False, repr=False)
+    index: tuple
+    labels: tuple[str, ...]
+    bound: Bound
+
+    @property
+    def size(self) -> int:
+        return len(self.labels)
+
+    def component_names(self) -> list[str]:
+        if self.size == 1:
+            return [self.name]
+        return [f"{self.name}[{lab}]" for lab in self.labels]
+
+    def get(self, scene: Scene) -> jnp.ndarray:
+        return jnp.reshape(self.leaf(scene)[self.index], (self.size,))
+
+    def set(self, scene: Scene, value) -> Scene:
+        leaf = self.leaf(scene)
+        v = jnp.reshape(value, leaf[self.index].shape).astype(leaf.dtype)
+        return eqx.tree_at(self.leaf, scene, leaf.at[self.index].set(v))
+
+
+def available_params(scene: Scene) -> list[ParamSpec]:
+    """Every fittable parameter of ``scene``, in SPEC section 8 naming and file order."""
+    specs: list[ParamSpec] = []
+    add = specs.append
+    for k, name in enumerate(scene.materials.names):
+        p = f"materials.{name}"
+        add(ParamSpec(f"{p}.ka", lambda s: s.materials.ka, (k,), RGB, UNIT))
+        add(ParamSpec(f"{p}.kd", lambda s: s.materials.kd, (k,), RGB, UNIT))
+        add(ParamSpec(f"{p}.ks", lambda s: s.materials.ks, (k,), RGB, UNIT))
+        add(ParamSpec(f"{p}.alpha", lambda s: s.materials.alpha, (k,), ("",),
+                      Bound("scaled", 0.0, 1000.0)))
+        add(ParamSpec(f"{p}.ke", lambda s: s.materials.ke, (k,), RGB, NONNEG))
+    L = scene.lights
+    for i, kind in enumerate(L.kind):
+        p = f"lights.{i}"
+        if kind in ("point", "spot"):
+            add(ParamSpec(f"{p}.position", lambda s: s.lights.position, (i,), XYZ, FREE))
+        if kind in ("directional", "spot"):
+            add(ParamSpec(f"{p}.direction", lambda s: s.lights.direction, (i,), XYZ, FREE))
+        add(ParamSpec(f"{p}.ambient", lambda s: s.lights.ambient, (i,), RGB, NONNEG))
+        if kind != "ambient":
+            add(ParamSpec(f"{p}.diffuse", lambda s: s.lights.diffuse, (i,), RGB, NONNEG))
+            add(ParamSpec(f"{p}.specular", lambda s: s.lights.specular, (i,), RGB, NONNEG))
+        if kind in ("point", "spot"):
+            add(ParamSpec(f"{p}.attenuation", lambda s: s.lights.attenuation, (i,),
+                          ("a", "b", "c"), NONNEG))
+        if kind == "spot":
+            add(ParamSpec(f"{p}.cutoff", lambda s: s.lights.cutoff, (i,), ("",),
+                          Bound("scaled", 0.0, 90.0)))
+            add(ParamSpec(f"{p}.exponent", lambda s: s.lights.exponent, (i,), ("",), NONNEG))
+    for i in range(len(scene.spheres)):
+        add(ParamSpec(f"spheres.{i}.center", lambda s: s.spheres.center, (i,), XYZ, FREE))
+        add(ParamSpec(f"spheres.{i}.radius", lambda s: s.spheres.radius, (i,), ("",), POSITIVE))
+    for i in range(len(scene.planes)):
+        add(ParamSpec(f"planes.{i}.equation", lambda s: s.planes.equation, (i,),
+                      ("a", "b", "c", "d"), FREE))
+    add(ParamSpec("camera.eye", lambda s: s.camera.eye, (), XYZ, FREE))
+    add(ParamSpec("camera.target", lambda s: s.camera.target, (), XYZ, FREE))
+    add(ParamSpec("camera.fov_y", lambda s: s.camera.fov_y, (), ("",),
+                  Bound("scaled", 0.0, 180.0)))
+    add(ParamSpec("render.global_ambient", lambda s: s.options.global_ambient, (), RGB, NONNEG))
+    return specs
+
+
+def resolve(scene: Scene, names: Sequence[str] | str,
+            boxes: dict[str, tuple[float, float]] | None = None) -> list[ParamSpec]:
+    """The specs named by ``names`` (exact names or prefixes), in file order, no duplicates.
+
+    ``boxes`` maps parameter names to an optional ``(lo, hi)`` box for unbounded values.
+    """
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    names = list(names)
+    if not names:
+        raise FitError("the free set is empty: name at least one parameter (e.g. --free "
+                       "materials.<name>.kd)")
+    avail = available_params(scene)
+    chosen: list[ParamSpec] = []
+    for n in names:
+        hits = [s for s in avail if s.name == n or s.name.startswith(n + ".")]
+        if not hits:
+            valid = [s.name for s in avail]
+            close = difflib.get_close_matches(n, valid, n=3)
+            hint = f" Did you mean {', '.join(close)}?" if close else ""
+            raise FitError(f"unknown parameter name {n!r}.{hint} Valid names: "
+                           + ", ".join(valid))
+        for h in hits:
+            if h not in chosen:
+                chosen.append(h)
+    order = {s.name: i for i, s in enumerate(avail)}
+    chosen.sort(key=lambda s: order[s.name])
+    boxes = boxes or {}
+    out = []
+    for s in chosen:
+        if s.name in boxes:
+            lo, hi = boxes[s.name]
+            if not lo < hi:
+                raise FitError(f"box for {s.name}: lo = {lo} must be < hi = {hi}")
+            s = dataclasses.replace(s, bound=Bound("box", float(lo), float(hi)))
+        out.append(s)
+    unknown_boxes = set(boxes) - {s.name for s in out}
+    if unknown_boxes:
+        raise FitError(f"box given for parameters that are not free: {sorted(unknown_boxes)}")
+    return out
+
+
+class ParamView:
+    """The free parameters of one or more scenes as one flat vector in natural units."""
+
+    def __init__(self, specs: list[ParamSpec]):
+        self.specs = list(specs)
+        sizes = [s.size for s in self.specs]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        self.size = int(self.offsets[-1])
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.specs]
+
+    def component_names(self) -> list[str]:
+        return [c for s in self.specs for c in s.component_names()]
+
+    def slices(self):
+        for s, a, b in zip(self.specs, self.offsets[:-1], self.offsets[1:]):
+            yield s, slice(int(a), int(b))
+
+    def extract(self, scene: Scene) -> jnp.ndarray:
+        return jnp.concatenate([s.get(scene) for s in self.specs])
+
+    def inject(self, scene: Scene, theta) -> Scene:
+        for s, sl in self.slices():
+            scene = s.set(scene, theta[sl])
+        return scene
+
+    def split(self, theta) -> dict[str, np.ndarray]:
+        theta = np.asarray(theta)
+        return {s.name: theta[..., sl] for s, sl in self.slices()}

@@ -1,0 +1,145 @@
+"""The result of a fit: values, standard errors, diagnostics; JSON and TOML output."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from typing import Any
+
+import numpy as np
+
+from diffphong import Scene
+
+
+def _jsonable(x: Any):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, float | np.floating):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer | np.bool_):
+        return x.item()
+    return x
+
+
+def _scalar_or_list(v: np.ndarray):
+    v = np.asarray(v, dtype=float)
+    return float(v[0]) if v.size == 1 else v.tolist()
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Everything a fit found. Per-parameter dicts are keyed by parameter name and hold
+    natural-unit arrays (length 3 for RGB or xyz values, 1 for scalars).
+
+    ``stderr`` is ``inf`` for parameters in an unidentifiable direction (listed in
+    ``warnings``); in JSON, non-finite numbers are written as ``null``.
+    """
+
+    names: list[str]
+    component_names: list[str]
+    initial: dict[str, np.ndarray]
+    value: dict[str, np.ndarray]
+    stderr: dict[str, np.ndarray]
+    covariance: np.ndarray
+    correlation: np.ndarray
+    singular_values: np.ndarray
+    warnings: list[str]
+    identifiable: bool
+    status: str
+    message: str
+    success: bool
+    iterations: int
+    loss: float
+    rms: float
+    residual_variance: float
+    time_s: float
+    solver: str
+    starts: dict | None
+    scenes: list[Scene]
+    n_residuals: int
+
+    @property
+    def scene(self) -> Scene:
+        """The fitted scene (the first one, for fits over several images)."""
+        return self.scenes[0]
+
+    def table(self, truth: dict[str, np.ndarray] | None = None) -> str:
+        """A plain-text table: parameter, (true), initial, fitted +- standard error."""
+        flat = lambda d: np.concatenate([np.ravel(d[n]) for n in self.names])  # noqa: E731
+        ini, val, se = flat(self.initial), flat(self.value), flat(self.stderr)
+        tru = flat(truth) if truth is not None else None
+        rows = []
+        for k, label in enumerate(self.component_names):
+            tr = "" if tru is None else f"{tru[k]:>10.5g}"
+            se_s = "   (unidentifiable)" if not np.isfinite(se[k]) else f" +- {se[k]:<10.3g}"
+            rows.append(f"{label:<32}{tr}{ini[k]:>12.5g}{val[k]:>12.5g}{se_s}")
+        head = f"{'parameter':<32}{'true':>10}" if truth is not None else f"{'parameter':<32}"
+        head += f"{'initial':>12}{'fitted':>12}    std. error"
+        return "\n".join([head, "-" * len(head)] + rows)
+
+    def to_dict(self) -> dict:
+        params = {
+            n: {
+                "initial": _scalar_or_list(self.initial[n]),
+                "value": _scalar_or_list(self.value[n]),
+                "stderr": _scalar_or_list(self.stderr[n]),
+            }
+            for n in self.names
+        }
+        return _jsonable({
+            "parameters": params,
+            "components": self.component_names,
+            "covariance": self.covariance,
+            "correlation": self.correlation,
+            "singular_values": self.singular_values,
+            "identifiable": self.identifiable,
+            "warnings": self.warnings,
+            "solver": self.solver,
+            "status": self.status,
+            "message": self.message,
+            "success": self.success,
+            "iterations": self.iterations,
+            "final_loss": self.loss,
+            "rms_residual": self.rms,
+            "residual_variance": self.residual_variance,
+            "n_residuals": self.n_residuals,
+            "time_s": self.time_s,
+            "starts": self.starts,
+        })
+
+    def to_json(self, path: str | os.PathLike | None = None, overwrite: bool = False) -> str:
+        """The report as JSON text; written atomically to ``path`` if given."""
+        text = json.dumps(self.to_dict(), indent=2)
+        if path is not None:
+            write_text_atomic(path, text + "\n", overwrite)
+        return text
+
+    def save_scene(self, path, overwrite: bool = False, index: int = 0) -> None:
+        """Write the fitted scene as a TOML scene file (loadable as any scene)."""
+        from diffphong._scene_io import save_scene
+
+        save_scene(self.scenes[index], path, overwrite=overwrite)
+
+
+def write_text_atomic(path, text: str, overwrite: bool = False) -> None:
+    path = os.fspath(path)
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"{path} exists; pass --force (overwrite=True) to replace it")
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

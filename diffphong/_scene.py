@@ -32,9 +32,9 @@ def _f(x, shape=None) -> Array:
 class Camera(eqx.Module):
     """Pinhole camera (SPEC section 1). ``width`` and ``height`` are static."""
 
-    eye: Float[Array, 3]
-    target: Float[Array, 3]
-    up: Float[Array, 3]
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
     fov_y: Float[Array, ""]
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
@@ -169,8 +169,8 @@ class Lights(eqx.Module):
 class RenderOptions(eqx.Module):
     """Render switches (static) and the two colour values of ``[render]`` (leaves)."""
 
-    background: Float[Array, 3]
-    global_ambient: Float[Array, 3]
+    background: Float[Array, "3"]
+    global_ambient: Float[Array, "3"]
     model: str = eqx.field(static=True, default="phong")
     clamp: bool = eqx.field(static=True, default=True)
     shadows: bool = eqx.field(static=True, default=False)

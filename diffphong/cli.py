@@ -1,0 +1,289 @@
+"""The ``diffphong`` command: render, fit, synth, demo, bench."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+PROG = "diffphong"
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def _check_outputs(paths, force: bool) -> None:
+    for p in paths:
+        if p is not None and os.path.exists(p) and not force:
+            raise CLIError(f"{p} exists; pass --force to overwrite it")
+
+
+def _positive_int(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be an integer") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be >= 1")
+        return v
+
+    return parse
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be a number") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be > 0")
+        return v
+
+    return parse
+
+
+# ---------------------------------------------------------------------------- render
+def _add_render(sub):
+    p = sub.add_parser("render", help="render a scene file to an image",
+                       description="Render SCENE.toml to OUT (.exr: linear float; .png, "
+                       ".jpg, .tif: sRGB-encoded).")
+    p.add_argument("scene", metavar="SCENE.toml")
+    p.add_argument("-o", "--output", required=True, metavar="OUT")
+    p.add_argument("--samples", type=_positive_int("--samples"),
+                   help="s x s supersampling (overrides [render] samples)")
+    p.add_argument("--shadows", action="store_true", help="turn hard shadows on")
+    p.add_argument("--model", choices=("phong", "blinn-phong"), help="reflection model")
+    p.add_argument("--bits", type=int, choices=(8, 16), help="bit depth of PNG/TIFF output")
+    p.add_argument("--half", action="store_true", help="write EXR as half floats")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p.set_defaults(func=_cmd_render)
+
+
+def _cmd_render(args) -> int:
+    from ._image_io import SUPPORTED_EXTENSIONS, save_image
+    from ._render import render
+    from ._scene_io import dumps_scene, load_scene
+
+    ext = os.path.splitext(args.output)[1].lower()
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise CLIError(f"-o {args.output}: unsupported extension {ext or '(none)'!r} "
+                       f"(supported: {', '.join(sorted(SUPPORTED_EXTENSIONS))})")
+    _check_outputs([args.output], args.force)
+    scene = load_scene(args.scene)
+    changes = {}
+    if args.samples:
+        changes["samples"] = args.samples
+    if args.shadows:
+        changes["shadows"] = True
+    if args.model:
+        changes["model"] = args.model
+    if changes:
+        scene = scene.replace_options(**changes)
+    t0 = time.perf_counter()
+    image = render(scene)
+    image.block_until_ready()
+    dt = time.perf_counter() - t0
+    o = scene.options
+    settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "
+                f"ambient_attenuation={o.ambient_attenuation}")
+    save_image(args.output, image, bits=args.bits, half=args.half, overwrite=args.force,
+               metadata={"scene": dumps_scene(scene), "render": settings,
+                         "source": os.path.abspath(args.scene)})
+    h, w = image.shape[:2]
+    print(f"wrote {args.output} ({w}x{h}, {settings}; {dt:.2f} s incl. compilation)")
+    return 0
+
+
+# ---------------------------------------------------------------------------- fit
+def _add_fit(sub):
+    p = sub.add_parser(
+        "fit", help="fit scene parameters to target image(s)",
+        description="Recover the parameters named by --free from TARGET, starting from the "
+        "scene INIT.toml. Several images with shared parameters: repeat --target T "
+        "--scene S pairs (a positional TARGET pairs with the first --scene).")
+    p.add_argument("target", nargs="?", metavar="TARGET_IMAGE")
+    p.add_argument("--target", dest="targets", action="append", default=[],
+                   metavar="T", help="another target image (pairs with the next --scene)")
+    p.add_argument("--scene", dest="scenes", action="append", default=[], required=True,
+                   metavar="INIT.toml", help="initial scene (one per target)")
+    p.add_argument("--free", required=True, metavar="NAMES",
+                   help="comma-separated parameter names or prefixes, e.g. "
+                   "materials.red.kd,lights.0.position")
+    p.add_argument("-o", "--output", required=True, metavar="FIT.toml",
+                   help="the initial scene with the fitted values")
+    p.add_argument("--report", metavar="REPORT.json")
+    p.add_argument("--plot", metavar="FIT.png", help="target, fit and residual side by side")
+    p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
+    p.add_argument("--starts", type=_positive_int("--starts"), default=1,
+                   help="number of starts (the first is the initial scene; others random "
+                   "within bounds)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    p.add_argument("--mask", metavar="M.png", help="pixels to fit (white) and ignore (black)")
+    p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"))
+    p.add_argument("--sigma", type=_positive_float("--sigma"),
+                   help="known Gaussian noise standard deviation")
+    p.add_argument("--saturation-aware", action="store_true",
+                   help="treat pixels at the clip value as censored (render unclamped)")
+    p.add_argument("--space", default="linear", choices=("linear", "srgb"),
+                   help="compare linear values or sRGB-encoded values")
+    p.add_argument("--nan", default="error", choices=("error", "mask"),
+                   help="what to do with NaN/inf target pixels")
+    p.add_argument("--max-steps", type=_positive_int("--max-steps"))
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.set_defaults(func=_cmd_fit)
+
+
+def _cmd_fit(args) -> int:
+    import numpy as np
+
+    import fitting
+
+    from ._image_io import load_image
+    from ._render import render
+    from ._scene_io import load_scene
+
+    targets = ([args.target] if args.target else []) + args.targets
+    if not targets:
+        raise CLIError("no target image: give TARGET_IMAGE or --target T")
+    if len(targets) != len(args.scenes):
+        raise CLIError(f"{len(targets)} target image(s) but {len(args.scenes)} --scene "
+                       f"file(s): give one --scene per target")
+    _check_outputs([args.output, args.report, args.plot], args.force)
+    images = [load_image(t) for t in targets]
+    scenes = [load_scene(s) for s in args.scenes]
+    opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
+                noise=args.noise, sigma=args.sigma, saturation_aware=args.saturation_aware,
+                space=args.space, nan_policy=args.nan, max_steps=args.max_steps)
+    if args.sigma is not None:
+        opts["scale_covariance"] = False
+    print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
+          file=sys.stderr)
+    if len(images) == 1:
+        result = fitting.fit(images[0], scenes[0], args.free, **opts)
+    else:
+        result = fitting.fit_multi(images, scenes, args.free, **opts)
+    print(result.table())
+    print(f"status: {result.status} ({result.message}); iterations {result.iterations}; "
+          f"final loss {result.loss:.6g}; RMS residual {result.rms:.4g}; "
+          f"{result.time_s:.2f} s")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    result.save_scene(args.output, overwrite=args.force)
+    written = [args.output]
+    if args.report:
+        result.to_json(args.report, overwrite=args.force)
+        written.append(args.report)
+    if args.plot:
+        from fitting._plot import plot_fit
+
+        fitted = np.asarray(render(result.scene))
+        plot_fit(images[0], fitted, args.plot, title=f"{args.free} ({args.solver})")
+        written.append(args.plot)
+    print(f"wrote {', '.join(written)}")
+    return 0 if result.success else 1
+
+
+# ---------------------------------------------------------------------------- synth
+def _add_synth(sub):
+    from data_synth._cli import add_arguments
+
+    p = sub.add_parser("synth", help="write a synthetic dataset",
+                       description="Render a reproducible synthetic dataset with ground "
+                       "truth and sensor noise.")
+    add_arguments(p)
+    p.set_defaults(func=_cmd_synth)
+
+
+def _cmd_synth(args) -> int:
+    from data_synth._cli import run
+
+    return run(args)
+
+
+# ---------------------------------------------------------------------------- demo
+def _add_demo(sub):
+    p = sub.add_parser("demo", help="the main job: recover 13 parameters from a noisy image",
+                       description="Render a noisy target, fit ka, kd, ks (RGB), alpha and "
+                       "the light position from a perturbed start, print true / initial / "
+                       "fitted +- std. error and write target, fit and residual images.")
+    p.add_argument("--out", default="demo_out", metavar="DIR")
+    p.add_argument("--size", type=_positive_int("--size"), default=96)
+    p.add_argument("--sigma", type=_positive_float("--sigma"), default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
+    p.add_argument("--force", action="store_true", help="overwrite earlier demo outputs")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args) -> int:
+    from ._demo import run_demo
+
+    return run_demo(args.out, size=args.size, sigma=args.sigma, seed=args.seed,
+                    force=args.force, solver=args.solver)
+
+
+# ---------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Differentiable Phong rendering "
+                                     "and material fitting.")
+    parser.add_argument("--x64", action="store_true", help="compute in float64")
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_render(sub)
+    _add_fit(sub)
+    _add_synth(sub)
+    _add_demo(sub)
+    try:
+        from benchmarks.suite import add_arguments as bench_args
+    except ImportError:
+        bench_args = None
+    if bench_args is not None:
+        p = sub.add_parser("bench", help="run the benchmark suite and write its report")
+        bench_args(p)
+        p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def _cmd_bench(args) -> int:
+    from benchmarks.suite import run
+
+    return run(args)
+
+
+def _version() -> str:
+    from . import __version__
+
+    return f"diffphong {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    from fitting import FitError
+
+    from ._image_io import ImageIOError
+    from ._scene_io import SceneError
+
+    try:
+        return int(args.func(args) or 0)
+    except (CLIError, SceneError, ImageIOError, FitError, FileExistsError) as exc:
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,172 @@
+"""The diffphong command line: outputs, refusal to overwrite, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import diffphong as dp
+from diffphong.cli import main
+
+SCENE = """
+[camera]
+eye = [0, 1.5, 5]
+target = [0, 0.5, 0]
+up = [0, 1, 0]
+fov_y = 45
+width = 24
+height = 20
+
+[materials.red]
+ka = 0.1
+kd = [0.7, 0.2, 0.2]
+ks = 0.5
+alpha = 32
+
+[[spheres]]
+center = [0, 0.5, 0]
+radius = 1.0
+material = "red"
+
+[[lights]]
+type = "point"
+position = [3, 4, 3]
+ambient = 0.1
+diffuse = 20
+specular = 20
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    p = tmp_path / "scene.toml"
+    p.write_text(SCENE)
+    return p
+
+
+def test_render_exr_matches_library_and_stores_scene(tmp_path, scene_file):
+    out = tmp_path / "out.exr"
+    assert main(["render", str(scene_file), "-o", str(out)]) == 0
+    img = dp.load_image(out)
+    expected = np.asarray(dp.render(dp.load_scene(scene_file)), dtype=np.float32)
+    np.testing.assert_array_equal(img, expected)
+    meta = dp.load_metadata(out)
+    # The header holds the scene as TOML text, which loads back to the same scene.
+    again = dp.loads_scene(meta["scene"])
+    assert float(again.materials.alpha[0]) == 32.0
+    assert "samples=1" in meta["render"]
+
+
+def test_render_flags_change_options(tmp_path, scene_file):
+    out = tmp_path / "out.png"
+    assert main(["render", str(scene_file), "-o", str(out), "--samples", "2",
+                 "--model", "blinn-phong"]) == 0
+    meta = dp.load_metadata(out)
+    assert "model=blinn-phong" in meta["render"] and "samples=2" in meta["render"]
+
+
+def test_render_refuses_to_overwrite(tmp_path, scene_file, capsys):
+    out = tmp_path / "out.png"
+    out.write_bytes(b"precious")
+    assert main(["render", str(scene_file), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "--force" in err
+    assert out.read_bytes() == b"precious"
+    assert main(["render", str(scene_file), "-o", str(out), "--force"]) == 0
+    assert dp.load_image(out).shape == (20, 24, 3)
+
+
+def test_render_bad_scene_is_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SCENE.replace("ka = 0.1", "ka = 1.5"))
+    assert main(["render", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "[materials.red] ka = 1.5" in err and "[0, 1]" in err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_render_bad_extension_and_missing_file(tmp_path, scene_file, capsys):
+    assert main(["render", str(scene_file), "-o", str(tmp_path / "x.bmpx")]) == 2
+    assert "unsupported extension" in capsys.readouterr().err
+    assert main(["render", str(tmp_path / "nope.toml"), "-o", str(tmp_path / "x.png")]) == 2
+    assert "nope.toml" in capsys.readouterr().err
+
+
+def test_bad_flag_values_are_rejected(scene_file, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["render", str(scene_file), "-o", "x.png", "--samples", "0"])
+    assert e.value.code == 2
+    assert "--samples '0': must be >= 1" in capsys.readouterr().err
+
+
+def test_fit_end_to_end(tmp_path, scene_file):
+    truth = dp.load_scene(scene_file)
+    target = tmp_path / "target.exr"
+    dp.save_image(target, dp.render(truth))
+    init = tmp_path / "init.toml"
+    init.write_text(SCENE.replace("kd = [0.7, 0.2, 0.2]", "kd = [0.5, 0.3, 0.1]"))
+    out, report, plot = tmp_path / "fit.toml", tmp_path / "r.json", tmp_path / "fit.png"
+    rc = main(["fit", str(target), "--scene", str(init), "--free", "materials.red.kd",
+               "-o", str(out), "--report", str(report), "--plot", str(plot)])
+    assert rc == 0
+    fitted = dp.load_scene(out)
+    np.testing.assert_allclose(np.asarray(fitted.materials.kd[0]), [0.7, 0.2, 0.2], rtol=1e-4)
+    rep = json.loads(report.read_text())
+    p = rep["parameters"]["materials.red.kd"]
+    assert p["initial"] == pytest.approx([0.5, 0.3, 0.1])
+    assert p["value"] == pytest.approx([0.7, 0.2, 0.2], rel=1e-4)
+    assert len(p["stderr"]) == 3
+    for key in ("status", "iterations", "final_loss", "time_s"):
+        assert key in rep
+    assert plot.stat().st_size > 0
+
+
+def test_fit_errors(tmp_path, scene_file, capsys):
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    out = tmp_path / "fit.toml"
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free",
+                 "materials.blue.kd", "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown parameter name 'materials.blue.kd'" in err and "materials.red.kd" in err
+    small = tmp_path / "small.exr"
+    dp.save_image(small, np.zeros((8, 8, 3), np.float32))
+    assert main(["fit", str(small), "--scene", str(scene_file), "--free", "materials.red.kd",
+                 "-o", str(out)]) == 2
+    assert "shape (8, 8, 3)" in capsys.readouterr().err
+    assert main(["fit", str(target), "--scene", str(scene_file), "--scene", str(scene_file),
+                 "--free", "materials.red.kd", "-o", str(out)]) == 2
+    assert "1 target image(s) but 2 --scene" in capsys.readouterr().err
+    out.write_text("mine")
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free",
+                 "materials.red.kd", "-o", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err and out.read_text() == "mine"
+
+
+def test_demo_runs_in_float32_subprocess(tmp_path):
+    """The main job, end to end, with the library's float32 default (no test conftest)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "diffphong.cli", "demo", "--size", "32", "--out",
+         str(tmp_path / "demo")],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "materials.red.alpha" in proc.stdout and "+-" in proc.stdout
+    for name in ("target.exr", "fit.exr", "residual.exr", "fit.png", "fit.toml",
+                 "report.json"):
+        assert (tmp_path / "demo" / name).exists()
+    assert dp.load_image(tmp_path / "demo" / "fit.exr").dtype == np.float32
+    # A second run refuses to overwrite the outputs.
+    again = subprocess.run(
+        [sys.executable, "-m", "diffphong.cli", "demo", "--size", "32", "--out",
+         str(tmp_path / "demo")],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert again.returncode == 2 and "--force" in again.stderr

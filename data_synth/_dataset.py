@@ -1,0 +1,383 @@
+"""Writing a synthetic dataset to disk, resumably and reproducibly.
+
+Layout of a dataset directory ``DIR`` with ``n`` samples (indices zero-padded to at least
+5 digits)::
+
+    DIR/manifest.json          written last: format, generator version, configuration,
+                               seed, n, the sample table and the SHA-256 of every file
+    DIR/config.toml            the full configuration (every default written out)
+    DIR/00000_clean.exr        the render, linear float32
+    DIR/00000_observed.png     after the sensor model: sRGB PNG (8/16 bit), or
+                               00000_observed.exr (linear float32) when noise.bits = 0
+    DIR/00000_scene.toml       the sampled scene, loadable with diffphong.load_scene
+    DIR/00000_noise.json       the sensor parameters and steps applied, the PRNG keys
+    ...
+
+While the dataset is being written, ``DIR/progress/`` holds ``header.json`` (generator
+version, configuration, seed, n) and one checksum record ``<index>.json`` per finished
+sample; it is removed once ``manifest.json`` is in place. Every file is written atomically
+(a temporary file in the same directory, then ``os.replace``).
+
+A run that stops part-way (Ctrl-C, a kill, a crash) resumes when started again with the
+same configuration, seed and n: samples whose record exists and whose files match the
+recorded checksums are kept, the others are written again. Rendering is deterministic and
+every chunk of samples is rendered whole, so a resumed dataset is bit-identical to one
+written in a single run (on the same platform and library versions). A complete dataset,
+or a partial one of another configuration, is never overwritten without ``force``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import secrets
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+import OpenImageIO as oiio
+from tqdm.auto import tqdm
+
+import diffphong
+from diffphong._image_io import save_image
+from diffphong._scene_io import dumps_scene
+
+from ._batch import pad_batch, render_stacked, stack_host
+from ._config import SynthConfig
+from ._errors import DatasetError, DatasetExistsError
+from ._noise import apply_noise
+from ._sampler import _check_seed, sample_host_scene, sample_keys
+
+FORMAT = "diffphong-synth-dataset"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+CONFIG_FILE = "config.toml"
+PROGRESS_DIR = "progress"
+HEADER = "header.json"
+ROLES = ("clean", "observed", "scene", "noise")
+
+_SAMPLE_FILE = re.compile(r"^\d+_(clean|observed|scene|noise)\.[a-z]+$")
+
+
+def is_temp_file(name: str) -> bool:
+    """Whether ``name`` is a temporary file of an atomic write (``.NAME.XXXX.tmp``...)."""
+    return name.startswith(".") and ".tmp" in name
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to a temporary file next to ``path``, then ``os.replace`` it."""
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_exr(path: str | os.PathLike, image, metadata: dict[str, str]) -> None:
+    """Write a linear float32 EXR atomically and reproducibly.
+
+    Like ``diffphong._image_io.save_image`` (same colour-space tag, ``diffphong:<key>``
+    metadata), except that the header gets no ``DateTime``: OpenImageIO stamps EXR files
+    with the current time unless told otherwise, and ``save_image`` offers no way to,
+    which would make identical renders give files with different checksums.
+    """
+    path = Path(path)
+    pixels = np.ascontiguousarray(image, dtype=np.float32)
+    if pixels.ndim != 3 or pixels.shape[2] != 3 or not np.isfinite(pixels).all():
+        raise DatasetError(f"{path}: expected a finite (H, W, 3) image, got {pixels.shape}")
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "float")
+    spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+    spec.attribute("DateTime", "")  # present but empty: OpenImageIO writes no time stamp
+    for key, value in metadata.items():
+        spec.attribute(f"diffphong:{key}", value)
+    tmp = path.parent / f".{path.stem}.{secrets.token_hex(4)}.tmp.exr"
+    try:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), spec):
+            raise DatasetError(f"{path}: cannot write: {oiio.geterror()}")
+        ok = out.write_image(pixels)
+        closed = out.close()
+        if not (ok and closed):
+            raise DatasetError(f"{path}: writing failed: {out.geterror() or oiio.geterror()}")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _json_bytes(obj) -> bytes:
+    return (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode()
+
+
+def index_digits(n: int) -> int:
+    """Digits of the zero-padded sample index: at least 5."""
+    return max(5, len(str(max(n - 1, 0))))
+
+
+def sample_files(i: int, n: int, config: SynthConfig) -> dict[str, str]:
+    """File names of sample ``i``: ``{"clean", "observed", "scene", "noise"}``."""
+    p = f"{i:0{index_digits(n)}d}"
+    return {
+        "clean": f"{p}_clean.exr",
+        "observed": f"{p}_observed{config.noise.observed_extension}",
+        "scene": f"{p}_scene.toml",
+        "noise": f"{p}_noise.json",
+    }
+
+
+def _header(config: SynthConfig, seed: int, n: int) -> dict:
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "generator": "diffphong",
+        "generator_version": diffphong.__version__,
+        "config": config.to_dict(),
+        "config_sha256": config.sha256,
+        "seed": seed,
+        "n": n,
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateResult:
+    """What :func:`generate_dataset` did: ``written`` new samples, ``skipped`` resumed ones."""
+
+    path: Path
+    n: int
+    written: int
+    skipped: int
+    seconds: float
+
+    @property
+    def images_per_second(self) -> float:
+        return self.written / self.seconds if self.seconds > 0 else float("inf")
+
+    def summary(self) -> str:
+        resumed = f", {self.skipped} kept from an earlier run" if self.skipped else ""
+        return (
+            f"synth: {self.n} samples in {self.path} ({self.written} written{resumed}) "
+            f"in {self.seconds:.1f} s, {self.images_per_second:.1f} images/s"
+        )
+
+
+def _clear(out: Path) -> None:
+    """Remove the files of a dataset (and nothing else) from ``out``."""
+    for entry in out.iterdir():
+        name = entry.name
+        if name == PROGRESS_DIR and entry.is_dir():
+            shutil.rmtree(entry)
+        elif entry.is_file() and (
+            name in (MANIFEST, CONFIG_FILE) or _SAMPLE_FILE.match(name) or is_temp_file(name)
+        ):
+            entry.unlink()
+
+
+def _remove_temp_files(out: Path) -> None:
+    for d in (out, out / PROGRESS_DIR):
+        if d.is_dir():
+            for entry in d.iterdir():
+                if entry.is_file() and is_temp_file(entry.name):
+                    entry.unlink(missing_ok=True)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _prepare(out: Path, header: dict, force: bool) -> bool:
+    """Make ``out`` ready; returns whether an earlier run of the same dataset is resumed."""
+    hint = "pass --force (force=True) to overwrite it, or choose another directory"
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    entries = [e for e in out.iterdir() if not is_temp_file(e.name)]
+    header_path = out / PROGRESS_DIR / HEADER
+    resume = False
+    if (out / MANIFEST).exists():
+        if not force:
+            raise DatasetExistsError(f"{out}: already holds a complete dataset; {hint}")
+        _clear(out)
+    elif header_path.exists():
+        old = _read_json(header_path)
+        if old == header and not force:
+            resume = True
+        elif not force:
+            what = "unreadable progress record"
+            if isinstance(old, dict):
+                keys = ("generator_version", "config", "seed", "n")
+                diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
+                what = f"a different {', '.join(diff)}"
+            raise DatasetExistsError(
+                f"{out}: holds a partial dataset with {what} (not resumable); {hint}"
+            )
+        else:
+            _clear(out)
+    elif entries:
+        if not force:
+            raise DatasetExistsError(
+                f"{out}: directory is not empty and holds no diffphong dataset; {hint}"
+            )
+        _clear(out)
+    _remove_temp_files(out)
+    if not resume:
+        (out / PROGRESS_DIR).mkdir(exist_ok=True)
+        atomic_write(header_path, _json_bytes(header))
+    return resume
+
+
+def _finished(out: Path, i: int, n: int) -> dict[str, str] | None:
+    """The checksum record of sample ``i`` if all its files are present and intact."""
+    record = _read_json(out / PROGRESS_DIR / f"{i:0{index_digits(n)}d}.json")
+    if not isinstance(record, dict) or not isinstance(record.get("files"), dict):
+        return None
+    files = record["files"]
+    for name, digest in files.items():
+        path = out / name
+        if not path.is_file() or sha256_file(path) != digest:
+            return None
+    return files
+
+
+def generate_dataset(
+    out: str | os.PathLike,
+    config: SynthConfig | None = None,
+    n: int = 100,
+    seed: int = 0,
+    *,
+    force: bool = False,
+    chunk: int = 64,
+    progress: bool = True,
+    on_sample: Callable[[int], None] | None = None,
+) -> GenerateResult:
+    """Write (or finish writing) the dataset of ``n`` samples of ``config`` with ``seed``.
+
+    Args:
+        out: The dataset directory (created if needed).
+        config: The :class:`SynthConfig` (default ``SynthConfig()``).
+        n: Number of samples (>= 1).
+        seed: Dataset seed in ``[0, 2**32)``; sample ``i`` depends only on ``seed`` and ``i``.
+        force: Overwrite an existing complete dataset or one of another configuration
+            (only the dataset's own files are removed).
+        chunk: Scenes rendered per batched call. Chunks start at multiples of
+            ``min(chunk, n)`` and are always rendered whole, also when resuming.
+        progress: Show a tqdm progress bar.
+        on_sample: Called with the index of each sample once its files and checksum record
+            are on disk (for progress reporting, or to interrupt a run in tests).
+
+    Raises:
+        DatasetExistsError: ``out`` holds a complete or different dataset (or other files)
+            and ``force`` is false.
+        ConfigError: Bad ``seed``, or spheres that cannot be placed.
+    """
+    config = SynthConfig() if config is None else config
+    if not isinstance(config, SynthConfig):
+        raise TypeError(f"config must be a SynthConfig, got {type(config).__name__}")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n = {n!r}: must be an integer >= 1")
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
+    seed = _check_seed(seed)
+    out = Path(out)
+    header = _header(config, seed, n)
+    start = time.perf_counter()
+    resume = _prepare(out, header, force)
+    atomic_write(out / CONFIG_FILE, config.dumps().encode())
+
+    records: dict[int, dict[str, str]] = {}
+    if resume:
+        for i in range(n):
+            files = _finished(out, i, n)
+            if files is not None:
+                records[i] = files
+    skipped = len(records)
+
+    keys = sample_keys(seed, range(n))
+    size = min(chunk, n)
+    bits = config.noise.bits or None
+    meta_base = {"generator": f"diffphong {diffphong.__version__}", "seed": str(seed)}
+    with tqdm(total=n, initial=skipped, unit="img", desc="synth", disable=not progress) as bar:
+        for c0 in range(0, n, size):
+            c1 = min(c0 + size, n)
+            if all(i in records for i in range(c0, c1)):
+                continue
+            scenes = [sample_host_scene(config, keys[i, 0]) for i in range(c0, c1)]
+            stacked = pad_batch(stack_host(scenes), size)
+            images = np.asarray(render_stacked(stacked))
+            for j, i in enumerate(range(c0, c1)):
+                if i in records:
+                    continue
+                records[i] = _write_sample(
+                    out, i, n, seed, config, scenes[j], images[j], keys[i], bits, meta_base
+                )
+                bar.update(1)
+                if on_sample is not None:
+                    on_sample(i)
+
+    files = {CONFIG_FILE: sha256_file(out / CONFIG_FILE)}
+    samples = []
+    for i in range(n):
+        files.update(records[i])
+        samples.append({"index": i, **sample_files(i, n, config)})
+    manifest = {
+        **header,
+        "jax_version": jax.__version__,
+        "platform": jax.default_backend(),
+        "observed_format": config.noise.observed_extension[1:],
+        "samples": samples,
+        "files": dict(sorted(files.items())),
+    }
+    atomic_write(out / MANIFEST, _json_bytes(manifest))
+    shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
+    seconds = time.perf_counter() - start
+    return GenerateResult(out, n, n - skipped, skipped, seconds)
+
+
+def _write_sample(out, i, n, seed, config, scene, clean, key, bits, meta_base) -> dict:
+    names = sample_files(i, n, config)
+    observed, record = apply_noise(clean, config.noise, key[1])
+    meta = {**meta_base, "sample": str(i)}
+    write_exr(out / names["clean"], clean, {**meta, "role": "clean"})
+    if bits:
+        save_image(
+            out / names["observed"],
+            observed,
+            bits=bits,
+            metadata={**meta, "role": "observed"},
+            overwrite=True,
+        )
+    else:
+        write_exr(out / names["observed"], observed, {**meta, "role": "observed"})
+    atomic_write(out / names["scene"], dumps_scene(scene).encode())
+    noise = {
+        "index": i,
+        "seed": seed,
+        "scene_key": [int(x) for x in key[0]],
+        "noise_key": [int(x) for x in key[1]],
+        **record,
+    }
+    atomic_write(out / names["noise"], _json_bytes(noise))
+    files = {name: sha256_file(out / name) for name in names.values()}
+    record_path = out / PROGRESS_DIR / f"{i:0{index_digits(n)}d}.json"
+    atomic_write(record_path, _json_bytes({"index": i, "files": files}))
+    return files

@@ -1,0 +1,138 @@
+"""Reading a synthetic dataset back: checksum verification, samples, stacked batches."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffphong._image_io import load_image
+from diffphong._scene import Scene
+from diffphong._scene_io import load_scene
+
+from ._batch import stack_scenes
+from ._config import SynthConfig
+from ._dataset import FORMAT, HEADER, MANIFEST, PROGRESS_DIR, sha256_file
+from ._errors import ConfigError, DatasetError
+
+
+class Sample(NamedTuple):
+    """One sample: ``observed`` and ``clean`` linear float32 ``(H, W, 3)``, its ``scene``."""
+
+    observed: np.ndarray
+    clean: np.ndarray
+    scene: Scene
+
+
+class Batch(NamedTuple):
+    """Stacked samples: images ``(n, H, W, 3)`` and one scene with a leading ``n`` axis."""
+
+    observed: jax.Array
+    clean: jax.Array
+    scene: Scene
+
+
+class Dataset:
+    """A dataset written by :func:`~data_synth.generate_dataset`.
+
+    ``Dataset(path)`` reads ``manifest.json`` and (unless ``verify=False``) checks the
+    SHA-256 of every file it lists, raising :class:`DatasetError` that names every missing
+    and every mismatched file. Iterating gives :class:`Sample` triples
+    ``(observed, clean, scene)`` in index order; ``ds[i]`` gives one; :meth:`load_batch`
+    stacks them for batch fitting. ``config``, ``seed`` and ``manifest`` describe how the
+    dataset was made; :meth:`noise` returns a sample's noise record.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, verify: bool = True):
+        self.path = Path(path)
+        manifest_path = self.path / MANIFEST
+        if not self.path.is_dir():
+            raise DatasetError(f"{self.path}: no such dataset directory")
+        if not manifest_path.is_file():
+            if (self.path / PROGRESS_DIR / HEADER).is_file():
+                raise DatasetError(
+                    f"{self.path}: incomplete dataset (no {MANIFEST}; its generation was "
+                    "interrupted); run the same `diffphong synth` command again to resume it"
+                )
+            raise DatasetError(f"{self.path}: no {MANIFEST}; not a diffphong synthetic dataset")
+        try:
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{manifest_path}: unreadable manifest: {exc}") from None
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            raise DatasetError(f"{manifest_path}: not a {FORMAT} manifest")
+        try:
+            self.config = SynthConfig.from_dict(manifest["config"])
+            self._samples = list(manifest["samples"])
+            self._files = dict(manifest["files"])
+        except (KeyError, TypeError, ConfigError) as exc:
+            raise DatasetError(f"{manifest_path}: malformed manifest: {exc}") from None
+        self.manifest = manifest
+        self.seed = int(manifest["seed"])
+        if verify:
+            self.verify()
+
+    def verify(self) -> None:
+        """Check every file of the manifest; raise :class:`DatasetError` naming the bad ones."""
+        missing, mismatched = [], []
+        for name, digest in self._files.items():
+            path = self.path / name
+            if not path.is_file():
+                missing.append(name)
+            elif sha256_file(path) != digest:
+                mismatched.append(name)
+        if missing or mismatched:
+            parts = []
+            if missing:
+                parts.append(f"missing: {', '.join(missing)}")
+            if mismatched:
+                parts.append(f"checksum mismatch: {', '.join(mismatched)}")
+            raise DatasetError(
+                f"{self.path}: {len(missing) + len(mismatched)} of {len(self._files)} files "
+                f"failed verification; {'; '.join(parts)}"
+            )
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+    def _entry(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range for a dataset of {len(self)}")
+        return self._samples[i]
+
+    def files(self, i: int) -> dict[str, Path]:
+        """Paths of sample ``i``'s files: ``{"clean", "observed", "scene", "noise"}``."""
+        e = self._entry(i)
+        return {role: self.path / e[role] for role in ("clean", "observed", "scene", "noise")}
+
+    def __getitem__(self, i: int) -> Sample:
+        f = self.files(i)
+        return Sample(load_image(f["observed"]), load_image(f["clean"]), load_scene(f["scene"]))
+
+    def __iter__(self) -> Iterator[Sample]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def noise(self, i: int) -> dict:
+        """The noise record of sample ``i`` (sensor parameters, steps applied, PRNG keys)."""
+        return json.loads(self.files(i)["noise"].read_text(encoding="utf-8"))
+
+    def load_batch(self, indices: Sequence[int] | None = None) -> Batch:
+        """Samples ``indices`` (default: all) stacked: images ``(n, H, W, 3)`` float32 and
+        one scene whose leaves have a leading ``n`` axis (for ``eqx.filter_vmap``)."""
+        indices = range(len(self)) if indices is None else list(indices)
+        samples = [self[i] for i in indices]
+        if not samples:
+            raise ValueError("load_batch: no samples selected")
+        observed = jnp.asarray(np.stack([s.observed for s in samples]))
+        clean = jnp.asarray(np.stack([s.clean for s in samples]))
+        return Batch(observed, clean, stack_scenes([s.scene for s in samples]))
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, n={len(self)}, seed={self.seed})"

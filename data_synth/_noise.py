@@ -1,0 +1,155 @@
+"""The sensor model applied to a clean (linear) render to make the observed image.
+
+The steps, in order, each optional:
+
+1. **exposure**: ``x * exposure``;
+2. **shot noise** at photon scale ``k`` (``photons``): ``Poisson(k x) / k``, so that the
+   mean is ``x`` and the variance ``x / k``;
+3. **read noise**: ``+ Normal(0, read_sigma^2)``;
+4. **clipping** to ``[0, 1]`` (saturation);
+5. **quantisation**: sRGB encoding (colour-science) and rounding to ``bits`` = 8 or 16 bit
+   code values, decoded back to linear; the observed image is then stored as a PNG that
+   holds exactly these codes. Quantising always clips (as any integer image does).
+
+The random draws come from a NumPy ``PCG64`` generator seeded with the data of a JAX PRNG
+key, so a given key gives the same noise on every platform and in both float modes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from typing import Any
+
+import jax
+import numpy as np
+
+from diffphong._colour import srgb_decode, srgb_encode
+
+from ._errors import ConfigError
+
+NOISE_KEYS = ("exposure", "photons", "read_sigma", "clip", "bits")
+
+
+def _number(section: str, key: str, value: Any, *, minimum: float = 0.0) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ConfigError(f"{section}.{key} = {value!r}: must be a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(f"{section}.{key} = {value!r}: must be finite")
+    if x < minimum:
+        raise ConfigError(f"{section}.{key} = {value!r}: must be >= {minimum:g}")
+    return x
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorModel:
+    """Sensor/noise parameters (the ``[noise]`` table of a synthesis configuration).
+
+    Attributes:
+        exposure: Multiplies the clean image first (default 1, >= 0).
+        photons: Photon scale ``k`` of the Poisson shot noise, ``Poisson(k x) / k``; 0 turns
+            shot noise off (default 1000, >= 0).
+        read_sigma: Standard deviation of the additive Gaussian read noise, linear units
+            (default 0.002, >= 0).
+        clip: Clip to ``[0, 1]`` (default true).
+        bits: 8 or 16: sRGB-encode and quantise, observed images are PNG; 0: keep floats,
+            observed images are EXR (default 8).
+
+    ``SensorModel(photons=0, read_sigma=0, bits=0)`` only clips.
+    """
+
+    exposure: float = 1.0
+    photons: float = 1000.0
+    read_sigma: float = 0.002
+    clip: bool = True
+    bits: int = 8
+
+    def __post_init__(self):
+        s = "noise"
+        object.__setattr__(self, "exposure", _number(s, "exposure", self.exposure))
+        object.__setattr__(self, "photons", _number(s, "photons", self.photons))
+        object.__setattr__(self, "read_sigma", _number(s, "read_sigma", self.read_sigma))
+        if not isinstance(self.clip, bool):
+            raise ConfigError(f"{s}.clip = {self.clip!r}: must be true or false")
+        if isinstance(self.bits, bool) or self.bits not in (0, 8, 16):
+            raise ConfigError(f"{s}.bits = {self.bits!r}: must be 0 (float EXR), 8 or 16 (PNG)")
+        object.__setattr__(self, "bits", int(self.bits))
+
+    @property
+    def observed_extension(self) -> str:
+        """``".png"`` when quantising, else ``".exr"``."""
+        return ".png" if self.bits else ".exr"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SensorModel:
+        unknown = sorted(set(data) - set(NOISE_KEYS))
+        if unknown:
+            bad = unknown[0]
+            raise ConfigError(
+                f"noise.{bad} = {data[bad]!r}: unknown key (valid: {', '.join(NOISE_KEYS)})"
+            )
+        return cls(**data)
+
+
+def host_rng(key) -> np.random.Generator:
+    """A NumPy generator seeded with the data of a JAX PRNG key (typed or raw ``uint32``).
+
+    An integer is taken as the seed of ``jax.random.key``; an existing
+    ``np.random.Generator`` is returned as is.
+    """
+    if isinstance(key, np.random.Generator):
+        return key
+    if isinstance(key, numbers.Integral) and not isinstance(key, bool):
+        key = jax.random.key(int(key))
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    data = np.asarray(key)
+    if data.dtype.kind not in "ui" or data.ndim != 1:
+        raise TypeError(f"expected a JAX PRNG key or its uint32 key data, got {key!r}")
+    return np.random.default_rng(data.astype(np.uint64).tolist())
+
+
+def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
+    """Apply ``sensor`` to a linear image; returns ``(observed float32, record)``.
+
+    Args:
+        image: ``(H, W, 3)`` linear RGB (any array; computed in float64).
+        sensor: The :class:`SensorModel`.
+        key: A JAX PRNG key (or its ``uint32`` data, or a ``np.random.Generator``) that
+            seeds every random draw.
+
+    Returns:
+        The observed image (float32, linear) and a JSON-able record of what was applied:
+        the sensor parameters, ``steps`` (the steps applied, in order) and the fractions of
+        channel values clipped low and high.
+    """
+    rng = host_rng(key)
+    x = np.asarray(image, dtype=np.float64)
+    steps = []
+    if sensor.exposure != 1.0:
+        x = x * sensor.exposure
+        steps.append("exposure")
+    if sensor.photons > 0:
+        k = sensor.photons
+        x = rng.poisson(k * np.maximum(x, 0.0)).astype(np.float64) / k
+        steps.append("shot")
+    if sensor.read_sigma > 0:
+        x = x + rng.normal(0.0, sensor.read_sigma, size=x.shape)
+        steps.append("read")
+    low = float(np.mean(x < 0.0)) if x.size else 0.0
+    high = float(np.mean(x > 1.0)) if x.size else 0.0
+    if sensor.clip or sensor.bits:
+        x = np.clip(x, 0.0, 1.0)
+        steps.append("clip")
+    if sensor.bits:
+        top = (1 << sensor.bits) - 1
+        codes = np.rint(np.clip(srgb_encode(x), 0.0, 1.0) * top)
+        x = srgb_decode(codes / top)
+        steps.append(f"quantise{sensor.bits}")
+    record = {**sensor.to_dict(), "steps": steps, "clipped_low": low, "clipped_high": high}
+    return x.astype(np.float32), record

@@ -1,0 +1,521 @@
+"""Synthetic datasets: configuration, sampler, sensor model, batch rendering, dataset I/O."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_synth as ds
+import diffphong as dp
+from data_synth import _cli
+from diffphong._colour import rgb_to_hsv, srgb_encode
+from diffphong._image_io import load_image, save_image
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: Tiny images, two spheres, mild noise, PNG observations; every dataset test uses it (and
+#: CHUNK) so that one compiled batch renderer serves them all.
+TINY = ds.SynthConfig(
+    image=ds.ImageConfig(width=24, height=16),
+    spheres=ds.SpheresConfig(count=2),
+    noise=ds.SensorModel(photons=500.0, read_sigma=0.01, bits=8),
+)
+CHUNK = 3
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): sha(p) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def generate(out, n=5, seed=0, config=TINY, **kw):
+    return ds.generate_dataset(out, config, n=n, seed=seed, chunk=CHUNK, progress=False, **kw)
+
+
+def leaves_equal(a, b) -> bool:
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    same_structure = jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    return same_structure and all(np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+# --------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[spheres]\ncolour = 1", "spheres.colour = 1: unknown key"),
+        ("[materials]\nks = [0.8, 0.2]", "materials.ks = [0.8, 0.2]: empty range (lo > hi)"),
+        ("[spheres]\nradius = [0.5, 0.1]", "spheres.radius = [0.5, 0.1]: empty range"),
+        ("[noise]\nread_sigma = -0.1", "noise.read_sigma = -0.1: must be >= 0"),
+        ("[noise]\nphotons = -5", "noise.photons = -5: must be >= 0"),
+        ("[noise]\nexposure = -1", "noise.exposure = -1: must be >= 0"),
+        ("[noise]\nbits = 12", "noise.bits = 12: must be 0"),
+        ("[noise]\ngain = 2", "noise.gain = 2: unknown key"),
+        ("[bogus]\nx = 1", "bogus = "),
+        ("[materials]\nhue = [0.2, 1.5]", "materials.hue = [0.2, 1.5]: must lie at or below 1"),
+        ("[image]\nwidth = 0", "image.width = 0: must be >= 1"),
+        ('[[lights]]\nkind = "laser"\nintensity = 1', 'lights[0].kind = "laser"'),
+        (
+            '[[lights]]\nkind = "ambient"\nintensity = 0.1\n'
+            '[[lights]]\nkind = "point"\nintensity = 1\ndirection = [0, -1, 0]',
+            "lights[1].direction = [0, -1, 0]: unknown key",
+        ),
+        (
+            '[[lights]]\nkind = "spot"\nintensity = [1, 2]\ncutoff = [40, 30]',
+            "lights[0].cutoff = [40, 30]: empty range (lo > hi)",
+        ),
+        (
+            '[[lights]]\nkind = "point"\nintensity = 1\nposition_min = [0, 5, 0]\n'
+            "position_max = [1, 4, 1]",
+            "empty range in y",
+        ),
+        ('[[lights]]\nkind = "point"', "lights[0].intensity: missing"),
+        ("[spheres\n", "not valid TOML"),
+    ],
+)
+def test_bad_configuration_is_named(text, message):
+    with pytest.raises(ds.ConfigError) as info:
+        ds.loads_config(text, source="c.toml")
+    assert message in str(info.value)
+    assert str(info.value).startswith("c.toml: ")
+
+
+def test_config_file_errors_name_the_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[noise]\nread_sigma = -2\n")
+    with pytest.raises(ds.ConfigError, match=r"bad\.toml: noise\.read_sigma = -2"):
+        ds.load_config(path)
+    with pytest.raises(ds.ConfigError, match="cannot read"):
+        ds.load_config(tmp_path / "missing.toml")
+    with pytest.raises(ds.ConfigError, match="noise.read_sigma"):
+        ds.SensorModel(read_sigma=-1.0)
+    with pytest.raises(ds.ConfigError, match="must be >= 0"):
+        ds.SensorModel(photons=-1.0)
+
+
+def test_config_defaults_round_trip_and_example_file():
+    assert ds.load_config(None) == ds.SynthConfig()
+    for config in (ds.SynthConfig(), TINY):
+        again = ds.loads_config(config.dumps())
+        assert again == config and again.sha256 == config.sha256
+    example = ds.load_config(REPO / "examples" / "synth.toml")
+    assert {light.kind for light in example.lights} == {"point", "directional", "spot", "ambient"}
+    assert ds.loads_config(example.dumps()) == example
+    assert ds.SynthConfig().sha256 != TINY.sha256
+
+
+# --------------------------------------------------------------------------------------
+# Sampler
+# --------------------------------------------------------------------------------------
+
+RANGES = ds.loads_config(
+    """
+[image]
+width = 16
+height = 16
+[camera]
+eye = [0, 2, 6]
+eye_jitter = [0.4, 0.2, 0.3]
+target_jitter = 0.1
+[spheres]
+count = 4
+radius = [0.2, 0.6]
+x = [-2, 2]
+z = [-2, 1]
+lift = [0, 0.3]
+min_gap = 0.05
+[plane]
+height = 0.1
+[materials]
+ka = [0.02, 0.1]
+ks = [0.2, 0.6]
+alpha = [5, 50]
+hue = [0.1, 0.4]
+saturation = [0.5, 0.9]
+value = [0.3, 0.8]
+[[lights]]
+kind = "point"
+position_min = [-1, 3, 2]
+position_max = [1, 4, 3]
+intensity = [5, 10]
+ambient = [0, 0.1]
+[[lights]]
+kind = "directional"
+direction = [0, -1, -1]
+cone = 15
+intensity = [0.2, 0.5]
+[[lights]]
+kind = "spot"
+position_min = [0, 5, 0]
+position_max = [0, 5, 0]
+aim = [0, 0, 0]
+cone = 5
+cutoff = [20, 30]
+exponent = [1, 2]
+smooth = 5
+intensity = [10, 20]
+[[lights]]
+kind = "ambient"
+intensity = [0.01, 0.02]
+"""
+)
+
+
+def _within(x, lo, hi, tol=1e-6) -> bool:
+    x, lo, hi = np.asarray(x), np.asarray(lo), np.asarray(hi)
+    return bool(np.all(x >= lo - tol) and np.all(x <= hi + tol))
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return math.degrees(math.acos(np.clip(c, -1.0, 1.0)))
+
+
+def test_sampled_scenes_respect_ranges_and_never_intersect():
+    cfg = RANGES
+    scenes = ds.sample_scenes(cfg, seed=3, n=200)
+    sc, mp, h = cfg.spheres, cfg.materials, cfg.plane.height
+    gaps, lows = [], []
+    for s in scenes:
+        c = np.asarray(s.spheres.center, np.float64)
+        r = np.asarray(s.spheres.radius, np.float64)
+        assert c.shape == (4, 3) and s.materials.names == ("m0", "m1", "m2", "m3", "floor")
+        assert _within(r, *sc.radius) and _within(c[:, 0], *sc.x) and _within(c[:, 2], *sc.z)
+        # Resting on or above the floor y = h, never cutting it: exact, no tolerance.
+        assert np.all(c[:, 1] - r >= h)
+        assert np.all(c[:, 1] - r - h <= sc.lift[1] + 1e-6)
+        lows.append(np.min(c[:, 1] - r - h))
+        for i in range(4):
+            for j in range(i):
+                gap = np.linalg.norm(c[i] - c[j]) - r[i] - r[j]
+                assert gap >= sc.min_gap
+                gaps.append(gap)
+        np.testing.assert_array_equal(np.asarray(s.planes.equation[0]), [0, 1, 0, np.float32(-h)])
+        m = s.materials
+        ka, ks = np.asarray(m.ka)[:4], np.asarray(m.ks)[:4]
+        assert _within(ka, *mp.ka) and _within(ks, *mp.ks)
+        assert np.all(ka == ka[:, :1]) and np.all(ks == ks[:, :1])  # grey
+        assert _within(np.asarray(m.alpha)[:4], *mp.alpha, tol=1e-4)
+        hsv = rgb_to_hsv(np.asarray(m.kd, np.float64)[:4])
+        assert _within(hsv[:, 0], *mp.hue, tol=1e-5)
+        assert _within(hsv[:, 1], *mp.saturation, tol=1e-5)
+        assert _within(hsv[:, 2], *mp.value, tol=1e-5)
+        eye = np.asarray(s.camera.eye)
+        jitter = np.array(cfg.camera.eye_jitter)
+        assert _within(eye - np.asarray(cfg.camera.eye), -jitter, jitter)
+        assert s.lights.kind == ("point", "directional", "spot", "ambient")
+        L = jax.tree_util.tree_map(np.asarray, s.lights)
+        assert _within(L.position[0], [-1, 3, 2], [1, 4, 3])
+        assert _within(L.diffuse[0], 5, 10) and _within(L.ambient[0], 0, 0.1)
+        np.testing.assert_array_equal(L.diffuse[0], L.specular[0])
+        assert _angle_deg(L.direction[1], [0, -1, -1]) <= 15 + 1e-3
+        assert _within(L.diffuse[1], 0.2, 0.5)
+        assert _angle_deg(L.direction[2], [0, -5, 0]) <= 5 + 1e-3
+        assert _within(L.cutoff[2], 20, 30) and _within(L.exponent[2], 1, 2)
+        assert L.smooth[2] == 5
+        assert _within(L.ambient[3], 0.01, 0.02) and np.all(L.diffuse[3] == 0)
+    # The priors are really explored, not just respected.
+    assert min(lows) < 0.02 and max(lows) > 0.1
+    assert min(gaps) < 0.3
+
+
+def test_sample_depends_only_on_seed_and_index():
+    a = ds.sample_scenes(TINY, seed=7, n=6)
+    b = ds.sample_scenes(TINY, seed=7, indices=[4, 1])
+    assert leaves_equal(a[4], b[0]) and leaves_equal(a[1], b[1])
+    c = ds.sample_scenes(TINY, seed=8, n=2)
+    assert not np.array_equal(a[0].spheres.center, c[0].spheres.center)
+    assert not np.array_equal(a[0].spheres.center, a[1].spheres.center)
+    key = jax.random.fold_in(jax.random.key(7), 4)
+    assert leaves_equal(ds.sample_scene(TINY, jax.random.fold_in(key, 0)), a[4])
+    with pytest.raises(ds.ConfigError, match="seed"):
+        ds.sample_scenes(TINY, seed=-1, n=1)
+
+
+def test_impossible_layout_is_a_config_error():
+    cfg = TINY.replace(spheres=ds.SpheresConfig(count=5, radius=1.0, x=[0, 0.5], z=[0, 0.5]))
+    with pytest.raises(ds.ConfigError, match="could not place 5 spheres"):
+        ds.sample_scenes(cfg, seed=0, n=1)
+
+
+# --------------------------------------------------------------------------------------
+# Sensor model
+# --------------------------------------------------------------------------------------
+
+N_PIX = 200 * 200 * 3
+
+
+def test_gaussian_read_noise_statistics():
+    x, sigma = 0.5, 0.05
+    img = np.full((200, 200, 3), x)
+    sensor = ds.SensorModel(photons=0, read_sigma=sigma, clip=False, bits=0)
+    obs, record = ds.apply_noise(img, sensor, jax.random.key(0))
+    assert obs.dtype == np.float32 and obs.shape == img.shape
+    assert record["steps"] == ["read"]
+    v = obs.astype(np.float64).ravel()
+    n = v.size
+    # Mean: standard error sigma / sqrt(n). Variance: se(s^2) = sigma^2 sqrt(2 / (n - 1)).
+    assert abs(v.mean() - x) < 5 * sigma / math.sqrt(n)
+    assert abs(v.var(ddof=1) - sigma**2) < 5 * sigma**2 * math.sqrt(2 / (n - 1))
+
+
+def test_poisson_shot_noise_statistics():
+    x, k = 0.3, 200.0
+    img = np.full((200, 200, 3), x)
+    sensor = ds.SensorModel(photons=k, read_sigma=0, clip=False, bits=0)
+    obs, record = ds.apply_noise(img, sensor, jax.random.key(1))
+    assert record["steps"] == ["shot"]
+    v = obs.astype(np.float64).ravel()
+    n = v.size
+    # observed = N / k with N ~ Poisson(lam), lam = k x: mean x, variance x / k.
+    lam = k * x
+    mu2 = lam / k**2
+    mu4 = (lam + 3 * lam**2) / k**4  # fourth central moment of Poisson, scaled
+    se_var = math.sqrt((mu4 - mu2**2 * (n - 3) / (n - 1)) / n)
+    assert abs(v.mean() - x) < 5 * math.sqrt(mu2 / n)
+    assert abs(v.var(ddof=1) - x / k) < 5 * se_var
+    # Counts are integers: every value is a multiple of 1 / k.
+    np.testing.assert_allclose(v * k, np.rint(v * k), atol=1e-3)
+
+
+def test_noise_is_seeded_exposure_clips_and_quantises(tmp_path):
+    img = np.random.default_rng(0).uniform(0, 1, (8, 8, 3))
+    sensor = ds.SensorModel(exposure=1.5, photons=100, read_sigma=0.02, bits=8)
+    a, rec = ds.apply_noise(img, sensor, jax.random.key(5))
+    b, _ = ds.apply_noise(img, sensor, jax.random.key(5))
+    c, _ = ds.apply_noise(img, sensor, jax.random.key(6))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert rec["steps"] == ["exposure", "shot", "read", "clip", "quantise8"]
+    assert rec["clipped_high"] > 0.2  # exposure 1.5 saturates a third of the values
+    assert a.min() >= 0 and a.max() <= 1
+    codes = srgb_encode(a.astype(np.float64)) * 255
+    np.testing.assert_allclose(codes, np.rint(codes), atol=1e-3)
+    save_image(tmp_path / "o.png", a)  # the PNG holds exactly these codes
+    np.testing.assert_allclose(load_image(tmp_path / "o.png"), a, rtol=0, atol=1e-6)
+    plain, rec = ds.apply_noise(img, ds.SensorModel(photons=0, read_sigma=0, bits=0), 0)
+    assert rec["steps"] == ["clip"]
+    np.testing.assert_array_equal(plain, img.astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------
+# Batch rendering
+# --------------------------------------------------------------------------------------
+
+
+def test_render_batch_matches_single_renders():
+    scenes = [s.astype(jnp.float32) for s in ds.sample_scenes(TINY, seed=2, n=5)]
+    batch = ds.render_batch(scenes, chunk=CHUNK)
+    assert batch.shape == (5, 16, 24, 3)
+    for s, img in zip(scenes, batch):
+        np.testing.assert_allclose(img, np.asarray(dp.render(s)), rtol=0, atol=1e-5)
+    stacked = ds.stack_scenes(scenes)
+    assert stacked.spheres.center.shape == (5, 2, 3)
+    np.testing.assert_array_equal(ds.render_batch(stacked, chunk=CHUNK), batch)
+    assert leaves_equal(ds.index_scene(stacked, 3), scenes[3])
+    other = ds.sample_scenes(TINY.replace(spheres=ds.SpheresConfig(count=3)), seed=2, n=1)
+    with pytest.raises(ValueError, match="scene 1 has a different structure"):
+        ds.stack_scenes([scenes[0], other[0]])
+
+
+# --------------------------------------------------------------------------------------
+# Dataset on disk
+# --------------------------------------------------------------------------------------
+
+
+def test_same_seed_gives_bit_identical_datasets(tmp_path):
+    r1 = generate(tmp_path / "a", n=5, seed=11)
+    generate(tmp_path / "b", n=5, seed=11)
+    a, b = tree_hashes(tmp_path / "a"), tree_hashes(tmp_path / "b")
+    assert a == b
+    names = {f"0000{i}_{r}" for i in range(5) for r in ("clean.exr", "observed.png")}
+    names |= {f"0000{i}_{r}" for i in range(5) for r in ("scene.toml", "noise.json")}
+    assert set(a) == names | {"manifest.json", "config.toml"}
+    assert (r1.n, r1.written, r1.skipped) == (5, 5, 0)
+    assert "5 samples" in r1.summary() and "images/s" in r1.summary()
+    c = tree_hashes(generate(tmp_path / "c", n=5, seed=12).path)
+    for i in range(5):
+        for role in ("clean.exr", "observed.png", "scene.toml"):
+            assert a[f"0000{i}_{role}"] != c[f"0000{i}_{role}"]
+
+
+def test_manifest_and_loader(tmp_path):
+    out = generate(tmp_path / "d", n=4, seed=3).path
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["generator_version"] == dp.__version__
+    assert manifest["seed"] == 3 and manifest["n"] == 4
+    assert ds.SynthConfig.from_dict(manifest["config"]) == TINY
+    assert manifest["files"]["00002_scene.toml"] == sha(out / "00002_scene.toml")
+    assert len(manifest["files"]) == 4 * 4 + 1
+
+    data = ds.Dataset(out)
+    assert len(data) == 4 and data.config == TINY and data.seed == 3
+    scenes = ds.sample_scenes(TINY, seed=3, n=4)
+    for i, (observed, clean, scene) in enumerate(data):
+        assert observed.shape == clean.shape == (16, 24, 3) and observed.dtype == np.float32
+        assert leaves_equal(scene, scenes[i])  # the scene file holds the sampled values exactly
+        np.testing.assert_allclose(
+            clean, np.asarray(dp.render(scene.astype(jnp.float32))), rtol=0, atol=1e-5
+        )
+        assert 0.003 < np.sqrt(np.mean((observed - clean) ** 2)) < 0.2
+    noise = data.noise(1)
+    assert noise["steps"] == ["shot", "read", "clip", "quantise8"] and noise["index"] == 1
+    batch = data.load_batch()
+    assert batch.observed.shape == (4, 16, 24, 3) and batch.clean.shape == (4, 16, 24, 3)
+    assert batch.scene.spheres.center.shape == (4, 2, 3)
+    assert leaves_equal(ds.index_scene(batch.scene, 2), data[2].scene)
+    np.testing.assert_array_equal(data.load_batch([3, 0]).observed[1], batch.observed[0])
+
+
+def test_loader_names_corrupted_and_missing_files(tmp_path):
+    out = generate(tmp_path / "d", n=3).path
+    png = out / "00000_observed.png"
+    data = bytearray(png.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    png.write_bytes(bytes(data))
+    (out / "00002_scene.toml").unlink()
+    (out / "00001_noise.json").write_text("{}")
+    with pytest.raises(ds.DatasetError) as info:
+        ds.Dataset(out)
+    msg = str(info.value)
+    assert str(out) in msg and "3 of 13 files failed verification" in msg
+    assert "missing: 00002_scene.toml" in msg
+    assert "checksum mismatch: 00000_observed.png, 00001_noise.json" in msg
+    assert len(ds.Dataset(out, verify=False)) == 3
+    with pytest.raises(ds.DatasetError, match="no manifest.json"):
+        ds.Dataset(tmp_path)
+
+
+def _stop_after(k):
+    done = []
+
+    def callback(i):
+        done.append(i)
+        if len(done) == k:
+            raise KeyboardInterrupt
+
+    return callback
+
+
+def test_interrupted_generation_resumes_bit_identically(tmp_path):
+    ref = generate(tmp_path / "ref", n=7).path
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        generate(out, n=7, on_sample=_stop_after(4))
+    assert not (out / "manifest.json").exists() and (out / "progress" / "header.json").exists()
+    with pytest.raises(ds.DatasetError, match="incomplete dataset"):
+        ds.Dataset(out)
+    # Damage one finished sample and leave a temporary file, as a kill mid-write would.
+    (out / "00001_clean.exr").write_bytes(b"truncated")
+    (out / ".00004_clean.exr.dead.tmp").write_bytes(b"partial")
+    result = generate(out, n=7)
+    assert (result.written, result.skipped) == (4, 3)
+    assert tree_hashes(out) == tree_hashes(ref)
+    assert not any(p.name.startswith(".") for p in out.rglob("*"))
+    ds.Dataset(out)
+
+
+def test_killed_process_resumes_bit_identically(tmp_path):
+    """A real SIGKILL of a `python -c` generator (float32 mode) part-way, then a resume."""
+    ref = generate(tmp_path / "ref", n=6, seed=4).path
+    out = tmp_path / "run"
+    script = textwrap.dedent(
+        f"""
+        import sys, time
+        import data_synth as ds
+        cfg = ds.loads_config({TINY.dumps()!r})
+        def tick(i):
+            print(i, flush=True)
+            time.sleep(0.3)
+        ds.generate_dataset({str(out)!r}, cfg, n=6, seed=4, chunk={CHUNK}, progress=False,
+                            on_sample=tick)
+        """
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=REPO
+    )
+    try:
+        lines = [proc.stdout.readline() for _ in range(3)]
+        assert [int(s) for s in lines] == [0, 1, 2]
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert not (out / "manifest.json").exists()
+    result = generate(out, n=6, seed=4)
+    assert result.skipped >= 3 and result.written + result.skipped == 6
+    assert tree_hashes(out) == tree_hashes(ref)
+
+
+def test_refuses_to_overwrite_without_force(tmp_path):
+    out = generate(tmp_path / "d", n=3).path
+    before = tree_hashes(out)
+    with pytest.raises(ds.DatasetExistsError) as info:
+        generate(out, n=3)
+    assert str(out) in str(info.value) and "--force" in str(info.value)
+    with pytest.raises(ds.DatasetExistsError, match="--force"):
+        generate(out, n=3, seed=5)
+    assert tree_hashes(out) == before
+    result = generate(out, n=3, seed=5, force=True)
+    assert result.written == 3 and ds.Dataset(out).seed == 5
+
+    partial = tmp_path / "p"
+    with pytest.raises(KeyboardInterrupt):
+        generate(partial, n=4, on_sample=_stop_after(1))
+    with pytest.raises(ds.DatasetExistsError, match="different seed"):
+        generate(partial, n=4, seed=1)
+    with pytest.raises(ds.DatasetExistsError, match="different config"):
+        generate(partial, n=4, config=TINY.replace(noise=ds.SensorModel(bits=16)))
+
+    other = tmp_path / "o"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    with pytest.raises(ds.DatasetExistsError, match="not empty"):
+        generate(other, n=3)
+    generate(other, n=3, force=True)
+    assert (other / "notes.txt").read_text() == "keep me"
+
+
+def test_cli_run(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    _cli.add_arguments(parser)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TINY.dumps())
+    out = tmp_path / "d"
+    args = parser.parse_args(["--config", str(cfg), "--n", "3", "--seed", "1", "--out", str(out)])
+    args.chunk, args.quiet = CHUNK, True
+    assert _cli.run(args) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 and "3 samples" in lines[0] and "images/s" in lines[0]
+    assert len(ds.Dataset(out)) == 3
+
+    assert _cli.run(args) == 2  # exists, no --force
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--force" in err[0]
+
+    cfg.write_text("[noise]\nread_sigma = -1\n")
+    assert _cli.run(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "noise.read_sigma = -1" in err[0]
+
+    bad = parser.parse_args(["--n", "0", "--out", str(tmp_path / "e")])
+    assert _cli.run(bad) == 2 and "--n 0" in capsys.readouterr().err

@@ -54,8 +54,7 @@ def truth_of(scene) -> dict[str, np.ndarray]:
 
 
 def fitted_values(result) -> dict[str, np.ndarray]:
-    # FitResult keeps the fitted values by parameter name (``value``; ``params`` in drafts).
-    values = getattr(result, "params", None) or result.value
+    values = result.value
     return {name: np.atleast_1d(np.asarray(values[name])) for name in FREE}
 
 

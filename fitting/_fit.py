@@ -24,6 +24,7 @@ import diffphong as dp
 from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 
+from ._bounds import _forward as bound_forward
 from ._bounds import check_initial, random_natural, to_natural, to_unconstrained
 from ._params import FitError, ParamSpec, ParamView, available_params, resolve
 from ._result import FitResult
@@ -67,19 +68,25 @@ class Residual(eqx.Module):
         return ParamView(list(self.specs))
 
     def scenes(self, theta, base_scenes):
+        """The base scenes with natural-unit values ``theta`` written in."""
+        return self._scenes_from_parts(self._split(theta), base_scenes)
+
+    def _split(self, v):
+        return [v[a:b] for a, b in zip(self.view.offsets[:-1], self.view.offsets[1:])]
+
+    def _scenes_from_parts(self, parts, base_scenes):
+        index = {s.name: k for k, s in enumerate(self.specs)}
         out = []
         for scene, mapping in zip(base_scenes, self.maps):
-            for spec, a, b in mapping:
-                scene = spec.set(scene, theta[a:b])
+            for spec, _, _ in mapping:
+                scene = spec.set(scene, parts[index[spec.name]])
             out.append(scene)
         return out
 
-    def natural(self, theta, args):
-        """Residual vector for natural-unit parameters ``theta``."""
-        base_scenes, targets, weights, saturated = args
+    def _residual_of_scenes(self, scenes, args):
+        _, targets, weights, saturated = args
         parts = []
-        for scene, y, w, sat in zip(self.scenes(theta, base_scenes), targets, weights,
-                                    saturated):
+        for scene, y, w, sat in zip(scenes, targets, weights, saturated):
             if self.saturation_aware:
                 scene = scene.replace_options(clamp=False)
             pred = dp.render(scene)
@@ -91,16 +98,36 @@ class Residual(eqx.Module):
             parts.append((w * r).ravel())
         return jnp.concatenate(parts)
 
+    def natural(self, theta, args):
+        """Residual vector for natural-unit parameters ``theta``."""
+        return self._residual_of_scenes(self.scenes(theta, args[0]), args)
+
+    def _from_unconstrained_parts(self, parts_u, args):
+        parts = [bound_forward(s.bound, p) for s, p in zip(self.specs, parts_u)]
+        return self._residual_of_scenes(self._scenes_from_parts(parts, args[0]), args)
+
     def __call__(self, u, args):
-        return self.natural(to_natural(self.view, u), args)
+        return self._from_unconstrained_parts(self._split(u), args)
 
     def value_and_jacobian(self, u, args):
-        """Residuals and their forward-mode Jacobian ``(n, p)`` w.r.t. ``u``, in one pass:
-        the p tangents are pushed through a single (vmapped) render, sharing the primal."""
-        f = lambda x: self(x, args)  # noqa: E731
-        basis = jnp.eye(u.shape[0], dtype=u.dtype)
-        r, jt = jax.vmap(lambda t: jax.jvp(f, (u,), (t,)), out_axes=(None, 0))(basis)
-        return r, jt.T
+        """Residuals and their forward-mode Jacobian ``(n, p)`` w.r.t. ``u``.
+
+        One JVP per parameter (vmapped over its components) with the other parameters
+        closed over as constants: JAX then propagates tangents only along the operations
+        that parameter reaches (kd's tangent never enters the geometry, say) instead of
+        pushing all p tangents through every operation. XLA shares the identical primals.
+        """
+        parts = self._split(u)
+        r, cols = None, []
+        for k, part in enumerate(parts):
+            def g(x, k=k):
+                return self._from_unconstrained_parts(parts[:k] + [x] + parts[k + 1:], args)
+
+            basis = jnp.eye(part.shape[0], dtype=u.dtype)
+            r, jt = jax.vmap(lambda t, g=g, part=part: jax.jvp(g, (part,), (t,)),
+                             out_axes=(None, 0))(basis)
+            cols.append(jt)
+        return r, jnp.concatenate(cols, axis=0).T
 
 
 class _FusedJacobian(eqx.Module):

@@ -37,7 +37,10 @@ def sphere_t(o, d, center, radius):
     a = dot(d, d)
     b = dot(d, oc)
     c = dot(oc, oc) - radius * radius
-    disc = b * b - a * c
+    # b^2 - a c, written as a (r^2 - |oc - (b/a) d|^2) to avoid the cancellation between
+    # b^2 and a c (Ray Tracing Gems, ch. 7): float32 renders then match float64 to ~1e-6
+    perp = oc - safe_div(b, a) * d
+    disc = a * (radius * radius - dot(perp, perp))
     ok = disc > DISC_EPSILON
     root = jnp.sqrt(jnp.where(ok, disc, 1.0))
     q = -(b + jnp.where(b >= 0, 1.0, -1.0) * root)

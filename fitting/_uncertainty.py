@@ -87,8 +87,11 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
         unconstrained |= np.abs(v) > 1e-3
     var[unconstrained] = np.inf
     stderr = np.sqrt(np.maximum(var, 0.0))
-    d = np.sqrt(np.where(np.diag(cov) > 0, np.diag(cov), 1.0))
-    corr = cov / np.outer(d, d)
+    # Correlations do not depend on s^2 (which is 0 for a perfect fit): use the unscaled
+    # covariance.
+    cov_u = cov_s / np.outer(col_safe, col_safe)
+    d = np.sqrt(np.where(np.diag(cov_u) > 0, np.diag(cov_u), 1.0))
+    corr = cov_u / np.outer(d, d)
     corr[unconstrained, :] = np.nan
     corr[:, unconstrained] = np.nan
 

@@ -5,14 +5,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._safe import col, cross, safe_normalize
+from ._safe import V3, cross, safe_normalize
 from ._scene import Camera
 
 
 def camera_frame(camera: Camera):
-    """``(f, r, u)``: forward, right and up unit vectors ``(3,)`` of the camera."""
-    f = safe_normalize(camera.target - camera.eye)
-    r = safe_normalize(cross(f, camera.up))
+    """``(f, r, u)``: forward, right and up unit vectors (as :class:`V3`) of the camera."""
+    f = safe_normalize(V3.of(camera.target) - V3.of(camera.eye))
+    r = safe_normalize(cross(f, V3.of(camera.up)))
     u = cross(r, f)
     return f, r, u
 
@@ -24,20 +24,19 @@ def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
     return jnp.stack([sx.ravel(), sy.ravel()], axis=-1)
 
 
-def primary_rays(camera: Camera, samples: int = 1) -> Float[Array, "3 h w k"]:
-    """Channel-first unit ray directions ``(3, H, W, s*s)`` (origin: ``camera.eye``)."""
+def primary_rays(camera: Camera, samples: int = 1) -> V3:
+    """Unit ray directions, each component of shape ``(s*s, H, W)`` (origin: the eye)."""
     dtype = camera.eye.dtype
     W, H = camera.width, camera.height
     f, r, u = camera_frame(camera)
     tan_half = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
     off = sample_offsets(samples, dtype)  # (k, 2)
-    j = jnp.arange(W, dtype=dtype)[None, :, None] + off[None, None, :, 0]  # (1, W, k)
-    i = jnp.arange(H, dtype=dtype)[:, None, None] + off[None, None, :, 1]  # (H, 1, k)
-    x = (2 * j / W - 1) * tan_half * (W / H)
+    j = jnp.arange(W, dtype=dtype)[None, None, :] + off[:, 0, None, None]  # (k, 1, W)
+    i = jnp.arange(H, dtype=dtype)[None, :, None] + off[:, 1, None, None]  # (k, H, 1)
+    x = (2 * j / W - 1) * (tan_half * (W / H))
     y = (1 - 2 * i / H) * tan_half
-    x, y = jnp.broadcast_arrays(x, y)  # (H, W, k)
-    d = x[None] * col(r, 3) + y[None] * col(u, 3) + col(f, 3)
-    return safe_normalize(d)
+    x, y = jnp.broadcast_arrays(x, y)  # (k, H, W)
+    return safe_normalize(r * x + u * y + f)
 
 
 def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array, "h w k 3"]]:
@@ -46,4 +45,5 @@ def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array,
     Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
     ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
     """
-    return camera.eye, jnp.moveaxis(primary_rays(camera, samples), 0, -1)
+    d = primary_rays(camera, samples).stack(axis=-1)  # (k, H, W, 3)
+    return camera.eye, jnp.moveaxis(d, 0, 2)

@@ -3,7 +3,7 @@
 Following pbrt and Mitsuba, the hit test is cheap and returns only distances; the shading
 frame (point, normal) is built once, for the nearest hit. Objects are visited in a loop
 unrolled at trace time (scenes hold a handful of analytic shapes), so every operation is
-elementwise over the rays. Internally rays are channel-first ``(3, ...)``; the public
+elementwise over the rays. Internally rays are :class:`V3` triples of arrays; the public
 functions take and return the usual ``(..., 3)`` layout.
 """
 
@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._safe import col, dot, safe_div, safe_normalize
+from ._safe import V3, dot, safe_div, safe_inv_norm, safe_sqrt, where3
 from ._scene import Planes, Spheres
 
 #: Hits closer than this (scene units) are ignored ("t > epsilon" of SPEC section 2).
@@ -22,24 +22,19 @@ T_EPSILON = 1e-4
 DISC_EPSILON = 1e-12
 
 
-def _as_cf(origin, nd):
-    o = jnp.asarray(origin)
-    return col(o, nd) if o.ndim == 1 else o
-
-
-def sphere_t(o, d, center, radius):
+def sphere_t(o: V3, d: V3, center, radius):
     """Distance to the nearest hit with ``t > T_EPSILON`` of one sphere, ``inf`` if none.
 
-    ``o``, ``d``: channel-first ``(3, ...)``. Solves ``a t^2 + 2 b t + c = 0`` with the
-    cancellation-free ``q = -(b + sign(b) sqrt(b^2 - a c))``, ``t0 = q / a``, ``t1 = c / q``.
+    Solves ``a t^2 + 2 b t + c = 0`` with the cancellation-free
+    ``q = -(b + sign(b) sqrt(disc))``, ``t0 = q / a``, ``t1 = c / q``, and the discriminant
+    written as ``a (r^2 - |oc - (b/a) d|^2)`` (Ray Tracing Gems, ch. 7), which keeps float32
+    renders within ~1e-6 of float64.
     """
-    oc = o - col(center, d.ndim - 1)
+    oc = o - V3.of(center)
     a = dot(d, d)
     b = dot(d, oc)
     c = dot(oc, oc) - radius * radius
-    # b^2 - a c, written as a (r^2 - |oc - (b/a) d|^2) to avoid the cancellation between
-    # b^2 and a c (Ray Tracing Gems, ch. 7): float32 renders then match float64 to ~1e-6
-    perp = oc - safe_div(b, a) * d
+    perp = oc - d * safe_div(b, a)
     disc = a * (radius * radius - dot(perp, perp))
     ok = disc > DISC_EPSILON
     root = jnp.sqrt(jnp.where(ok, disc, 1.0))
@@ -51,32 +46,38 @@ def sphere_t(o, d, center, radius):
     return jnp.where(ok, t, jnp.inf)
 
 
-def plane_t(o, d, equation):
+def plane_t(o: V3, d: V3, equation):
     """Distance along the ray to the plane ``a x + b y + c z + d = 0``, ``inf`` if none."""
-    n = col(equation[:3], d.ndim - 1)
+    n = V3.of(equation)
     denom = dot(d, n)
     num = -(dot(o, n) + equation[3])
-    scale = jnp.sqrt(jnp.sum(equation[:3] ** 2))
+    scale = safe_sqrt(dot(n, n))
     ok = jnp.abs(denom) > 1e-9 * scale
     t = num / jnp.where(ok, denom, 1.0)
     return jnp.where(ok & (t > T_EPSILON), t, jnp.inf)
 
 
-def object_distances(o, d, spheres: Spheres, planes: Planes) -> list:
-    """Per-object distance arrays (spheres first, then planes), channel-first rays."""
+def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes) -> list:
+    """Per-object distance arrays, spheres first, then planes, in file order."""
     ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i]) for i in range(len(spheres))]
     ts += [plane_t(o, d, planes.equation[i]) for i in range(len(planes))]
     return ts
 
 
+def _split(origin, direction):
+    d = V3.from_last(jnp.asarray(direction))
+    o = V3.from_last(jnp.asarray(origin))
+    return o, d
+
+
 def all_distances(origin, direction, spheres: Spheres, planes: Planes):
     """Distances ``(..., n_spheres + n_planes)`` for rays in ``(..., 3)`` layout."""
-    d = jnp.moveaxis(direction, -1, 0)
-    o = _as_cf(jnp.moveaxis(jnp.asarray(origin), -1, 0), d.ndim - 1)
+    o, d = _split(origin, direction)
     ts = object_distances(o, d, spheres, planes)
+    shape = jnp.shape(direction)[:-1]
     if not ts:
-        return jnp.full(direction.shape[:-1] + (0,), jnp.inf, direction.dtype)
-    return jnp.stack(ts, axis=-1)
+        return jnp.full(shape + (0,), jnp.inf, jnp.result_type(direction))
+    return jnp.stack([jnp.broadcast_to(t, shape) for t in ts], axis=-1)
 
 
 class Hit(eqx.Module):
@@ -84,22 +85,21 @@ class Hit(eqx.Module):
 
     ``object_id`` counts spheres first, then planes (``-1`` where nothing was hit); ``t``,
     ``point`` and ``normal`` hold 0 where ``hit`` is False. ``point`` and ``normal`` are
-    channel-first ``(3, ...)`` inside the renderer and ``(..., 3)`` from :func:`intersect`.
+    :class:`V3` inside the renderer and ``(..., 3)`` arrays from :func:`intersect`.
     """
 
-    t: Float[Array, ...]
-    object_id: Int[Array, ...]
-    hit: Bool[Array, ...]
-    point: Float[Array, ...]
-    normal: Float[Array, ...]
+    t: Float[Array, "..."]
+    object_id: Int[Array, "..."]
+    hit: Bool[Array, "..."]
+    point: object
+    normal: object
 
 
-def nearest_hit(o, d, spheres: Spheres, planes: Planes) -> Hit:
-    """Nearest hit for channel-first rays ``o`` ``(3, ...)`` or ``(3,)``, ``d`` ``(3, ...)``."""
-    o = _as_cf(o, d.ndim - 1)
-    shape = d.shape[1:]
+def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes) -> Hit:
+    """Nearest hit of rays from ``o`` along unit directions ``d``."""
+    shape = jnp.shape(d.x)
     ts = object_distances(o, d, spheres, planes)
-    t_best = jnp.full(shape, jnp.inf, d.dtype)
+    t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
     idx = jnp.full(shape, -1, jnp.int32)
     for i, t in enumerate(ts):
         closer = t < t_best
@@ -107,41 +107,45 @@ def nearest_hit(o, d, spheres: Spheres, planes: Planes) -> Hit:
         idx = jnp.where(closer, i, idx)
     hit = idx >= 0
     t = jnp.where(hit, t_best, 0.0)
-    p = o + t * d
+    p = o + d * t
 
     ns = len(spheres)
-    normal = jnp.zeros_like(d)
+    normal = V3(0.0, 0.0, 0.0)
     for i in range(ns):
         r = spheres.radius[i]
-        n_i = (p - col(spheres.center[i], d.ndim - 1)) / jnp.where(r > 0, r, 1.0)
-        normal = jnp.where(idx == i, n_i, normal)
+        n_i = (p - V3.of(spheres.center[i])) * (1.0 / jnp.where(r > 0, r, 1.0))
+        normal = n_i if i == 0 else where3(idx == i, n_i, normal)
     for i in range(len(planes)):
-        n_i = col(safe_normalize(planes.equation[i, :3]), d.ndim - 1)
-        normal = jnp.where(idx == ns + i, n_i, normal)
+        n = V3.of(planes.equation[i])
+        n_i = n * safe_inv_norm(n)
+        normal = n_i if ns + i == 0 else where3(idx == ns + i, n_i, normal)
     # Two-sided shading: the normal faces the viewer (n . v >= 0 with v = -direction).
-    normal = jnp.where(dot(normal, d) <= 0, normal, -normal)
+    flip = jnp.where(dot(normal, d) <= 0, 1.0, -1.0)
+    normal = normal * jnp.where(hit, flip, 0.0)
     return Hit(t=t, object_id=idx, hit=hit, point=p, normal=normal)
+
+
+def _public(h: Hit) -> Hit:
+    shape = jnp.shape(h.t)
+    st = lambda v: jnp.broadcast_to(v.stack(axis=-1), shape + (3,))  # noqa: E731
+    return Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=st(h.point), normal=st(h.normal))
 
 
 def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
     """The nearest surface along each ray ``(..., 3)``, with its exact, viewer-facing normal."""
-    d = jnp.moveaxis(direction, -1, 0)
-    o = jnp.moveaxis(jnp.asarray(origin), -1, 0)
-    h = nearest_hit(o, d, spheres, planes)
-    return Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=jnp.moveaxis(h.point, 0, -1),
-               normal=jnp.moveaxis(h.normal, 0, -1))
+    o, d = _split(origin, direction)
+    return _public(nearest_hit(o, d, spheres, planes))
 
 
-def occluded_cf(o, d, t_max, spheres: Spheres, planes: Planes):
-    """Channel-first :func:`occluded`."""
-    blocked = jnp.zeros(d.shape[1:], bool)
+def occluded_v3(o: V3, d: V3, t_max, spheres: Spheres, planes: Planes):
+    """Whether any surface lies on ``o + t d`` for ``0 < t < t_max`` (V3 rays)."""
+    blocked = jnp.zeros(jnp.shape(t_max), bool)
     for t in object_distances(o, d, spheres, planes):
         blocked = blocked | (t < t_max)
     return blocked
 
 
-def occluded(origin, direction, t_max, spheres: Spheres, planes: Planes) -> Bool[Array, ...]:
+def occluded(origin, direction, t_max, spheres: Spheres, planes: Planes) -> Bool[Array, "..."]:
     """Whether any surface lies on the segment ``origin + t direction``, ``0 < t < t_max``."""
-    d = jnp.moveaxis(direction, -1, 0)
-    o = _as_cf(jnp.moveaxis(jnp.asarray(origin), -1, 0), d.ndim - 1)
-    return occluded_cf(o, d, t_max, spheres, planes)
+    o, d = _split(origin, direction)
+    return occluded_v3(o, d, jnp.asarray(t_max), spheres, planes)

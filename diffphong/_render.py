@@ -7,10 +7,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import primary_rays
-from ._geometry import Hit, nearest_hit
-from ._safe import col
+from ._geometry import _public, _split, nearest_hit
+from ._safe import V3, where3
 from ._scene import Scene
-from ._shading import shade_cf
+from ._shading import shade_v3
 
 
 class RenderOutput(eqx.Module):
@@ -31,54 +31,51 @@ class RenderOutput(eqx.Module):
 
 def _material_index(scene: Scene, object_id):
     mats = scene.spheres.material + scene.planes.material
-    idx = jnp.zeros(object_id.shape, jnp.int32)
+    idx = jnp.zeros(jnp.shape(object_id), jnp.int32)
     for obj, m in enumerate(mats):
         if m:
             idx = jnp.where(object_id == obj, m, idx)
     return idx
 
 
-def radiance_cf(scene: Scene, o, d):
-    """Channel-first shaded (and, if enabled, clamped) radiance and hits of rays ``d``."""
+def radiance_v3(scene: Scene, o: V3, d: V3):
+    """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``."""
     hit = nearest_hit(o, d, scene.spheres, scene.planes)
-    nd = d.ndim - 1
     if len(scene.materials.names) == 0:
-        colour = jnp.zeros_like(d)
+        colour = V3(0.0, 0.0, 0.0)
     else:
-        colour = shade_cf(scene, hit, d, _material_index(scene, hit.object_id))
-    colour = jnp.where(hit.hit, colour, col(scene.options.background, nd))
+        colour = shade_v3(scene, hit, d, _material_index(scene, hit.object_id))
+    colour = where3(hit.hit, colour, V3.of(scene.options.background))
     if scene.options.clamp:
-        colour = jnp.clip(colour, 0.0, 1.0)
+        colour = colour.map(lambda c: jnp.clip(c, 0.0, 1.0))
     return colour, hit
 
 
 def radiance(scene: Scene, origin, direction):
     """Radiance ``(..., 3)`` and hits of arbitrary rays ``direction`` ``(..., 3)``."""
-    d = jnp.moveaxis(direction, -1, 0)
-    o = jnp.moveaxis(jnp.asarray(origin), -1, 0)
-    colour, h = radiance_cf(scene, o, d)
-    mv = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
-    return mv(colour), Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=mv(h.point),
-                           normal=mv(h.normal))
+    o, d = _split(origin, direction)
+    colour, h = radiance_v3(scene, o, d)
+    shape = jnp.shape(direction)[:-1]
+    return jnp.broadcast_to(colour.stack(axis=-1), shape + (3,)), _public(h)
 
 
 def _render(scene: Scene, aux: bool):
     s = scene.options.samples
-    d = primary_rays(scene.camera, s)  # (3, H, W, k)
-    colour, hit = radiance_cf(scene, scene.camera.eye, d)
-    image = jnp.moveaxis(jnp.mean(colour, axis=-1), 0, -1)
+    d = primary_rays(scene.camera, s)  # components (k, H, W)
+    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d)
+    shape = jnp.shape(d.x)
+    image = jnp.stack([jnp.mean(jnp.broadcast_to(c, shape), axis=0) for c in colour], axis=-1)
     if not aux:
         return image
     if s % 2:
         k = s * s // 2
-        depth, normal = hit.t[..., k], hit.normal[..., k]
-        oid, mask = hit.object_id[..., k], hit.hit[..., k]
+        c = _public(hit)
+        depth, normal, oid, mask = c.t[k], c.normal[k], c.object_id[k], c.hit[k]
     else:
-        c = nearest_hit(scene.camera.eye, primary_rays(scene.camera, 1)[..., 0],
-                        scene.spheres, scene.planes)
-        depth, normal, oid, mask = c.t, c.normal, c.object_id, c.hit
-    return RenderOutput(image=image, depth=depth, normal=jnp.moveaxis(normal, 0, -1),
-                        object_id=oid, hit=mask)
+        centre = primary_rays(scene.camera, 1)
+        c = _public(nearest_hit(V3.of(scene.camera.eye), centre, scene.spheres, scene.planes))
+        depth, normal, oid, mask = c.t[0], c.normal[0], c.object_id[0], c.hit[0]
+    return RenderOutput(image=image, depth=depth, normal=normal, object_id=oid, hit=mask)
 
 
 @eqx.filter_jit

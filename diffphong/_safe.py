@@ -1,36 +1,88 @@
-"""Numerically safe primitives whose gradients are finite everywhere.
+"""Vectors as triples of arrays, and numerically safe primitives.
 
-Each uses the double-``where`` trick: the unsafe operation is evaluated on a substituted
-safe input where it would be singular, and the result is then selected, so that no NaN or
-inf is produced in either the forward or the backward pass.
+Inside the renderer a vector (or an RGB colour) is a :class:`V3`: three separate arrays
+``x, y, z`` of the pixel shape, or three scalars for a scene constant. Dot products, norms
+and broadcasting against scene constants are then plain elementwise arithmetic, which XLA
+fuses and vectorises well on CPU, in the forward and in the backward pass (a stacked
+``(..., 3)`` array would need reductions over a length-3 axis, or slices and pads).
 
-Vectors inside the renderer are *channel-first*: shape ``(3, ...)``, so that dot products
-and norms are sums of three contiguous arrays (XLA vectorises these ~10x better on CPU
-than reductions over a trailing axis of length 3).
+The safe primitives use the double-``where`` trick: the unsafe operation is evaluated on a
+substituted safe input where it would be singular, then the result is selected, so that
+no NaN or inf appears in either the forward or the backward pass.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax.numpy as jnp
 
 TINY = 1e-12
 
 
-def dot(a, b):
-    """Dot product of channel-first vectors ``(3, ...)``."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+class V3(NamedTuple):
+    """A 3-vector (or RGB colour) of arrays or scalars; arithmetic is componentwise."""
+
+    x: object
+    y: object
+    z: object
+
+    @staticmethod
+    def of(a) -> V3:
+        """Split an array ``(3,)`` (or ``(3, ...)``) into a V3."""
+        return V3(a[0], a[1], a[2])
+
+    @staticmethod
+    def from_last(a) -> V3:
+        """Split an array ``(..., 3)`` along its last axis."""
+        return V3(a[..., 0], a[..., 1], a[..., 2])
+
+    def stack(self, axis=-1):
+        return jnp.stack(jnp.broadcast_arrays(self.x, self.y, self.z), axis=axis)
+
+    def map(self, f) -> V3:
+        return V3(f(self.x), f(self.y), f(self.z))
+
+    def __add__(self, o):
+        o = o if isinstance(o, V3) else V3(o, o, o)
+        return V3(self.x + o.x, self.y + o.y, self.z + o.z)
+
+    __radd__ = __add__
+
+    def __sub__(self, o):
+        o = o if isinstance(o, V3) else V3(o, o, o)
+        return V3(self.x - o.x, self.y - o.y, self.z - o.z)
+
+    def __rsub__(self, o):
+        return V3(o, o, o) - self
+
+    def __mul__(self, o):
+        if isinstance(o, V3):
+            return V3(self.x * o.x, self.y * o.y, self.z * o.z)
+        return V3(self.x * o, self.y * o, self.z * o)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, s):
+        return V3(self.x / s, self.y / s, self.z / s)
+
+    def __neg__(self):
+        return V3(-self.x, -self.y, -self.z)
 
 
-def cross(a, b):
-    """Cross product of channel-first vectors ``(3, ...)``."""
-    return jnp.stack(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+def dot(a: V3, b: V3):
+    return a.x * b.x + a.y * b.y + a.z * b.z
 
 
-def col(v, ndim):
-    """A ``(3,)`` vector reshaped to ``(3, 1, ..., 1)`` to broadcast against ``(3, ...)``."""
-    return jnp.reshape(v, (3,) + (1,) * ndim)
+def cross(a: V3, b: V3) -> V3:
+    return V3(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x)
+
+
+def where3(cond, a: V3, b: V3) -> V3:
+    """Componentwise ``jnp.where`` for V3 values (scalars broadcast)."""
+    a = a if isinstance(a, V3) else V3(a, a, a)
+    b = b if isinstance(b, V3) else V3(b, b, b)
+    return V3(jnp.where(cond, a.x, b.x), jnp.where(cond, a.y, b.y), jnp.where(cond, a.z, b.z))
 
 
 def safe_sqrt(x):
@@ -39,17 +91,21 @@ def safe_sqrt(x):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
 
 
-def safe_norm(x):
-    """Euclidean norm of channel-first ``x`` with gradient 0 (not NaN) at the zero vector."""
-    return safe_sqrt(dot(x, x))
+def safe_norm(v: V3):
+    """Euclidean norm with gradient 0 (not NaN) at the zero vector."""
+    return safe_sqrt(dot(v, v))
 
 
-def safe_normalize(x):
-    """``x / |x|`` for channel-first ``x``; the zero vector maps to the zero vector."""
-    sq = dot(x, x)
+def safe_inv_norm(v: V3):
+    """``1 / |v|``, and 0 for the zero vector."""
+    sq = dot(v, v)
     ok = sq > TINY * TINY
-    inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-    return x * inv
+    return jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def safe_normalize(v: V3) -> V3:
+    """``v / |v|``; the zero vector maps to the zero vector."""
+    return v * safe_inv_norm(v)
 
 
 def safe_pow(base, exponent, threshold=1e-10):

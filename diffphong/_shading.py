@@ -3,7 +3,7 @@
     I = ke + ka G_a + sum_i [ ka La_i + f_i spot_i (kd Ld_i max(l.n, 0) + ks Ls_i S_i) ]
 
 Each light is shaded by its own code path, chosen by its static ``kind``; the loop over
-lights is unrolled at trace time. Vectors and colours are channel-first ``(3, ...)``.
+lights is unrolled at trace time. Vectors and colours are :class:`V3` triples.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._geometry import T_EPSILON, Hit, occluded_cf
-from ._safe import col, dot, safe_div, safe_norm, safe_normalize, safe_pow
+from ._geometry import T_EPSILON, Hit, occluded_v3
+from ._safe import V3, dot, safe_div, safe_inv_norm, safe_normalize, safe_pow, where3
 from ._scene import Scene
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
@@ -34,14 +34,14 @@ def smoothstep(e0, e1, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-def spot_factor(l, axis, cutoff_deg, exponent, smooth_deg):
+def spot_factor(l: V3, axis, cutoff_deg, exponent, smooth_deg):
     """``max(-l.s, 0)^exponent`` inside the cone ``-l.s >= cos(cutoff)``, 0 outside.
 
-    ``l``: channel-first unit vectors to the light; ``axis``: the spot direction ``(3,)``.
-    With ``smooth > 0`` the edge fades by a smoothstep in cosine from ``cos(cutoff)`` (0) to
+    ``l``: unit vectors to the light; ``axis``: the spot direction ``(3,)``. With
+    ``smooth > 0`` the edge fades by a smoothstep in cosine from ``cos(cutoff)`` (0) to
     ``cos(cutoff - smooth)`` (1), as in GLSL spotlights, so that gradients reach the cone.
     """
-    s = col(safe_normalize(axis), l.ndim - 1)
+    s = safe_normalize(V3.of(axis))
     cos_t = -dot(l, s)
     cos_cut = jnp.cos(jnp.deg2rad(cutoff_deg))
     cos_in = jnp.cos(jnp.deg2rad(cutoff_deg - smooth_deg))
@@ -51,7 +51,7 @@ def spot_factor(l, axis, cutoff_deg, exponent, smooth_deg):
     return falloff * jnp.where(smooth_deg > 0, edge, hard)
 
 
-def specular_lobe(model: str, l, n, v, ln, alpha):
+def specular_lobe(model: str, l: V3, n: V3, v: V3, ln, alpha):
     """``S``: Phong ``max(r.v, 0)^alpha`` or Blinn-Phong ``max(n.h, 0)^alpha``; 0 if l.n <= 0."""
     if model == "phong":
         c = 2.0 * ln * dot(n, v) - dot(l, v)  # r.v with r = 2 (l.n) n - l
@@ -60,67 +60,72 @@ def specular_lobe(model: str, l, n, v, ln, alpha):
     return safe_pow(jnp.where(ln > 0, c, 0.0), alpha)
 
 
-def _select(values, index, n_rows, nd):
-    """Per-point rows of ``values`` ``(m, 3)`` or ``(m,)`` chosen by ``index``."""
-    pick = (lambda k: col(values[k], nd)) if values.ndim == 2 else (lambda k: values[k])
-    out = pick(0)
+def _select(values, index, n_rows):
+    """Per-point rows of ``values`` ``(m, 3)`` (as V3) or ``(m,)`` chosen by ``index``."""
+    if values.ndim == 2:
+        out = V3.of(values[0])
+        for k in range(1, n_rows):
+            out = where3(index == k, V3.of(values[k]), out)
+        return out
+    out = values[0]
     for k in range(1, n_rows):
-        out = jnp.where(index == k, pick(k), out)
+        out = jnp.where(index == k, values[k], out)
     return out
 
 
-def shade_cf(scene: Scene, hit: Hit, d, material_index):
-    """Channel-first radiance ``(3, ...)`` at the hits of rays ``d`` ``(3, ...)``."""
+def shade_v3(scene: Scene, hit: Hit, d: V3, material_index) -> V3:
+    """Radiance at the hits of rays with unit directions ``d``."""
     m = scene.materials
     opts = scene.options
-    nd = d.ndim - 1
     nm = len(m.names)
-    ka = _select(m.ka, material_index, nm, nd)
-    kd = _select(m.kd, material_index, nm, nd)
-    ks = _select(m.ks, material_index, nm, nd)
-    ke = _select(m.ke, material_index, nm, nd)
-    alpha = _select(m.alpha, material_index, nm, nd)
+    ka = _select(m.ka, material_index, nm)
+    kd = _select(m.kd, material_index, nm)
+    ks = _select(m.ks, material_index, nm)
+    ke = _select(m.ke, material_index, nm)
+    alpha = _select(m.alpha, material_index, nm)
     p, n = hit.point, hit.normal
     v = -d
 
-    out = ke + ka * col(opts.global_ambient, nd)
+    out = ke + ka * V3.of(opts.global_ambient)
     L = scene.lights
     for i, kind in enumerate(L.kind):
-        ambient_term = ka * col(L.ambient[i], nd)
+        ambient_term = ka * V3.of(L.ambient[i])
         if kind == "ambient":
             out = out + ambient_term
             continue
         if kind == "directional":
-            l = jnp.broadcast_to(col(-safe_normalize(L.direction[i]), nd), p.shape)
+            l = -safe_normalize(V3.of(L.direction[i]))
             f = 1.0
             dist = jnp.inf
         else:
-            to_light = col(L.position[i], nd) - p
-            dist = safe_norm(to_light)
-            l = safe_normalize(to_light)
+            to_light = V3.of(L.position[i]) - p
+            inv = safe_inv_norm(to_light)
+            dist = dot(to_light, to_light) * inv
+            l = to_light * inv
             f = attenuation(L.attenuation[i], dist)
             if kind == "spot":
                 f = f * spot_factor(l, L.direction[i], L.cutoff[i], L.exponent[i],
                                     L.smooth[i])
         ln = dot(l, n)
-        diffuse = kd * col(L.diffuse[i], nd) * jnp.maximum(ln, 0.0)
-        spec = ks * col(L.specular[i], nd) * specular_lobe(opts.model, l, n, v, ln, alpha)
+        diffuse = kd * V3.of(L.diffuse[i]) * jnp.maximum(ln, 0.0)
+        spec = ks * V3.of(L.specular[i]) * specular_lobe(opts.model, l, n, v, ln, alpha)
         direct = diffuse + spec
         if opts.shadows:
-            t_max = jnp.broadcast_to(dist - T_EPSILON, ln.shape)
-            blocked = occluded_cf(p + SHADOW_OFFSET * n, l, t_max, scene.spheres,
+            t_max = jnp.broadcast_to(dist - T_EPSILON, jnp.shape(ln))
+            blocked = occluded_v3(p + n * SHADOW_OFFSET, l, t_max, scene.spheres,
                                   scene.planes)
-            direct = jnp.where(jax.lax.stop_gradient(blocked), 0.0, direct)
+            lit = jnp.where(jax.lax.stop_gradient(blocked), 0.0, 1.0)
+            direct = direct * lit
         if opts.ambient_attenuation:
             ambient_term = ambient_term * f
-        out = out + ambient_term + f * direct
+        out = out + ambient_term + direct * f
     return out
 
 
 def shade(scene: Scene, hit: Hit, view_dir, material_index):
     """Radiance ``(..., 3)`` at hit points given in the ``(..., 3)`` layout of
     :func:`diffphong.intersect`; ``view_dir`` is the unit ray direction ``(..., 3)``."""
-    mv = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731
-    h = Hit(t=hit.t, object_id=hit.object_id, hit=hit.hit, point=mv(hit.point),
-            normal=mv(hit.normal))
-    return jnp.moveaxis(shade_cf(scene, h, mv(view_dir), jnp.asarray(material_index)), 0, -1)
+    h = Hit(t=hit.t, object_id=hit.object_id, hit=hit.hit, point=V3.from_last(hit.point),
+            normal=V3.from_last(hit.normal))
+    out = shade_v3(scene, h, V3.from_last(jnp.asarray(view_dir)), jnp.asarray(material_index))
+    return jnp.broadcast_to(out.stack(axis=-1), jnp.shape(hit.t) + (3,))

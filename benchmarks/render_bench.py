@@ -1,0 +1,251 @@
+"""Render benchmark: diffphong (JAX) forward and value-and-grad against plain numpy.
+
+The scene is one sphere, one plane and one point light (the SPEC section 6 scene without
+its directional light), rendered at several square sizes with shadows off and on. The
+numpy reference below implements the same equation (SPEC sections 1-4) directly, with
+vectorised arrays: primary rays, sphere and plane intersection, Phong shading and a shadow
+ray. Both sides work in float32. Each timing is the median of ``repeats`` runs after a
+warm-up (which also compiles the JAX programs), with ``block_until_ready``.
+
+    python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N]
+
+``run(sizes, repeats)`` returns the table's rows as dicts for other benchmark runners.
+Targets: forward >= 50x numpy at 512^2; value-and-grad <= 3x forward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+
+# ----------------------------------------------------------------------------- the scene
+
+EYE = (0.0, 1.5, 5.0)
+TARGET = (0.0, 0.5, 0.0)
+UP = (0.0, 1.0, 0.0)
+FOV_Y = 45.0
+SPHERE_C, SPHERE_R = (0.0, 0.5, 0.0), 1.0
+PLANE = (0.0, 1.0, 0.0, 0.5)
+LIGHT_POS = (3.0, 4.0, 3.0)
+LIGHT_LA, LIGHT_LD, LIGHT_LS = 0.1, 20.0, 20.0
+GLOBAL_AMBIENT = 0.05
+# material 0: the sphere, 1: the plane
+KA = ((0.1, 0.1, 0.1), (0.1, 0.1, 0.1))
+KD = ((0.7, 0.2, 0.2), (0.3, 0.6, 0.3))
+KS = ((0.5, 0.5, 0.5), (0.1, 0.1, 0.1))
+ALPHA = (32.0, 8.0)
+
+T_EPSILON = 1e-4
+SHADOW_OFFSET = 1e-3
+
+
+def make_scene(size: int, shadows: bool) -> dp.Scene:
+    cam = dp.Camera(EYE, TARGET, UP, FOV_Y, size, size)
+    mats = dp.Materials(ka=KA, kd=KD, ks=KS, alpha=ALPHA, ke=0.0, names=("red", "floor"))
+    lights = dp.Lights(
+        ("point",),
+        position=[LIGHT_POS],
+        ambient=LIGHT_LA,
+        diffuse=LIGHT_LD,
+        specular=LIGHT_LS,
+    )
+    opts = dp.RenderOptions(global_ambient=GLOBAL_AMBIENT, shadows=shadows)
+    return dp.Scene(
+        cam,
+        mats,
+        dp.Spheres([SPHERE_C], [SPHERE_R], [0]),
+        dp.Planes([PLANE], [1]),
+        lights,
+        opts,
+    ).astype(jnp.float32)
+
+
+# ----------------------------------------------------------------------------- numpy
+
+
+def _normalize(x):
+    n = np.sqrt(np.sum(x * x, axis=-1, keepdims=True))
+    return x / np.where(n > 0, n, 1)
+
+
+def _sphere_t(o, d, c, r):
+    """Nearest t > epsilon of rays o + t d (d unit) with the sphere, inf for none."""
+    oc = o - c
+    b = np.sum(d * oc, axis=-1)
+    perp = oc - b[..., None] * d
+    disc = r * r - np.sum(perp * perp, axis=-1)  # = b^2 - (|oc|^2 - r^2), stably
+    ok = disc > 0
+    root = np.sqrt(np.where(ok, disc, 0))
+    q = -(b + np.where(b >= 0, 1, -1) * root)
+    c_ = np.sum(oc * oc, axis=-1) - r * r
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = q, c_ / q
+    lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
+    t = np.where(lo > T_EPSILON, lo, np.where(hi > T_EPSILON, hi, np.inf))
+    return np.where(ok, t, np.inf)
+
+
+def _plane_t(o, d, eq):
+    n = np.asarray(eq[:3], d.dtype)
+    denom = d @ n
+    num = -(o @ n + eq[3])
+    ok = np.abs(denom) > 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num / np.where(ok, denom, 1)
+    return np.where(ok & (t > T_EPSILON), t, np.inf)
+
+
+def numpy_render(size: int, shadows: bool, dtype=np.float32) -> np.ndarray:
+    """The whole image, (size, size, 3), by the SPEC formulas in vectorised numpy."""
+    W = H = size
+    eye = np.asarray(EYE, dtype)
+    f = _normalize(np.asarray(TARGET, dtype) - eye)
+    r = _normalize(np.cross(f, np.asarray(UP, dtype)))
+    u = np.cross(r, f)
+    tan_half = np.tan(np.radians(FOV_Y) / 2)
+    x = ((2 * (np.arange(W, dtype=dtype) + 0.5) / W - 1) * tan_half * W / H).astype(dtype)
+    y = ((1 - 2 * (np.arange(H, dtype=dtype) + 0.5) / H) * tan_half).astype(dtype)
+    d = _normalize(x[None, :, None] * r + y[:, None, None] * u + f)  # (H, W, 3)
+
+    c = np.asarray(SPHERE_C, dtype)
+    t_s = _sphere_t(eye, d, c, dtype(SPHERE_R))
+    t_p = _plane_t(eye, d, PLANE)
+    on_sphere = t_s <= t_p
+    t = np.minimum(t_s, t_p)
+    hit = np.isfinite(t)
+    t = np.where(hit, t, 0)
+    p = eye + t[..., None] * d
+    n = np.where(
+        on_sphere[..., None], (p - c) / dtype(SPHERE_R), _normalize(np.asarray(PLANE[:3], dtype))
+    )
+    n = np.where((np.sum(n * d, axis=-1) <= 0)[..., None], n, -n)  # face the viewer
+    mat = np.where(on_sphere, 0, 1)
+    ka, kd, ks = (np.asarray(k, dtype)[mat] for k in (KA, KD, KS))
+    alpha = np.asarray(ALPHA, dtype)[mat]
+
+    v = -d
+    to_light = np.asarray(LIGHT_POS, dtype) - p
+    q = np.sqrt(np.sum(to_light * to_light, axis=-1))
+    lv = to_light / q[..., None]
+    att = 1 / (q * q)  # attenuation [0, 0, 1]
+    ln = np.sum(lv * n, axis=-1)
+    refl = 2 * ln[..., None] * n - lv
+    rv = np.maximum(np.sum(refl * v, axis=-1), 0)
+    spec = np.where(ln > 0, rv**alpha, 0)
+    direct = kd * LIGHT_LD * np.maximum(ln, 0)[..., None] + ks * LIGHT_LS * spec[..., None]
+    if shadows:
+        o2 = p + SHADOW_OFFSET * n
+        t_max = q - T_EPSILON
+        blocked = (_sphere_t(o2, lv, c, dtype(SPHERE_R)) < t_max) | (
+            _plane_t(o2, lv, PLANE) < t_max
+        )
+        direct = np.where(blocked[..., None], 0, direct)
+    colour = ka * GLOBAL_AMBIENT + ka * LIGHT_LA + att[..., None] * direct
+    colour = np.where(hit[..., None], colour, 0)  # background (0, 0, 0)
+    return np.clip(colour, 0, 1).astype(dtype)
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def _median_ms(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # warm-up (and compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+@eqx.filter_jit
+@eqx.filter_value_and_grad
+def _mean_image(scene):
+    return jnp.mean(dp.render(scene))
+
+
+def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
+    """Time numpy, JAX forward and JAX value-and-grad; one dict per (size, shadows)."""
+    device = str(jax.devices()[0])
+    rows = []
+    for size in sizes:
+        for shadows in (False, True):
+            scene = make_scene(size, shadows)
+            ref = numpy_render(size, shadows)
+            img = np.asarray(dp.render(scene))
+            diff = np.abs(img - ref)
+            max_diff = float(diff.max())
+            np_ms = _median_ms(lambda: numpy_render(size, shadows), max(1, min(repeats, 3)))
+            fwd_ms = _median_ms(lambda: dp.render(scene), repeats)
+            vg_ms = _median_ms(lambda: _mean_image(scene), repeats)
+            rows.append(
+                dict(
+                    size=size,
+                    shadows=shadows,
+                    numpy_ms=np_ms,
+                    jax_fwd_ms=fwd_ms,
+                    jax_vg_ms=vg_ms,
+                    mpix_per_s=size * size / 1e6 / (fwd_ms / 1e3),
+                    fwd_speedup=np_ms / fwd_ms,
+                    vg_over_fwd=vg_ms / fwd_ms,
+                    max_abs_diff=max_diff,
+                    pixels_over_1e3=int(np.any(diff > 1e-3, axis=-1).sum()),
+                    images_agree=max_diff < 1e-3,
+                    device=device,
+                )
+            )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    head = (
+        f"{'size':>6} {'shadows':>7} {'numpy ms':>10} {'jax fwd ms':>10} {'jax v&g ms':>10} "
+        f"{'Mpix/s':>8} {'fwd x':>7} {'v&g/fwd':>7} {'max|diff|':>10}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{str(r['size']) + '^2':>6} {str(r['shadows']).lower():>7} {r['numpy_ms']:10.2f} "
+            f"{r['jax_fwd_ms']:10.2f} {r['jax_vg_ms']:10.2f} {r['mpix_per_s']:8.2f} "
+            f"{r['fwd_speedup']:7.1f} {r['vg_over_fwd']:7.2f} {r['max_abs_diff']:10.2e}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="128,512,1024", help="comma-separated square sizes")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per measurement")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    print(f"device: {jax.devices()[0]} ({jax.default_backend()}), jax {jax.__version__}")
+    rows = run(sizes, args.repeats)
+    print(format_table(rows))
+    for r in rows:
+        if not r["images_agree"]:
+            print(
+                f"WARNING: {r['size']}^2 shadows={r['shadows']}: numpy and JAX images differ "
+                f"by {r['max_abs_diff']:.3g} at {r['pixels_over_1e3']} pixel(s) (> 1e-3)"
+            )
+    at512 = [r for r in rows if r["size"] == 512]
+    if at512:
+        fwd = min(r["fwd_speedup"] for r in at512)
+        vg = max(r["vg_over_fwd"] for r in rows)
+        print(
+            f"targets: forward >= 50x numpy at 512^2: {fwd:.1f}x "
+            f"({'met' if fwd >= 50 else 'NOT met'}); "
+            f"v&g <= 3x forward: {vg:.2f}x ({'met' if vg <= 3 else 'NOT met'})"
+        )
+    return 0 if all(r["images_agree"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,487 @@
+"""Reverse-mode gradients against central finite differences, and finite gradients at the
+degenerate configurations the safe primitives exist for (float64 throughout).
+
+The loss is ``sum(image * w)`` for fixed random weights ``w``. Silhouettes and shadow edges
+have Dirac derivatives that no finite difference sees, so the checked scenes keep every
+pixel on the same object under every perturbation: a camera that sees only a plane, and one
+that sees only a sphere filling the whole image; both use ``clamp = False``. For each leaf
+the gradient, dotted with a random direction, is compared with the central difference of
+the loss along that direction. One scene structure (7 x 5 image, one sphere, one plane, one
+light of each kind) serves every check, so the loss and its gradient compile once per set
+of render switches.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong as dp
+
+W, H = 7, 5
+KINDS = ("ambient", "point", "directional", "spot")
+AMBIENT, POINT, DIRECTIONAL, SPOT = range(4)
+WEIGHTS = np.random.default_rng(0).uniform(0.5, 1.5, size=(H, W, 3))
+
+
+def build(
+    *,
+    eye,
+    target,
+    fov_y,
+    sphere,
+    plane,
+    lights,
+    up=(0.0, 1.0, 0.0),
+    global_ambient=(0.05, 0.04, 0.03),
+    **options,
+):
+    """The shared structure. ``lights`` maps a kind to a dict of that light's fields."""
+    cam = dp.Camera(eye, target, up, fov_y, W, H)
+    mats = dp.Materials(
+        ka=[[0.1, 0.15, 0.2], [0.2, 0.3, 0.4]],
+        kd=[[0.6, 0.3, 0.2], [0.5, 0.6, 0.7]],
+        ks=[[0.4, 0.5, 0.6], [0.3, 0.4, 0.5]],
+        alpha=[20.0, 12.0],
+        ke=[[0.02, 0.01, 0.0], [0.01, 0.02, 0.03]],
+        names=("sphere", "plane"),
+    )
+    rows = [lights.get(k, {}) for k in KINDS]
+
+    def col(key, default, size=3):
+        return [np.broadcast_to(np.asarray(r.get(key, default), float), (size,)) for r in rows]
+
+    L = dp.Lights(
+        KINDS,
+        position=col("position", 0.0),
+        direction=col("direction", 0.0),
+        ambient=col("ambient", 0.0),
+        diffuse=col("diffuse", 0.0),
+        specular=col("specular", 0.0),
+        attenuation=col("attenuation", [0.0, 0.0, 1.0]),
+        cutoff=[float(r.get("cutoff", 90.0)) for r in rows],
+        exponent=[float(r.get("exponent", 0.0)) for r in rows],
+        smooth=[float(r.get("smooth", 0.0)) for r in rows],
+    )
+    opts = dict(clamp=False)
+    opts.update(options)
+    ro = dp.RenderOptions(global_ambient=global_ambient, **opts)
+    return dp.Scene(
+        cam,
+        mats,
+        dp.Spheres([sphere[0]], [sphere[1]], [0]),
+        dp.Planes([plane], [1]),
+        L,
+        ro,
+    )
+
+
+# The camera sees only the tilted plane (every ray hits it, well away from grazing); the
+# sphere is parked far below it. All lights are above the plane, so l.n > 0 everywhere.
+PLANE_EQ = np.array([0.1, -0.05, 1.0, 0.2])
+PLANE_SPOT = dict(
+    position=[-0.5, 0.3, 2.5],
+    direction=[0.3, -0.1, -1.0],
+    cutoff=25.0,
+    smooth=10.0,
+    exponent=2.0,
+    ambient=0.05,
+    diffuse=4.0,
+    specular=3.0,
+    attenuation=[0.1, 0.1, 0.3],
+)
+PLANE_KW = dict(
+    eye=[0.3, -0.2, 4.0],
+    target=[0.1, 0.05, 0.0],
+    fov_y=50.0,
+    sphere=([40.0, 40.0, -30.0], 1.0),
+    plane=PLANE_EQ,
+    lights=dict(
+        ambient=dict(ambient=[0.1, 0.2, 0.15]),
+        point=dict(
+            position=[1.0, 0.5, 2.0],
+            ambient=0.05,
+            diffuse=[3.0, 2.5, 2.0],
+            specular=[2.0, 2.0, 1.5],
+            attenuation=[0.3, 0.2, 0.5],
+        ),
+        directional=dict(direction=[-0.3, 0.2, -1.0], diffuse=0.4, specular=0.3),
+        spot=PLANE_SPOT,
+    ),
+)
+
+# The camera sees only the sphere (it covers the whole image); the plane z = 10 lies behind
+# the camera. The spot's fading band crosses the visible cap.
+SPHERE_C, SPHERE_R = np.array([0.02, -0.01, 0.05]), 1.0
+SPHERE_SPOT = dict(
+    position=[0.5, -0.5, 3.0],
+    direction=np.array([0.2, 0.0, 1.0]) - np.array([0.5, -0.5, 3.0]),
+    cutoff=8.0,
+    smooth=6.0,
+    exponent=3.0,
+    ambient=0.05,
+    diffuse=5.0,
+    specular=4.0,
+    attenuation=[0.2, 0.1, 0.4],
+)
+SPHERE_KW = dict(
+    eye=[0.1, 0.05, 3.0],
+    target=[0.0, 0.0, 0.0],
+    fov_y=12.0,
+    sphere=(SPHERE_C, SPHERE_R),
+    plane=[0.0, 0.0, 1.0, -10.0],
+    lights=dict(
+        ambient=dict(ambient=0.1),
+        point=dict(position=[1.0, 1.5, 3.0], ambient=0.05, diffuse=6.0, specular=5.0),
+        directional=dict(direction=[-0.5, -0.3, -1.0], diffuse=0.5, specular=0.4),
+        spot=SPHERE_SPOT,
+    ),
+)
+
+
+def loss(scene, w):
+    img = dp.render(scene)
+    return jnp.sum(img * w), img
+
+
+# XLA's LLVM back end spends most of the compile time on optimisation passes that these
+# 7 x 5 images do not need: compiling without them is 3x faster (same values to rounding).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def compiled(fn):
+    """``fn(scene, *arrays)`` jit-compiled with FAST_COMPILE, once per scene structure."""
+    cache = {}
+
+    def call(scene, *args):
+        params, static = eqx.partition(scene, eqx.is_inexact_array)
+        leaves, treedef = jax.tree_util.tree_flatten(params)
+        key = (treedef, tuple((x.shape, x.dtype) for x in leaves), tuple(a.shape for a in args))
+        if key not in cache:
+
+            def f(p, *a):
+                return fn(eqx.combine(p, static), *a)
+
+            cache[key] = jax.jit(f).lower(params, *args).compile(compiler_options=FAST_COMPILE)
+        return cache[key](params, *args)
+
+    return call
+
+
+# one program per structure gives the loss (for finite differences), image and gradient
+value_and_grad = compiled(eqx.filter_value_and_grad(loss, has_aux=True))
+
+
+def loss_fn(scene, w):
+    return value_and_grad(scene, w)[0][0]
+
+
+def grad_fn(scene, w):
+    return value_and_grad(scene, w)[1]
+
+
+# ----------------------------------------------------------------------------- numpy side
+
+
+def unit(x):
+    x = np.asarray(x, float)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def pixel_dirs(eye, target, up, fov_y):
+    """SPEC section 1 written out: unit pixel-centre directions, shape (H, W, 3)."""
+    f = unit(np.subtract(target, eye))
+    r = unit(np.cross(f, up))
+    u = np.cross(r, f)
+    t = np.tan(np.radians(fov_y) / 2)
+    j, i = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    x = (2 * j / W - 1) * t * W / H
+    y = (1 - 2 * i / H) * t
+    return unit(x[..., None] * r + y[..., None] * u + f)
+
+
+def spot_cosines(points, spot):
+    """-l.s at every point for a spot light, with the band's two cosines."""
+    lv = unit(np.asarray(spot["position"]) - points)
+    cos_t = -(lv @ unit(spot["direction"]))
+    lo = np.cos(np.radians(spot["cutoff"]))
+    hi = np.cos(np.radians(spot["cutoff"] - spot["smooth"]))
+    return cos_t, lo, hi
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module", params=["plane", "sphere"])
+def setup(request):
+    kw = PLANE_KW if request.param == "plane" else SPHERE_KW
+    scene = build(**kw)
+    w = jnp.asarray(WEIGHTS)
+    return request.param, scene, w, grad_fn(scene, w)
+
+
+def test_setups_are_free_of_edges():
+    """Every pixel sees the intended object, with l.n > 0 for every light, and the spot's
+    fading band falls on some pixels (so its cone really is differentiated)."""
+    for kw, oid in [(PLANE_KW, 1), (SPHERE_KW, 0)]:
+        aux = dp.render_aux(build(**kw))
+        np.testing.assert_array_equal(np.asarray(aux.object_id), oid)
+        d = pixel_dirs(kw["eye"], kw["target"], (0.0, 1.0, 0.0), kw["fov_y"])
+        if oid == 1:
+            n_abc = PLANE_EQ[:3]
+            t = -(np.dot(kw["eye"], n_abc) + PLANE_EQ[3]) / (d @ n_abc)
+            p = np.asarray(kw["eye"]) + t[..., None] * d
+            n = np.broadcast_to(unit(n_abc), p.shape)
+        else:
+            oc = np.asarray(kw["eye"]) - SPHERE_C
+            b = d @ oc
+            disc = b * b - (oc @ oc - SPHERE_R**2)
+            assert disc.min() > 0.1  # far from grazing
+            t = -b - np.sqrt(disc)
+            p = np.asarray(kw["eye"]) + t[..., None] * d
+            n = unit(p - SPHERE_C)
+        np.testing.assert_allclose(np.asarray(aux.depth), t, rtol=1e-10)
+        lights = kw["lights"]
+        for key in ("point", "spot"):
+            assert (
+                np.einsum("hwk,hwk->hw", unit(np.asarray(lights[key]["position"]) - p), n).min() > 0
+            )
+        assert (n @ -unit(lights["directional"]["direction"])).min() > 0
+        cos_t, lo, hi = spot_cosines(p, lights["spot"])
+        assert np.any((cos_t > lo) & (cos_t < hi)), "no pixel in the spot's band"
+        assert np.any(cos_t >= hi), "no pixel fully inside the spot"
+
+
+LEAVES = {
+    "materials.ka": lambda s: s.materials.ka,
+    "materials.kd": lambda s: s.materials.kd,
+    "materials.ks": lambda s: s.materials.ks,
+    "materials.alpha": lambda s: s.materials.alpha,
+    "materials.ke": lambda s: s.materials.ke,
+    "lights.position(point)": (lambda s: s.lights.position, POINT),
+    "lights.position(spot)": (lambda s: s.lights.position, SPOT),
+    "lights.direction(spot)": (lambda s: s.lights.direction, SPOT),
+    "lights.direction(directional)": (lambda s: s.lights.direction, DIRECTIONAL),
+    "lights.ambient": lambda s: s.lights.ambient,
+    "lights.diffuse": lambda s: s.lights.diffuse,
+    "lights.specular": lambda s: s.lights.specular,
+    "lights.attenuation(point)": (lambda s: s.lights.attenuation, POINT),
+    "lights.attenuation(spot)": (lambda s: s.lights.attenuation, SPOT),
+    "lights.cutoff(spot)": (lambda s: s.lights.cutoff, SPOT),
+    "lights.smooth(spot)": (lambda s: s.lights.smooth, SPOT),
+    "lights.exponent(spot)": (lambda s: s.lights.exponent, SPOT),
+    "spheres.center": lambda s: s.spheres.center,
+    "spheres.radius": lambda s: s.spheres.radius,
+    "planes.equation": lambda s: s.planes.equation,
+    "camera.eye": lambda s: s.camera.eye,
+    "camera.target": lambda s: s.camera.target,
+    "camera.up": lambda s: s.camera.up,
+    "camera.fov_y": lambda s: s.camera.fov_y,
+    "render.global_ambient": lambda s: s.options.global_ambient,
+}
+# leaves that cannot change the image of a setup (hidden object): their gradient must be 0
+INERT = {
+    "plane": {"spheres.center", "spheres.radius"},
+    "sphere": {"planes.equation"},
+}
+
+
+def directional_check(scene, w, grad, where, row=None, seed=0, h=1e-6):
+    """(gradient . t, central difference along t) for a random direction t of one leaf."""
+    x = np.asarray(where(scene))
+    t = np.random.default_rng(seed).normal(size=x.shape)
+    if row is not None:  # perturb one light's row only
+        mask = np.zeros(x.shape[:1] + (1,) * (x.ndim - 1))
+        mask[row] = 1.0
+        t = t * mask
+
+    def at(eps):
+        return float(loss_fn(eqx.tree_at(where, scene, jnp.asarray(x + eps * t)), w))
+
+    fd = (at(h) - at(-h)) / (2 * h)
+    return float(np.sum(np.asarray(where(grad)) * t)), fd
+
+
+@pytest.mark.parametrize("name", list(LEAVES))
+def test_gradient_matches_finite_difference(setup, name):
+    kind, scene, w, grad = setup
+    spec = LEAVES[name]
+    where, row = spec if isinstance(spec, tuple) else (spec, None)
+    analytic, fd = directional_check(scene, w, grad, where, row)
+    assert np.isfinite(analytic)
+    if name in INERT[kind]:
+        assert analytic == 0.0 and abs(fd) < 1e-8
+        return
+    assert abs(fd) > 1e-6, f"{name} does not change the loss: the check would be empty"
+    np.testing.assert_allclose(analytic, fd, rtol=2e-6, atol=1e-8)
+
+
+def whole_direction_check(scene, w, grad, seed, h=1e-6):
+    """Gradient . t against the central difference along a random t over all float leaves."""
+    params, static = eqx.partition(scene, eqx.is_inexact_array)
+    rng = np.random.default_rng(seed)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    ts = [rng.normal(size=np.shape(x)) for x in leaves]
+    tangent = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(t) for t in ts])
+
+    def at(eps):
+        moved = jax.tree_util.tree_map(lambda x, t: x + eps * t, params, tangent)
+        return float(loss_fn(eqx.combine(moved, static), w))
+
+    fd = (at(h) - at(-h)) / (2 * h)
+    g_leaves = jax.tree_util.tree_leaves(eqx.filter(grad, eqx.is_inexact_array))
+    analytic = sum(float(np.sum(np.asarray(g) * t)) for g, t in zip(g_leaves, ts))
+    return analytic, fd
+
+
+def test_gradient_all_leaves_at_once(setup):
+    _, scene, w, grad = setup
+    analytic, fd = whole_direction_check(scene, w, grad, seed=1)
+    np.testing.assert_allclose(analytic, fd, rtol=2e-6)
+
+
+@pytest.mark.parametrize("kw", [PLANE_KW, SPHERE_KW], ids=["plane", "sphere"])
+def test_gradient_blinn_phong(kw):
+    scene = build(model="blinn-phong", **kw)
+    w = jnp.asarray(WEIGHTS)
+    analytic, fd = whole_direction_check(scene, w, grad_fn(scene, w), seed=2)
+    np.testing.assert_allclose(analytic, fd, rtol=2e-6)
+
+
+# ----------------------------------------------------------------------------- degenerate
+
+
+# The downward camera: the centre pixel (2, 3) looks straight down -z onto the origin.
+DOWN_KW = dict(
+    eye=[0.0, 0.0, 4.0],
+    target=[0.0, 0.0, 0.0],
+    fov_y=60.0,
+    sphere=([40.0, 40.0, -30.0], 1.0),
+    plane=[0.0, 0.0, 1.0, 0.0],
+    lights=dict(
+        ambient=dict(ambient=0.1),
+        point=dict(position=[1.0, 0.5, 2.0], ambient=0.05, diffuse=3.0, specular=2.0),
+        directional=dict(direction=[-0.3, 0.2, -1.0], diffuse=0.4, specular=0.3),
+        spot=dict(
+            position=[-0.5, 0.3, 2.5],
+            direction=[0.3, -0.1, -1.0],
+            cutoff=25.0,
+            smooth=10.0,
+            exponent=2.0,
+            diffuse=4.0,
+            specular=3.0,
+        ),
+    ),
+)
+
+
+def down(**changes):
+    """DOWN_KW with changes; ``point=dict(...)`` (etc.) updates one light's fields."""
+    kw = dict(DOWN_KW)
+    lights = {k: dict(v) for k, v in DOWN_KW["lights"].items()}
+    for k in KINDS:
+        if k in changes:
+            lights[k].update(changes.pop(k))
+    kw.update(changes)
+    kw["lights"] = lights
+    return kw
+
+
+def assert_finite_gradient(scene, w=None):
+    w = jnp.asarray(WEIGHTS) if w is None else w
+    (_, img), grad = value_and_grad(scene, w)
+    img = np.asarray(img)
+    assert np.all(np.isfinite(img))
+    for path, leaf in jax.tree_util.tree_leaves_with_path(eqx.filter(grad, eqx.is_array)):
+        assert np.all(np.isfinite(np.asarray(leaf))), jax.tree_util.keystr(path)
+    return img, grad
+
+
+DEGENERATE = {
+    # the centre ray (0, 0, -1) is tangent to the sphere at (0, 0, 2): discriminant 0
+    "grazing sphere": down(sphere=([1.0, 0.0, 2.0], 1.0)),
+    "nearly grazing, hit": down(sphere=([1.0, 0.0, 2.0], 1.0 + 1e-9)),
+    "nearly grazing, miss": down(sphere=([1.0, 0.0, 2.0], 1.0 - 1e-9)),
+    # the centre row of rays runs parallel to the plane y = 0
+    "grazing plane": down(plane=[0.0, 1.0, 0.0, 0.0]),
+    # lights in the plane of the surface: l.n = 0 exactly
+    "grazing light": down(
+        point=dict(position=[3.0, 0.0, 0.0]),
+        spot=dict(position=[-3.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0]),
+        directional=dict(direction=[1.0, 0.0, 0.0]),
+    ),
+    "light behind the surface": down(
+        point=dict(position=[0.2, 0.1, -1.0]),
+        spot=dict(position=[0.0, 0.0, -2.0], direction=[0.0, 0.0, 1.0]),
+        directional=dict(direction=[0.0, 0.0, 1.0]),
+    ),
+    # r.v < 0 at some pixels, > 0 at others, with shininess below 1
+    "r.v <= 0, alpha < 1": down(point=dict(position=[12.0, 0.0, 0.5])),
+    # the centre pixel's surface point is exactly at the light (q = 0, l = 0)
+    "point at the light": down(
+        point=dict(position=[0.0, 0.0, 0.0], attenuation=[0.0, 0.0, 1.0]),
+        spot=dict(position=[0.0, 0.0, 0.0]),
+    ),
+    "point at the light, a > 0": down(
+        point=dict(position=[0.0, 0.0, 0.0], attenuation=[0.5, 0.0, 1.0])
+    ),
+    "zero-length directions": down(
+        directional=dict(direction=[0.0, 0.0, 0.0]),
+        spot=dict(direction=[0.0, 0.0, 0.0]),
+    ),
+    "zero-length spot direction, hard edge": down(
+        spot=dict(direction=[0.0, 0.0, 0.0], smooth=0.0, exponent=0.0)
+    ),
+    "spot smooth >= cutoff": down(spot=dict(cutoff=20.0, smooth=25.0)),
+    "spot cutoff 90": down(spot=dict(cutoff=90.0, smooth=0.0, exponent=0.5)),
+    "light at the eye": down(point=dict(position=[0.0, 0.0, 4.0])),
+    "camera inside the sphere": down(sphere=([0.0, 0.0, 4.0], 1.0)),
+}
+
+
+@pytest.mark.parametrize("name", list(DEGENERATE))
+@pytest.mark.parametrize("alpha", [12.0, 0.3, 0.01])
+def test_gradient_finite_at_degenerate_configurations(name, alpha):
+    scene = build(**DEGENERATE[name])
+    scene = eqx.tree_at(lambda s: s.materials.alpha, scene, jnp.full((2,), alpha))
+    assert_finite_gradient(scene)
+    if alpha == 12.0:
+        assert_finite_gradient(scene.replace_options(model="blinn-phong"))
+
+
+def test_r_dot_v_changes_sign():
+    """The "r.v <= 0" configuration really has r.v of both signs (with l.n > 0)."""
+    kw = DEGENERATE["r.v <= 0, alpha < 1"]
+    d = pixel_dirs(kw["eye"], kw["target"], (0.0, 1.0, 0.0), kw["fov_y"])
+    p = np.asarray(kw["eye"]) + (-kw["eye"][2] / d[..., 2])[..., None] * d
+    n = np.array([0.0, 0.0, 1.0])
+    lv = unit(np.asarray(kw["lights"]["point"]["position"]) - p)
+    ln = lv @ n
+    rv = np.einsum("hwk,hwk->hw", 2 * ln[..., None] * n - lv, -d)
+    assert ln.min() > 0 and rv.min() < 0 < rv.max()
+
+
+def test_light_behind_surface_has_no_direct_gradient():
+    scene = build(**DEGENERATE["light behind the surface"])
+    _, grad = assert_finite_gradient(scene)
+    np.testing.assert_array_equal(np.asarray(grad.lights.position), 0.0)
+    np.testing.assert_array_equal(np.asarray(grad.lights.direction), 0.0)
+    np.testing.assert_array_equal(np.asarray(grad.materials.kd), 0.0)
+    np.testing.assert_array_equal(np.asarray(grad.materials.ks), 0.0)
+    assert np.all(np.asarray(grad.materials.ka)[1] > 0)
+
+
+def test_saturated_pixels_have_zero_gradient():
+    scene = build(clamp=True, **down(point=dict(position=[0.0, 0.0, 0.5], diffuse=1e3)))
+    img, grad = assert_finite_gradient(scene)
+    assert np.all(img == 1.0)  # every pixel saturated in every channel
+    for leaf in jax.tree_util.tree_leaves(eqx.filter(grad, eqx.is_inexact_array)):
+        np.testing.assert_array_equal(np.asarray(leaf), 0.0)
+    # partly saturated: gradients still finite and those of unsaturated pixels survive
+    scene = build(clamp=True, **down(point=dict(position=[0.0, 0.0, 1.0], diffuse=3.0)))
+    img, grad = assert_finite_gradient(scene)
+    assert np.any(img == 1.0) and np.any(img < 1.0)
+    assert np.abs(np.asarray(grad.materials.kd)[1]).max() > 0

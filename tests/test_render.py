@@ -1,0 +1,674 @@
+"""Rendered values against hand computations of SPEC sections 1-4.
+
+Expected values are derived here with numpy from the SPEC formulas, never through the
+renderer's own helpers. Most checks use one scene *structure* (a 7 x 5 image, one sphere,
+one plane, one light of each kind, materials "sphere" and "plane") and change only leaf
+values, so that ``dp.render`` compiles once per set of render switches.
+
+The standard setup: the camera at (0, 0, 4) looks straight down -z at the plane z = 0, so
+the centre pixel (row 2, column 3) hits the origin, where n = v = (0, 0, 1). The sphere is
+parked below the plane, out of sight and out of every shadow ray, unless a test moves it.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import diffphong as dp
+from tests import helpers
+
+W, H = 7, 5
+CI, CJ = 2, 3  # the centre pixel
+EYE = np.array([0.0, 0.0, 4.0])
+KINDS = ("ambient", "point", "directional", "spot")
+PLANE_MAT = dict(ka=[0.2, 0.3, 0.4], kd=[0.5, 0.6, 0.7], ks=[0.3, 0.2, 0.1], alpha=10.0, ke=0.0)
+SPHERE_MAT = dict(ka=0.1, kd=[0.4, 0.4, 0.2], ks=0.5, alpha=20.0, ke=0.0)
+HIDDEN_SPHERE = ([40.0, 40.0, -20.0], 1.0)
+
+
+# ----------------------------------------------------------------------------- numpy side
+
+
+def unit(x):
+    x = np.asarray(x, dtype=np.float64)
+    return x / np.linalg.norm(x)
+
+
+def pixel_dir(eye, target, up, fov_y, width, height, i, j, sx=0.5, sy=0.5):
+    """SPEC section 1, written out: the unit ray direction through (i, j) + (sx, sy)."""
+    f = unit(np.subtract(target, eye))
+    r = unit(np.cross(f, up))
+    u = np.cross(r, f)
+    t = np.tan(np.radians(fov_y) / 2)
+    x = (2 * (j + sx) / width - 1) * t * width / height
+    y = (1 - 2 * (i + sy) / height) * t
+    return unit(x * r + y * u + f)
+
+
+def std_dir(i, j, eye=EYE, target=(0.0, 0.0, 0.0)):
+    return pixel_dir(eye, target, (0.0, 1.0, 0.0), 60.0, W, H, i, j)
+
+
+def plane_hit(eye, d):
+    """Where the ray eye + t d meets z = 0."""
+    t = -eye[2] / d[2]
+    return eye + t * d
+
+
+def bracket(lv, n, v, kd, Ld, ks, Ls, alpha, model="phong"):
+    """kd Ld max(l.n, 0) + ks Ls S for unit l, n, v (SPEC section 4)."""
+    ln = float(np.dot(lv, n))
+    if ln <= 0:
+        return np.zeros(3)
+    if model == "phong":
+        r = 2 * ln * n - lv
+        s = max(float(np.dot(r, v)), 0.0) ** alpha
+    else:
+        h = unit(lv + v)
+        s = max(float(np.dot(n, h)), 0.0) ** alpha
+    return np.asarray(kd) * Ld * ln + np.asarray(ks) * Ls * s
+
+
+def rgb(x):
+    return np.broadcast_to(np.asarray(x, dtype=np.float64), (3,)).copy()
+
+
+PKA, PKD, PKS = (rgb(PLANE_MAT[k]) for k in ("ka", "kd", "ks"))
+PALPHA = PLANE_MAT["alpha"]
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def std_scene(
+    *,
+    ambient=None,
+    point=None,
+    directional=None,
+    spot=None,
+    eye=EYE,
+    target=(0.0, 0.0, 0.0),
+    plane=(0.0, 0.0, 1.0, 0.0),
+    sphere=HIDDEN_SPHERE,
+    plane_mat=None,
+    global_ambient=0.0,
+    background=0.0,
+    **options,
+):
+    """The standard structure; each light is a dict of its fields (colours default to 0)."""
+    cam = dp.Camera(eye, target, [0, 1, 0], 60.0, W, H)
+    pm = dict(PLANE_MAT, **(plane_mat or {}))
+    mats = dp.Materials(
+        ka=[rgb(SPHERE_MAT["ka"]), rgb(pm["ka"])],
+        kd=[rgb(SPHERE_MAT["kd"]), rgb(pm["kd"])],
+        ks=[rgb(SPHERE_MAT["ks"]), rgb(pm["ks"])],
+        alpha=[SPHERE_MAT["alpha"], pm["alpha"]],
+        ke=[rgb(SPHERE_MAT["ke"]), rgb(pm["ke"])],
+        names=("sphere", "plane"),
+    )
+    spheres = dp.Spheres([sphere[0]], [sphere[1]], [0])
+    planes = dp.Planes([plane], [1])
+    rows = [d or {} for d in (ambient, point, directional, spot)]
+
+    def col(key, default, size=3):
+        return [np.broadcast_to(np.asarray(r.get(key, default), float), (size,)) for r in rows]
+
+    lights = dp.Lights(
+        KINDS,
+        position=col("position", 0.0),
+        direction=col("direction", 0.0),
+        ambient=col("ambient", 0.0),
+        diffuse=col("diffuse", 0.0),
+        specular=col("specular", 0.0),
+        attenuation=col("attenuation", [0.0, 0.0, 1.0]),
+        cutoff=[float(r.get("cutoff", 90.0)) for r in rows],
+        exponent=[float(r.get("exponent", 0.0)) for r in rows],
+        smooth=[float(r.get("smooth", 0.0)) for r in rows],
+    )
+    opts = dict(clamp=False)
+    opts.update(options)
+    ro = dp.RenderOptions(background=background, global_ambient=global_ambient, **opts)
+    return dp.Scene(cam, mats, spheres, planes, lights, ro)
+
+
+def image(scene):
+    return np.asarray(dp.render(scene))
+
+
+def centre(scene):
+    return image(scene)[CI, CJ]
+
+
+# ----------------------------------------------------------------------------- reflection
+
+
+def test_ambient_light_only():
+    la = np.array([0.5, 0.4, 0.3])
+    img = image(std_scene(ambient=dict(ambient=la)))
+    # ambient light is the same everywhere on the plane: ka * La
+    np.testing.assert_allclose(img, np.broadcast_to(PKA * la, img.shape), rtol=1e-12)
+
+
+def test_global_ambient():
+    ga = np.array([0.1, 0.2, 0.3])
+    img = image(std_scene(global_ambient=ga))
+    np.testing.assert_allclose(img, np.broadcast_to(PKA * ga, img.shape), rtol=1e-12)
+
+
+def test_emission():
+    ke = np.array([0.05, 0.1, 0.15])
+    img = image(std_scene(plane_mat=dict(ke=ke), global_ambient=0.5))
+    np.testing.assert_allclose(img, np.broadcast_to(ke + PKA * 0.5, img.shape), rtol=1e-12)
+
+
+@pytest.mark.parametrize("pixel", [(CI, CJ), (0, 0), (4, 5)])
+def test_point_light_inverse_square(pixel):
+    pos = np.array([1.0, 0.5, 2.0])
+    Ld, Ls, La = 3.0, 2.0, 0.25
+    img = image(std_scene(point=dict(position=pos, diffuse=Ld, specular=Ls, ambient=La)))
+    p = plane_hit(EYE, std_dir(*pixel))
+    n = np.array([0.0, 0.0, 1.0])
+    v = unit(EYE - p)
+    q = np.linalg.norm(pos - p)
+    lv = (pos - p) / q
+    expected = PKA * La + 1.0 / q**2 * bracket(lv, n, v, PKD, Ld, PKS, Ls, PALPHA)
+    np.testing.assert_allclose(img[pixel], expected, rtol=1e-10)
+    if pixel == (CI, CJ):
+        # the centre: q^2 = 1 + 0.25 + 4, l.n = 2 / q, r.v = l.n (v = n)
+        q2 = 5.25
+        ln = 2 / np.sqrt(q2)
+        hand = PKA * La + (PKD * Ld * ln + PKS * Ls * ln**PALPHA) / q2
+        np.testing.assert_allclose(img[pixel], hand, rtol=1e-10)
+
+
+def test_point_light_attenuation_coefficients():
+    pos = np.array([-1.0, 0.5, 2.0])
+    a, b, c = 0.5, 0.3, 0.2
+    img = image(
+        std_scene(point=dict(position=pos, diffuse=3.0, specular=2.0, attenuation=[a, b, c]))
+    )
+    for pixel in [(CI, CJ), (1, 2)]:
+        p = plane_hit(EYE, std_dir(*pixel))
+        q = np.linalg.norm(pos - p)
+        lv = (pos - p) / q
+        f = 1.0 / (a + b * q + c * q * q)
+        exp = f * bracket(lv, np.array([0, 0, 1.0]), unit(EYE - p), PKD, 3.0, PKS, 2.0, PALPHA)
+        np.testing.assert_allclose(img[pixel], exp, rtol=1e-10)
+
+
+def test_directional_light():
+    direction = np.array([-1.0, -0.5, -2.0])
+    img = image(std_scene(directional=dict(direction=direction, diffuse=0.8, specular=0.6)))
+    lv = -direction / np.linalg.norm(direction)
+    n = np.array([0.0, 0.0, 1.0])
+    for pixel in [(CI, CJ), (0, 6), (3, 1)]:
+        p = plane_hit(EYE, std_dir(*pixel))
+        expected = bracket(lv, n, unit(EYE - p), PKD, 0.8, PKS, 0.6, PALPHA)  # no attenuation
+        np.testing.assert_allclose(img[pixel], expected, rtol=1e-10)
+
+
+SPOT_POS = np.array([0.0, 0.0, 3.0])
+SPOT_DIR = np.array([0.3, 0.0, -1.0])  # axis about 16.7 degrees off the line to the origin
+THETA = np.degrees(np.arccos(1.0 / np.linalg.norm(SPOT_DIR)))  # angle at the centre pixel
+
+
+def spot_centre_expected(spot_value, La=0.0):
+    """Centre pixel under the spot: l = n = v = z, q = 3, r.v = 1."""
+    f = 1.0 / 9.0
+    return PKA * La + f * spot_value * (PKD * 2.0 + PKS * 1.5)
+
+
+def test_spot_inside_cone():
+    light = dict(position=SPOT_POS, direction=SPOT_DIR, cutoff=30.0, exponent=4.0)
+    c = centre(std_scene(spot=dict(light, diffuse=2.0, specular=1.5, ambient=0.1)))
+    cos_t = 1.0 / np.linalg.norm(SPOT_DIR)  # -l.s with l = (0, 0, 1)
+    np.testing.assert_allclose(c, spot_centre_expected(cos_t**4, La=0.1), rtol=1e-10)
+
+
+def test_spot_outside_cone():
+    light = dict(position=SPOT_POS, direction=SPOT_DIR, cutoff=THETA - 1.0, exponent=4.0)
+    c = centre(std_scene(spot=dict(light, diffuse=2.0, specular=1.5, ambient=0.1)))
+    np.testing.assert_allclose(c, PKA * 0.1, rtol=1e-12)  # only the (unattenuated) ambient
+
+
+def test_spot_smooth_edge():
+    cutoff, smooth, exponent = THETA + 2.0, 5.0, 1.0
+    light = dict(position=SPOT_POS, direction=SPOT_DIR, cutoff=cutoff, exponent=exponent)
+    c = centre(std_scene(spot=dict(light, diffuse=2.0, specular=1.5, smooth=smooth)))
+    cos_t = np.cos(np.radians(THETA))
+    e0, e1 = np.cos(np.radians(cutoff)), np.cos(np.radians(cutoff - smooth))
+    assert e0 < cos_t < e1  # the centre lies in the fading band
+    t = (cos_t - e0) / (e1 - e0)
+    edge = t * t * (3 - 2 * t)
+    assert 0.05 < edge < 0.95
+    np.testing.assert_allclose(c, spot_centre_expected(cos_t**exponent * edge), rtol=1e-9)
+    # the same spot without a smooth band is the hard cone: fully lit at the centre
+    c_hard = centre(std_scene(spot=dict(light, diffuse=2.0, specular=1.5)))
+    np.testing.assert_allclose(c_hard, spot_centre_expected(cos_t**exponent), rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def phong_blinn_setup():
+    pos = np.array([1.0, 0.0, 1.0])
+    kw = dict(point=dict(position=pos, specular=1.0), plane_mat=dict(ks=1.0, alpha=5.0))
+    return pos, image(std_scene(**kw)), image(std_scene(model="blinn-phong", **kw))
+
+
+def test_phong_specular(phong_blinn_setup):
+    _, phong, _ = phong_blinn_setup
+    # l = (1, 0, 1)/sqrt2, r = 2 (l.n) n - l = (-1, 0, 1)/sqrt2, r.v = 1/sqrt2, q^2 = 2
+    rv = 1 / np.sqrt(2)
+    np.testing.assert_allclose(phong[CI, CJ], rgb(rv**5 / 2), rtol=1e-10)
+
+
+def test_blinn_phong_specular(phong_blinn_setup):
+    pos, phong, blinn = phong_blinn_setup
+    # h = normalize(l + v) = normalize(1/sqrt2, 0, 1/sqrt2 + 1): n.h = cos(22.5 degrees)
+    nh = np.cos(np.radians(22.5))
+    np.testing.assert_allclose(blinn[CI, CJ], rgb(nh**5 / 2), rtol=1e-10)
+    assert abs(blinn[CI, CJ, 0] - phong[CI, CJ, 0]) > 0.05
+    # an off-centre pixel, where v != n
+    p = plane_hit(EYE, std_dir(0, 1))
+    q = np.linalg.norm(pos - p)
+    lv, v, n = (pos - p) / q, unit(EYE - p), np.array([0.0, 0.0, 1.0])
+    ones = np.ones(3)
+    exp = bracket(lv, n, v, 0 * ones, 0.0, ones, 1.0, 5.0, "blinn-phong") / q**2
+    np.testing.assert_allclose(blinn[0, 1], exp, rtol=1e-10)
+    exp = bracket(lv, n, v, 0 * ones, 0.0, ones, 1.0, 5.0, "phong") / q**2
+    np.testing.assert_allclose(phong[0, 1], exp, rtol=1e-10)
+
+
+def test_clamp_on_and_off():
+    kw = dict(point=dict(position=[0.0, 0.0, 1.0], diffuse=50.0))
+    hdr = centre(std_scene(**kw))
+    np.testing.assert_allclose(hdr, PKD * 50.0, rtol=1e-12)  # q = 1, l.n = 1
+    assert np.all(hdr > 1)
+    np.testing.assert_array_equal(centre(std_scene(clamp=True, **kw)), np.ones(3))
+    # dark pixels pass through the clamp unchanged
+    dim = dict(point=dict(position=[0.0, 0.0, 1.0], diffuse=0.5))
+    np.testing.assert_allclose(
+        image(std_scene(clamp=True, **dim)), image(std_scene(**dim)), rtol=1e-12
+    )
+
+
+@pytest.mark.parametrize("kind", ["point", "spot"])
+def test_ambient_attenuation(kind):
+    La = np.array([0.4, 0.5, 0.6])
+    light = dict(position=[0.0, 0.0, 2.0], ambient=La, attenuation=[0.5, 0.25, 0.125])
+    if kind == "spot":
+        light.update(direction=[0.2, 0.0, -1.0], cutoff=40.0, exponent=3.0)
+    off = centre(std_scene(**{kind: light}))
+    on = centre(std_scene(ambient_attenuation=True, **{kind: light}))
+    f = 1.0 / (0.5 + 0.25 * 2 + 0.125 * 4)
+    spot = (1 / np.linalg.norm([0.2, 0.0, -1.0])) ** 3 if kind == "spot" else 1.0
+    np.testing.assert_allclose(off, PKA * La, rtol=1e-12)
+    np.testing.assert_allclose(on, PKA * La * f * spot, rtol=1e-10)
+
+
+def seg_sphere_distance(a, b, c):
+    """Distance from point c to the segment [a, b]."""
+    ab = b - a
+    t = np.clip(np.dot(c - a, ab) / np.dot(ab, ab), 0, 1)
+    return np.linalg.norm(a + t * ab - c)
+
+
+def test_shadows():
+    light_pos = np.array([2.0, 0.0, 2.0])
+    centre_s, radius = np.array([1.0, 0.0, 1.0]), 0.3  # on the segment origin -> light
+    kw = dict(
+        point=dict(position=light_pos, diffuse=2.0, specular=1.0, ambient=0.3),
+        sphere=(centre_s, radius),
+    )
+    shadowed = image(std_scene(shadows=True, **kw))
+    unshadowed = image(std_scene(**kw))
+    n = np.array([0.0, 0.0, 1.0])
+    # the centre pixel: its view ray (the z axis) misses the sphere, its light segment does not
+    assert np.hypot(*centre_s[:2]) > radius
+    assert seg_sphere_distance(np.zeros(3), light_pos, centre_s) < radius
+    np.testing.assert_allclose(shadowed[CI, CJ], PKA * 0.3, rtol=1e-12)
+    lit = PKA * 0.3 + bracket(unit(light_pos), n, n, PKD, 2.0, PKS, 1.0, PALPHA) / 8.0
+    np.testing.assert_allclose(unshadowed[CI, CJ], lit, rtol=1e-10)
+    # pixel (2, 0), far on the -x side: sees the plane, and its light segment is clear
+    p = plane_hit(EYE, std_dir(2, 0))
+    assert seg_sphere_distance(EYE, p, centre_s) > radius
+    assert seg_sphere_distance(p, light_pos, centre_s) > radius
+    q = np.linalg.norm(light_pos - p)
+    direct = bracket((light_pos - p) / q, n, unit(EYE - p), PKD, 2.0, PKS, 1.0, PALPHA)
+    assert direct[0] > 0.1
+    np.testing.assert_allclose(shadowed[2, 0], PKA * 0.3 + direct / q**2, rtol=1e-10)
+    np.testing.assert_allclose(shadowed[2, 0], unshadowed[2, 0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("model", ["phong", "blinn-phong"])
+def test_no_direct_light_from_below(model):
+    """Light below the plane, viewer above: l.n < 0, so diffuse and S vanish."""
+    pos = np.array([10.0, 0.0, -0.1])
+    img = image(
+        std_scene(
+            point=dict(position=pos, diffuse=5.0, specular=5.0, ambient=0.2),
+            plane_mat=dict(alpha=1.0),
+            model=model,
+        )
+    )
+    np.testing.assert_allclose(img, np.broadcast_to(PKA * 0.2, img.shape), rtol=1e-12)
+    # without the l.n mask, the specular lobe would be lit at some pixels
+    n = np.array([0.0, 0.0, 1.0])
+    lobes = []
+    for i in range(H):
+        for j in range(W):
+            p = plane_hit(EYE, std_dir(i, j))
+            lv, v = unit(pos - p), unit(EYE - p)
+            if model == "phong":
+                lobes.append(np.dot(2 * np.dot(lv, n) * n - lv, v))  # r.v
+            else:
+                lobes.append(np.dot(n, unit(lv + v)))  # n.h
+    assert max(lobes) > 0
+
+
+def test_two_sided_shading():
+    """Viewer below the plane, light below: lit as the mirror image of the setup above."""
+    eye = -EYE
+    pos = np.array([1.0, 0.5, -2.0])
+    light = dict(position=pos, diffuse=3.0, specular=2.0)
+    img = image(std_scene(eye=eye, point=light))
+    n = np.array([0.0, 0.0, -1.0])  # the normal (0, 0, 1) flipped to face the viewer
+    for pixel in [(CI, CJ), (1, 5)]:
+        p = plane_hit(eye, std_dir(*pixel, eye=eye))
+        q = np.linalg.norm(pos - p)
+        exp = bracket((pos - p) / q, n, unit(eye - p), PKD, 3.0, PKS, 2.0, PALPHA) / q**2
+        np.testing.assert_allclose(img[pixel], exp, rtol=1e-10)
+    assert img[CI, CJ, 0] > 0.1
+    # a light above the plane does not reach a viewer below it
+    above = image(std_scene(eye=eye, point=dict(light, position=-pos, ambient=0.1)))
+    np.testing.assert_allclose(above, np.broadcast_to(PKA * 0.1, above.shape), rtol=1e-12)
+
+
+def test_lights_add_up():
+    """Every term of the sum of SPEC section 4 at once equals the sum of the parts."""
+    parts = dict(
+        ambient=dict(ambient=0.2),
+        point=dict(position=[1.0, 0.5, 2.0], diffuse=3.0, specular=2.0, ambient=0.1),
+        directional=dict(direction=[-1.0, -0.5, -2.0], diffuse=0.8, specular=0.6),
+        spot=dict(position=SPOT_POS, direction=SPOT_DIR, cutoff=30.0, diffuse=2.0, smooth=20.0),
+    )
+    ke, ga = np.array([0.01, 0.02, 0.03]), np.array([0.1, 0.0, 0.2])
+    total = image(std_scene(plane_mat=dict(ke=ke), global_ambient=ga, **parts))
+    acc = np.broadcast_to(ke + PKA * ga, total.shape).copy()
+    for k, v in parts.items():
+        acc += image(std_scene(**{k: v}))
+    np.testing.assert_allclose(total, acc, rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+generate_rays = eqx.filter_jit(dp.generate_rays)  # samples (an int) is static
+GENERIC = dict(eye=[1.0, 2.0, 3.0], target=[-1.0, 0.5, 0.0], up=[0.1, 1.0, 0.2], fov_y=50.0)
+
+
+def test_primary_ray_directions():
+    w, h = 9, 7
+    cam = dp.Camera(GENERIC["eye"], GENERIC["target"], GENERIC["up"], GENERIC["fov_y"], w, h)
+    origin, dirs = generate_rays(cam)
+    assert dirs.shape == (h, w, 1, 3)
+    np.testing.assert_allclose(origin, GENERIC["eye"])
+    for i, j in [(0, 0), (2, 7), (6, 8), (3, 1)]:
+        exp = pixel_dir(GENERIC["eye"], GENERIC["target"], GENERIC["up"], 50.0, w, h, i, j)
+        np.testing.assert_allclose(dirs[i, j, 0], exp, rtol=1e-12, atol=1e-14)
+    # the target projects to the image centre for odd sizes
+    to_target = unit(np.subtract(GENERIC["target"], GENERIC["eye"]))
+    np.testing.assert_allclose(dirs[3, 4, 0], to_target, atol=1e-14)
+    # supersampled rays: offsets ((a + 0.5)/s, (b + 0.5)/s)
+    _, dirs3 = generate_rays(cam, 3)
+    assert dirs3.shape == (h, w, 9, 3)
+    got = np.asarray(dirs3[1, 2])
+    exp = np.array(
+        [
+            pixel_dir(*GENERIC.values(), w, h, 1, 2, (a + 0.5) / 3, (b + 0.5) / 3)
+            for a in range(3)
+            for b in range(3)
+        ]
+    )
+    # the same set of nine directions, in whatever order
+    assert np.abs(got[:, None, :] - exp[None, :, :]).max(axis=-1).min(axis=1).max() < 1e-12
+    assert np.abs(got[:, None, :] - exp[None, :, :]).max(axis=-1).min(axis=0).max() < 1e-12
+
+
+def test_known_world_point_orientation():
+    """The top-left pixel of the downward camera looks towards -x (left) and +y (up)."""
+    t = np.tan(np.radians(30.0))
+    x = (2 * 0.5 / W - 1) * t * W / H  # = -1.2 tan 30
+    y = (1 - 2 * 0.5 / H) * t  # = 0.8 tan 30
+    p = np.array([4 * x, 4 * y, 0.0])  # where (x r + y u + f) from z = 4 meets z = 0
+    assert p[0] < 0 < p[1]
+    _, dirs = generate_rays(std_scene().camera)
+    np.testing.assert_allclose(dirs[0, 0, 0], unit(p - EYE), atol=1e-14)
+    np.testing.assert_allclose(dirs[CI, CJ, 0], [0.0, 0.0, -1.0], atol=1e-14)
+    q = np.array([-p[0], -p[1], 0.0])  # the bottom-right pixel, by symmetry
+    np.testing.assert_allclose(dirs[H - 1, W - 1, 0], unit(q - EYE), atol=1e-14)
+    # and the renderer shades p there: a light 1 above p gives exactly q = 1, l.n = 1
+    img = image(std_scene(point=dict(position=p + [0.0, 0.0, 1.0], diffuse=1.0)))
+    np.testing.assert_allclose(img[0, 0], PKD, rtol=1e-10)
+
+
+def test_supersampling_box_filter():
+    scene = helpers.example_scene(width=12, height=9, samples=3)
+    img = np.asarray(dp.render(scene))
+    cam = scene.camera
+    args = (np.asarray(cam.eye), np.asarray(cam.target), np.asarray(cam.up), 45.0, 12, 9)
+    radiance = eqx.filter_jit(dp.radiance)
+    acc = np.zeros_like(img)
+    for a in range(3):
+        for b in range(3):
+            sx, sy = (a + 0.5) / 3, (b + 0.5) / 3
+            dirs = np.array([[pixel_dir(*args, i, j, sx, sy) for j in range(12)] for i in range(9)])
+            colour, _ = radiance(scene, cam.eye, jnp.asarray(dirs))
+            acc += np.asarray(colour) / 9
+    np.testing.assert_allclose(img, acc, rtol=1e-10, atol=1e-12)
+    # the box filter matters: some silhouette pixels are fractional mixtures
+    centre_only = np.asarray(dp.render(helpers.example_scene(width=12, height=9)))
+    assert np.abs(img - centre_only).max() > 1e-2
+
+
+# ----------------------------------------------------------------------------- whole images
+
+
+def numpy_cast(scene):
+    """Nearest hit (t, object id) of each pixel-centre ray of the example scene, by hand."""
+    cam = scene.camera
+    w, h = cam.width, cam.height
+    args = (np.asarray(cam.eye), np.asarray(cam.target), np.asarray(cam.up), 45.0, w, h)
+    eye = args[0]
+    c, rad = np.array([0.0, 0.5, 0.0]), 1.0
+    t = np.full((h, w), np.inf)
+    oid = np.full((h, w), -1)
+    dirs = np.zeros((h, w, 3))
+    for i in range(h):
+        for j in range(w):
+            d = pixel_dir(*args, i, j)
+            dirs[i, j] = d
+            oc = eye - c
+            b = np.dot(d, oc)
+            disc = b * b - (np.dot(oc, oc) - rad**2)
+            if disc > 0:
+                t0 = -b - np.sqrt(disc)
+                if t0 > 0:
+                    t[i, j], oid[i, j] = t0, 0
+            if d[1] < 0:  # plane y = -0.5
+                tp = (-0.5 - eye[1]) / d[1]
+                if tp < t[i, j]:
+                    t[i, j], oid[i, j] = tp, 1
+    return t, oid, dirs
+
+
+def test_aux_buffers(example_scene):
+    aux = dp.render_aux(example_scene)
+    t, oid, dirs = numpy_cast(example_scene)
+    assert {-1, 0, 1} <= set(np.unique(oid))
+    np.testing.assert_array_equal(np.asarray(aux.object_id), oid)
+    np.testing.assert_array_equal(np.asarray(aux.hit), oid >= 0)
+    hit = oid >= 0
+    np.testing.assert_allclose(np.asarray(aux.depth)[hit], t[hit], rtol=1e-10)
+    np.testing.assert_array_equal(np.asarray(aux.depth)[~hit], 0.0)
+    normal = np.asarray(aux.normal)
+    # plane y = -0.5 seen from above: normal (0, 1, 0)
+    np.testing.assert_allclose(normal[oid == 1], np.broadcast_to([0, 1, 0], normal[oid == 1].shape))
+    # sphere: the normalised gradient (p - c)/|p - c| at p = eye + depth d
+    p = np.asarray(example_scene.camera.eye) + np.asarray(aux.depth)[..., None] * dirs
+    g = p - np.array([0.0, 0.5, 0.0])
+    g /= np.linalg.norm(g, axis=-1, keepdims=True)
+    np.testing.assert_allclose(normal[oid == 0], g[oid == 0], atol=1e-10)
+    np.testing.assert_array_equal(normal[~hit], 0.0)
+    # aux.image is the image
+    np.testing.assert_allclose(aux.image, dp.render(example_scene), rtol=1e-12)
+
+
+def test_background(example_scene):
+    bg = np.array([0.2, 0.3, 0.4])
+    scene = eqx.tree_at(lambda s: s.options.background, example_scene, jnp.asarray(bg))
+    img = np.asarray(dp.render(scene))
+    _, oid, _ = numpy_cast(scene)
+    assert (oid == -1).sum() > 10
+    np.testing.assert_array_equal(img[oid == -1], np.broadcast_to(bg, img[oid == -1].shape))
+    assert not np.allclose(img[oid >= 0], bg)
+
+
+def test_jit_matches_nojit(example_scene):
+    np.testing.assert_allclose(
+        dp.render(example_scene), dp.render_nojit(example_scene), rtol=1e-12, atol=1e-14
+    )
+
+
+def test_float32_matches_float64(example_scene):
+    img64 = np.asarray(dp.render(example_scene))
+    img32 = dp.render(example_scene.astype(jnp.float32))
+    assert img32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(img32, np.float64), img64, rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- robustness
+
+
+HYP_W = HYP_H = 9  # odd: the centre ray hits (0, 0, 0) on the plane z = 0 exactly
+HYP_EYE = np.array([0.0, 0.0, 5.0])
+
+
+def hyp_scene(c1, r1, c2, r2, kd, ks, alpha, positions, directions, att, cutoff, smooth, expo):
+    cam = dp.Camera(HYP_EYE, [0, 0, 0], [0, 1, 0], 50.0, HYP_W, HYP_H)
+    mats = dp.Materials(
+        ka=0.1, kd=kd, ks=ks, alpha=alpha, ke=[[0.0] * 3, [0.01] * 3], names=("a", "b")
+    )
+    spheres = dp.Spheres([c1, c2], [r1, r2], [0, 1])
+    planes = dp.Planes([[0.0, 0.0, 1.0, 0.0]], [1])
+    lights = dp.Lights(
+        ("point", "spot", "directional"),
+        position=positions,
+        direction=directions,
+        ambient=0.05,
+        diffuse=[2.0, 3.0, 0.5],
+        specular=[1.0, 2.0, 0.5],
+        attenuation=att,
+        cutoff=cutoff,
+        exponent=expo,
+        smooth=smooth,
+    )
+    opts = dp.RenderOptions(global_ambient=0.02, shadows=True, clamp=True)
+    return dp.Scene(cam, mats, spheres, planes, lights, opts)
+
+
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+_compiled = {}
+
+
+def image_and_grad(scene):
+    """The image and the gradient of its sum w.r.t. every float leaf, in one program.
+
+    Compiled once per structure without XLA's expensive LLVM passes (3x faster to compile
+    on CPU; the same values to rounding).
+    """
+    params, static = eqx.partition(scene, eqx.is_inexact_array)
+    key = jax.tree_util.tree_structure(params)
+    if key not in _compiled:
+
+        def f(p):
+            def total(s):
+                img = dp.render(s)
+                return jnp.sum(img), img
+
+            (_, img), grad = eqx.filter_value_and_grad(total, has_aux=True)(eqx.combine(p, static))
+            return img, grad
+
+        _compiled[key] = jax.jit(f).lower(params).compile(compiler_options=_FAST_COMPILE)
+    return _compiled[key](params)
+
+
+coord = st.floats(-3.0, 3.0, allow_nan=False)
+vec3 = st.tuples(coord, coord, coord)
+direction = st.one_of(
+    vec3,
+    st.just((0.0, 0.0, 0.0)),
+    st.just((1e-30, 0.0, -1e-30)),
+    st.just((0.0, 0.0, -1e-9)),
+    st.just((0.0, 0.0, -1.0)),
+)
+unit01 = st.floats(0.0, 1.0)
+rgb01 = st.tuples(unit01, unit01, unit01)
+alpha_st = st.floats(0.01, 500.0)
+radius_st = st.floats(0.05, 2.0)
+att_st = st.one_of(
+    st.just((0.0, 0.0, 1.0)),
+    st.just((1.0, 0.0, 0.0)),
+    st.tuples(st.floats(0.0, 2.0), st.floats(0.0, 2.0), st.floats(1e-3, 2.0)),
+)
+
+
+@st.composite
+def light_position(draw, c1, r1):
+    kind = draw(st.sampled_from(["free", "eye", "plane_centre", "sphere_surface"]))
+    if kind == "eye":
+        return tuple(HYP_EYE)
+    if kind == "plane_centre":  # exactly the centre pixel's hit point
+        return (0.0, 0.0, 0.0)
+    if kind == "sphere_surface":
+        return tuple(np.asarray(c1) + np.array([0.0, 0.0, r1]))
+    return draw(vec3)
+
+
+@st.composite
+def hyp_args(draw):
+    c1, r1 = draw(vec3), draw(radius_st)
+    c2, r2 = draw(vec3), draw(radius_st)
+    return (
+        c1,
+        r1,
+        c2,
+        r2,
+        [draw(rgb01), draw(rgb01)],
+        [draw(rgb01), draw(rgb01)],
+        [draw(alpha_st), draw(alpha_st)],
+        [draw(light_position(c1, r1)) for _ in range(3)],
+        [draw(direction) for _ in range(3)],
+        [draw(att_st) for _ in range(3)],
+        [90.0, draw(st.floats(1.0, 90.0)), 90.0],
+        [0.0, draw(st.one_of(st.just(0.0), st.floats(0.0, 30.0))), 0.0],
+        [0.0, draw(st.floats(0.0, 50.0)), 0.0],
+    )
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(hyp_args())
+def test_image_and_gradient_finite(args):
+    scene = hyp_scene(*args)
+    img, grads = image_and_grad(scene)
+    img = np.asarray(img)
+    assert img.shape == (HYP_H, HYP_W, 3)
+    assert np.all(np.isfinite(img))
+    assert np.all((img >= 0) & (img <= 1))
+    for leaf in jax.tree_util.tree_leaves(grads):
+        assert np.all(np.isfinite(np.asarray(leaf)))

@@ -45,5 +45,5 @@ def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array,
     Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
     ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
     """
-    d = primary_rays(camera, samples).stack(axis=-1)  # (k, H, W, 3)
+    d = primary_rays(camera, samples).stack()  # (k, H, W, 3)
     return camera.eye, jnp.moveaxis(d, 0, 2)

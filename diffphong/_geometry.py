@@ -127,7 +127,7 @@ def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes) -> Hit:
 
 def _public(h: Hit) -> Hit:
     shape = jnp.shape(h.t)
-    st = lambda v: jnp.broadcast_to(v.stack(axis=-1), shape + (3,))  # noqa: E731
+    st = lambda v: jnp.broadcast_to(v.stack(), shape + (3,))  # noqa: E731
     return Hit(t=h.t, object_id=h.object_id, hit=h.hit, point=st(h.point), normal=st(h.normal))
 
 

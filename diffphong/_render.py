@@ -56,7 +56,7 @@ def radiance(scene: Scene, origin, direction):
     o, d = _split(origin, direction)
     colour, h = radiance_v3(scene, o, d)
     shape = jnp.shape(direction)[:-1]
-    return jnp.broadcast_to(colour.stack(axis=-1), shape + (3,)), _public(h)
+    return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 
 
 def _render(scene: Scene, aux: bool):
@@ -64,7 +64,7 @@ def _render(scene: Scene, aux: bool):
     d = primary_rays(scene.camera, s)  # components (k, H, W)
     colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d)
     shape = jnp.shape(d.x)
-    image = jnp.stack([jnp.mean(jnp.broadcast_to(c, shape), axis=0) for c in colour], axis=-1)
+    image = colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)).stack()
     if not aux:
         return image
     if s % 2:

@@ -37,8 +37,18 @@ class V3(NamedTuple):
         """Split an array ``(..., 3)`` along its last axis."""
         return V3(a[..., 0], a[..., 1], a[..., 2])
 
-    def stack(self, axis=-1):
-        return jnp.stack(jnp.broadcast_arrays(self.x, self.y, self.z), axis=axis)
+    def stack(self):
+        """An array ``(..., 3)`` of the three components.
+
+        Built as ``x e0 + y e1 + z e2`` with one-hot ``e_i`` rather than ``jnp.stack``: XLA
+        on CPU fuses a trailing-axis concatenate with its producers into a per-element
+        branch that recomputes the whole shading for each channel and does not vectorise
+        (a two-light render took ~100x longer); the one-hot sum fuses into one
+        vectorised loop.
+        """
+        x, y, z = jnp.broadcast_arrays(self.x, self.y, self.z)
+        e = jnp.eye(3, dtype=jnp.result_type(x))
+        return x[..., None] * e[0] + y[..., None] * e[1] + z[..., None] * e[2]
 
     def map(self, f) -> V3:
         return V3(f(self.x), f(self.y), f(self.z))

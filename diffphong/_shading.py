@@ -128,4 +128,4 @@ def shade(scene: Scene, hit: Hit, view_dir, material_index):
     h = Hit(t=hit.t, object_id=hit.object_id, hit=hit.hit, point=V3.from_last(hit.point),
             normal=V3.from_last(hit.normal))
     out = shade_v3(scene, h, V3.from_last(jnp.asarray(view_dir)), jnp.asarray(material_index))
-    return jnp.broadcast_to(out.stack(axis=-1), jnp.shape(hit.t) + (3,))
+    return jnp.broadcast_to(out.stack(), jnp.shape(hit.t) + (3,))

@@ -37,12 +37,17 @@ SPACES = ("linear", "srgb")
 
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05):
     """The optimistix solver for ``name`` (one of :data:`SOLVERS`)."""
+    # The Gauss-Newton family solves its steps through the normal equations (p x p, with
+    # p the handful of free parameters) instead of a QR of the tall (n + p) x p Jacobian:
+    # an order of magnitude faster per step at image sizes. GN, undamped, uses an SVD so
+    # that rank-deficient (unidentifiable) free sets still give a least-norm step.
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol,
+                                       linear_solver=lx.Normal(lx.Cholesky()))
     if name == "gn":
-        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.SVD())
+        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.SVD()))
     if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol)
+        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     if name == "adam":
@@ -268,7 +273,9 @@ def _has(scene: Scene, name: str) -> bool:
 
 
 def _default_tols(dtype):
-    return (1e-6, 1e-8) if dtype == jnp.float32 else (1e-10, 1e-12)
+    """Step tolerances (rtol, atol): float32 cannot resolve steps much below 1e-5 relative,
+    so tighter tolerances only spend iterations at the rounding floor."""
+    return (1e-5, 1e-7) if dtype == jnp.float32 else (1e-10, 1e-12)
 
 
 @dataclasses.dataclass

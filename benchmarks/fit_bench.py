@@ -1,0 +1,236 @@
+"""Fitting benchmark: the 13 demo parameters of the SPEC section 6 scene, every solver.
+
+    python -m benchmarks.fit_bench [--size 128] [--batch 64] [--repeats 3]
+
+Free set: ``materials.red.ka, kd, ks, alpha`` and ``lights.0.position`` (3 + 3 + 3 + 1 + 3
+= 13 scalars), fitted to a noise-free render of the true scene from a start 15-30 % off, in
+float32. Reported, per solver: wall time of the first ``fitting.fit`` call (compilation
+included) and the median of ``repeats`` warm calls (the whole call: input checks, solve,
+Jacobian, covariance and result), iterations, and the largest relative error of the 13
+values with respect to the truth.
+
+- *LM vs Adam at equal error*: Adam's error after its default run is the target ``E``;
+  LM is re-run with tightening tolerances from 0.1 (passed as arrays, so one compiled
+  program serves them all) and the warm time of the loosest run whose error is <= ``E`` is
+  LM's time to that accuracy. The ratio is Adam's warm time over that.
+- *Batch*: ``fit_batch`` of ``batch`` targets at 64 x 64 (each rendered from its own
+  random truth, within 15 % of the nominal scene), from the nominal scene; fits/s = batch /
+  wall time of one warm call (the whole call, per-item checks and covariances included).
+- *Jacobian / forward*: jitted ``fitting._fit.Residual.value_and_jacobian`` (residuals and
+  the 13-column forward-mode Jacobian) against the jitted residual alone, at the benchmark
+  size; best of 30 interleaved calls each (the machine may be shared).
+
+``run(size, batch)`` returns everything as a dict. Targets: LM warm <= 0.5 s at 128^2;
+LM >= 10x faster than Adam to equal error; >= 50 batch fits/s; Jacobian/forward <= 6.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+import fitting
+from fitting._bounds import to_unconstrained
+from fitting._fit import _setup
+
+FREE = ["materials.red.ka", "materials.red.kd", "materials.red.ks", "materials.red.alpha",
+        "lights.0.position"]
+SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
+BATCH_SIZE_PX = 64
+TARGETS = dict(lm_warm_s=0.5, lm_vs_adam=10.0, batch_fits_per_s=50.0, jac_over_fwd=6.0)
+# Multiplicative start offsets for the 13 values (ka rgb, kd rgb, ks rgb, alpha, xyz).
+START_FACTORS = np.array([1.3, 1.25, 0.75, 0.8, 1.3, 1.25, 1.2, 0.8, 1.3, 0.75, 1.15, 0.85,
+                          1.2])
+
+
+def make_scene(size: int) -> dp.Scene:
+    """The SPEC section 6 scene (sphere, floor, point + directional light), square, float32."""
+    cam = dp.Camera([0, 1.5, 5], [0, 0.5, 0], [0, 1, 0], 45, size, size)
+    mats = dp.Materials(
+        ka=[[0.1] * 3, [0.1] * 3],
+        kd=[[0.7, 0.2, 0.2], [0.3, 0.6, 0.3]],
+        ks=[[0.5] * 3, [0.1] * 3],
+        alpha=[32, 8],
+        ke=0.0,
+        names=("red", "floor"),
+    )
+    lights = dp.Lights(
+        ("point", "directional"),
+        position=[[3, 4, 3], [0, 0, 0]],
+        direction=[[0, 0, 0], [-1, -1, -0.5]],
+        ambient=[[0.1] * 3, [0] * 3],
+        diffuse=[[20] * 3, [0.3, 0.3, 0.4]],
+        specular=[[20] * 3, [0.2] * 3],
+    )
+    return dp.Scene(cam, mats, dp.Spheres([[0, 0.5, 0]], [1.0], [0]),
+                    dp.Planes([[0, 1, 0, 0.5]], [1]), lights,
+                    dp.RenderOptions(global_ambient=[0.05] * 3)).astype(jnp.float32)
+
+
+def _view(scene):
+    return fitting.ParamView(fitting.resolve(scene, FREE))
+
+
+def _max_rel_err(result, truth_theta) -> float:
+    got = np.concatenate([np.ravel(result.value[n]) for n in FREE])
+    return float(np.max(np.abs(got - truth_theta) / np.abs(truth_theta)))
+
+
+def _timed(fn, repeats: int):
+    """(first-call seconds, median warm seconds, last result)."""
+    t0 = time.perf_counter()
+    out = fn()
+    cold = time.perf_counter() - t0
+    warm = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        warm.append(time.perf_counter() - t0)
+    return cold, statistics.median(warm), out
+
+
+def _interleaved_min(fns, repeats: int) -> list[float]:
+    """Best-of-``repeats`` seconds of each jitted ``fn``, calls interleaved so that load
+    from other processes hits all of them alike (the minimum is the least-disturbed run)."""
+    for fn in fns:
+        jax.block_until_ready(fn())
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
+
+
+def solver_table(size: int, repeats: int) -> tuple[list[dict], dict]:
+    truth = make_scene(size)
+    view = _view(truth)
+    theta = np.asarray(view.extract(truth), np.float64)
+    start = view.inject(truth, jnp.asarray(theta * START_FACTORS, jnp.float32))
+    target = np.asarray(dp.render(truth))
+    rows = []
+    for solver in SOLVERS:
+        cold, warm, res = _timed(lambda: fitting.fit(target, start, FREE, solver=solver),
+                                 repeats)
+        rows.append(dict(solver=solver, cold_s=cold, warm_s=warm, solve_s=res.time_s,
+                         iterations=res.iterations, status=res.status,
+                         max_rel_err=_max_rel_err(res, theta), loss=res.loss))
+    return rows, dict(truth=truth, start=start, target=target, theta=theta)
+
+
+def lm_vs_adam(rows: list[dict], ctx: dict, repeats: int) -> dict:
+    adam = next(r for r in rows if r["solver"] == "adam")
+    lm = next(r for r in rows if r["solver"] == "lm")
+    goal = adam["max_rel_err"]
+    chosen = None
+    sweep = []
+    for tol in (1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6):
+        kw = dict(solver="lm", rtol=jnp.asarray(tol, jnp.float32),
+                  atol=jnp.asarray(tol * 1e-2, jnp.float32))
+        _, warm, res = _timed(lambda kw=kw: fitting.fit(ctx["target"], ctx["start"], FREE,
+                                                        **kw), repeats)
+        err = _max_rel_err(res, ctx["theta"])
+        sweep.append(dict(rtol=tol, warm_s=warm, iterations=res.iterations, max_rel_err=err))
+        if err <= goal:
+            chosen = sweep[-1]
+            break
+    if chosen is None:  # Adam beat every LM tolerance tried: compare with the default run
+        chosen = dict(rtol=None, warm_s=lm["warm_s"], iterations=lm["iterations"],
+                      max_rel_err=lm["max_rel_err"])
+    return dict(adam_err=goal, adam_warm_s=adam["warm_s"], adam_iterations=adam["iterations"],
+                lm_rtol=chosen["rtol"], lm_err=chosen["max_rel_err"],
+                lm_iterations=chosen["iterations"], lm_warm_s=chosen["warm_s"],
+                ratio=adam["warm_s"] / chosen["warm_s"], sweep=sweep)
+
+
+def batch_fits(batch: int, repeats: int, seed: int = 0) -> dict:
+    base = make_scene(BATCH_SIZE_PX)
+    view = _view(base)
+    theta = np.asarray(view.extract(base), np.float64)
+    rng = np.random.default_rng(seed)
+    truths = theta * rng.uniform(0.85, 1.15, (batch, theta.size))
+    targets = np.stack([np.asarray(dp.render(view.inject(base, jnp.asarray(t, jnp.float32))))
+                        for t in truths])
+    start = base  # the nominal scene: every truth is within 15 % of it
+    cold, warm, res = _timed(lambda: fitting.fit_batch(targets, start, FREE), 1)
+    errs = [float(np.max(np.abs(np.concatenate([np.ravel(r.value[n]) for n in FREE]) - t)
+                         / np.abs(t))) for r, t in zip(res, truths)]
+    return dict(batch=batch, size=BATCH_SIZE_PX, cold_s=cold, warm_s=warm,
+                fits_per_s=batch / warm, solve_fits_per_s=1.0 / res[0].time_s,
+                converged=sum(r.success for r in res), median_err=float(np.median(errs)),
+                max_err=float(np.max(errs)))
+
+
+def jacobian_ratio(size: int, repeats: int) -> dict:
+    scene = make_scene(size)
+    target = np.asarray(dp.render(scene))
+    st = _setup([target], [scene], FREE, mask=None, weights=None, noise="gaussian",
+                sigma=None, saturation_aware=False, clip=1.0, space="linear",
+                nan_policy="error", poisson_floor=1e-3)
+    u = jnp.asarray(to_unconstrained(st.view, st.theta0 * START_FACTORS), jnp.float32)
+    residual, args = st.residual, st.args
+    fwd = jax.jit(lambda u_, a: residual(u_, a))
+    jac = jax.jit(lambda u_, a: residual.value_and_jacobian(u_, a))
+    t_fwd, t_jac = _interleaved_min([lambda: fwd(u, args), lambda: jac(u, args)],
+                                    max(10 * repeats, 20))
+    return dict(size=size, params=int(u.shape[0]), fwd_ms=1e3 * t_fwd, jac_ms=1e3 * t_jac,
+                ratio=t_jac / t_fwd)
+
+
+def run(size: int = 128, batch: int = 64, repeats: int = 3) -> dict:
+    rows, ctx = solver_table(size, repeats)
+    return dict(device=str(jax.devices()[0]), size=size, solvers=rows,
+                lm_vs_adam=lm_vs_adam(rows, ctx, repeats),
+                batch=batch_fits(batch, repeats), jacobian=jacobian_ratio(size, repeats))
+
+
+def _verdict(ok: bool) -> str:
+    return "meets target" if ok else "MISSES target"
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=128, help="image side for the solver table")
+    ap.add_argument("--batch", type=int, default=64, help="number of 64x64 batch targets")
+    ap.add_argument("--repeats", type=int, default=3, help="warm repetitions (median)")
+    a = ap.parse_args(argv)
+    out = run(a.size, a.batch, a.repeats)
+    print(f"device: {out['device']}   float32   {a.size}x{a.size}   13 free parameters")
+    print(f"{'solver':<8}{'cold s':>9}{'warm s':>9}{'solve s':>9}{'iters':>7}"
+          f"{'max rel err':>13}  status")
+    for r in out["solvers"]:
+        print(f"{r['solver']:<8}{r['cold_s']:>9.2f}{r['warm_s']:>9.3f}{r['solve_s']:>9.3f}"
+              f"{r['iterations']:>7d}{r['max_rel_err']:>13.2e}  {r['status']}")
+    lm = next(r for r in out["solvers"] if r["solver"] == "lm")
+    print(f"LM warm {lm['warm_s']:.3f} s (target <= {TARGETS['lm_warm_s']} s): "
+          f"{_verdict(lm['warm_s'] <= TARGETS['lm_warm_s'])}")
+    c = out["lm_vs_adam"]
+    print(f"LM vs Adam at equal error: Adam {c['adam_warm_s']:.3f} s ({c['adam_iterations']} "
+          f"steps) to error {c['adam_err']:.2e}; LM {c['lm_warm_s']:.3f} s "
+          f"({c['lm_iterations']} steps, rtol {c['lm_rtol']}) to {c['lm_err']:.2e}; "
+          f"ratio {c['ratio']:.1f}x (target >= {TARGETS['lm_vs_adam']:g}x): "
+          f"{_verdict(c['ratio'] >= TARGETS['lm_vs_adam'])}")
+    b = out["batch"]
+    print(f"batch: {b['batch']} fits at {b['size']}x{b['size']}: cold {b['cold_s']:.2f} s, "
+          f"warm {b['warm_s']:.3f} s = {b['fits_per_s']:.1f} fits/s (solve alone "
+          f"{b['solve_fits_per_s']:.1f} fits/s); {b['converged']}/{b['batch']} successful, "
+          f"median err {b['median_err']:.1e}, max {b['max_err']:.1e} "
+          f"(target >= {TARGETS['batch_fits_per_s']:g} fits/s): "
+          f"{_verdict(b['fits_per_s'] >= TARGETS['batch_fits_per_s'])}")
+    j = out["jacobian"]
+    print(f"Jacobian/forward at {j['size']}x{j['size']}, {j['params']} params: forward "
+          f"{j['fwd_ms']:.2f} ms, value+Jacobian {j['jac_ms']:.2f} ms, ratio {j['ratio']:.2f} "
+          f"(target <= {TARGETS['jac_over_fwd']:g}): "
+          f"{_verdict(j['ratio'] <= TARGETS['jac_over_fwd'])}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,463 @@
+"""Tests of the fitting package: recovery, uncertainties, identifiability, robust modes.
+
+Every expectation here is derived, not recorded: noise-free targets must be recovered to
+the solver tolerance, standard errors must match the spread of repeated noisy fits, and
+degenerate free sets must be reported as such. Runtime is dominated by compilation (one
+program per scene structure, free set, solver and option set), so the tests share one
+scene structure (the SPEC section 6 scene at 32 x 32, ``scene_a``) and a few free sets.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong as dp
+import fitting
+from fitting import FitError
+from tests import helpers
+
+W = H = 32
+MATERIAL = ["materials.red.ka", "materials.red.kd", "materials.red.ks", "materials.red.alpha"]
+POSITION = ["lights.0.position"]
+AMBIENT = ["lights.0.ambient"]
+SPOT = ["lights.0.direction"]
+KD = ["materials.red.kd"]
+RECOVERY_RTOL = 1e-4
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def render(scene) -> np.ndarray:
+    return np.asarray(dp.render(scene))
+
+
+def theta_of(scene, names) -> np.ndarray:
+    return np.asarray(fitting.ParamView(fitting.resolve(scene, names)).extract(scene))
+
+
+def perturbed(scene, names, seed=0, lo=0.2, hi=0.5, unit_max=0.95):
+    """``scene`` with the free values ``names`` moved by 20-50 % (random sign, seeded).
+
+    Values bounded in [0, 1] are moved downwards where an upward move would leave
+    ``(0, unit_max]``.
+    """
+    specs = fitting.resolve(scene, names)
+    view = fitting.ParamView(specs)
+    theta = np.asarray(view.extract(scene), dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    mag = rng.uniform(lo, hi, theta.size)
+    sign = rng.choice([-1.0, 1.0], theta.size)
+    for spec, sl in view.slices():
+        if spec.bound.kind == "unit":
+            up = theta[sl] * (1 + mag[sl]) > unit_max
+            sign[sl] = np.where(up, -1.0, sign[sl])
+    return view.inject(scene, jnp.asarray(theta * (1 + sign * mag)))
+
+
+def flat(values: dict, names) -> np.ndarray:
+    return np.concatenate([np.ravel(values[n]) for n in names])
+
+
+def rel_err(result, truth_scene, names) -> float:
+    truth = theta_of(truth_scene, names)
+    got = flat(result.value, names)
+    return float(np.max(np.abs(got - truth) / np.abs(truth)))
+
+
+def with_leaves(scene, **changes):
+    """``scene`` with leaves replaced: ``with_leaves(s, **{"lights.position": arr})``."""
+    for path, value in changes.items():
+        a, b = path.split(".")
+
+        def get(s, a=a, b=b):
+            return getattr(getattr(s, a), b)
+
+        old = get(scene)
+        scene = eqx.tree_at(get, scene, jnp.asarray(value, old.dtype).reshape(old.shape))
+    return scene
+
+
+def light0(scene, field, value):
+    """``scene`` with row 0 (light 0) of ``Lights.<field>`` set to ``value``."""
+    old = getattr(scene.lights, field)
+    return with_leaves(scene, **{f"lights.{field}": old.at[0].set(jnp.asarray(value))})
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def scene_a():
+    """The SPEC section 6 scene (red sphere, floor, point + directional light), 32 x 32."""
+    return helpers.example_scene(width=W, height=H)
+
+
+@pytest.fixture(scope="module")
+def target_a(scene_a):
+    return render(scene_a)
+
+
+@pytest.fixture(scope="module")
+def spot_scene():
+    """Sphere over a floor lit by one spot light whose cone edge (smooth = 8 degrees) and
+    falloff both fall inside the image, so that the spot direction has gradients."""
+    cam = dp.Camera([0, 1.5, 5], [0, 0.5, 0], [0, 1, 0], 45, W, H)
+    mats = dp.Materials(ka=0.1, kd=[[0.7, 0.2, 0.2], [0.3, 0.6, 0.3]], ks=[[0.5] * 3, [0.1] * 3],
+                        alpha=[32, 8], ke=0.0, names=("red", "floor"))
+    lights = dp.Lights(("spot",), position=[[0.5, 4.0, 2.0]], direction=[[-0.3, -1.0, -0.5]],
+                       ambient=0.05, diffuse=25.0, specular=15.0, cutoff=[28.0],
+                       exponent=[3.0], smooth=[8.0])
+    return dp.Scene(cam, mats, dp.Spheres([[0, 0.5, 0]], [1.0], [0]),
+                    dp.Planes([[0, 1, 0, 0.5]], [1]), lights,
+                    dp.RenderOptions(global_ambient=0.05))
+
+
+GROUPS = {
+    "materials": MATERIAL,
+    "point_position": POSITION,
+    "light_ambient": AMBIENT,
+    "spot_direction": SPOT,
+}
+
+
+@pytest.fixture(scope="module")
+def material_fit(scene_a, target_a):
+    """The reference LM fit of the red material (reused by several tests)."""
+    return fitting.fit(target_a, perturbed(scene_a, MATERIAL), MATERIAL, solver="lm")
+
+
+# ----------------------------------------------------------------------------- recovery
+
+
+@pytest.mark.parametrize("solver", ["lm", "gn"])
+@pytest.mark.parametrize("group", list(GROUPS))
+def test_noise_free_recovery(group, solver, scene_a, target_a, spot_scene, material_fit):
+    names = GROUPS[group]
+    truth = spot_scene if group == "spot_direction" else scene_a
+    target = render(truth) if group == "spot_direction" else target_a
+    if group == "materials" and solver == "lm":
+        res = material_fit
+    else:
+        res = fitting.fit(target, perturbed(truth, names, seed=1), names, solver=solver)
+    assert res.success, (res.status, res.message)
+    assert res.loss < 1e-16
+    if group == "spot_direction":
+        # The spot factor sees only direction / |direction|: the length is free, so compare
+        # unit vectors, and expect the length to be reported as unconstrained.
+        got = res.value["lights.0.direction"]
+        want = np.asarray(truth.lights.direction[0])
+        assert np.allclose(got / np.linalg.norm(got), want / np.linalg.norm(want), atol=1e-6)
+        assert not res.identifiable
+        assert any("lights.0.direction" in w for w in res.warnings)
+    else:
+        assert rel_err(res, truth, names) < RECOVERY_RTOL
+        assert res.identifiable and not res.warnings
+        assert all(np.all(np.isfinite(res.stderr[n])) for n in names)
+
+
+@pytest.mark.parametrize("solver,tol", [("bfgs", 1e-6), ("adam", 1e-5)])
+def test_minimisers_reach_the_least_squares_optimum(solver, tol, scene_a, target_a):
+    # Noise-free target: the optimum is the truth, which LM and GN reach to ~1e-12 (above);
+    # the minimisers work on the summed loss (no Jacobian), so a looser tolerance.
+    res = fitting.fit(target_a, perturbed(scene_a, KD, seed=2), KD, solver=solver)
+    assert rel_err(res, scene_a, KD) < tol
+    assert res.loss < 1e-6
+
+
+def test_recovery_from_an_independent_numpy_render():
+    """Target computed here in numpy from SPEC sections 1 and 4, not by diffphong.render."""
+    w, h, fov = 36, 28, 60.0
+    eye, look, up = np.array([0.0, 3.0, 0.0]), np.zeros(3), np.array([0.0, 0.0, -1.0])
+    light_p = np.array([0.6, 2.0, 0.4])
+    la, ld, ls = 0.1, np.array([3.0, 3.0, 2.5]), 3.0
+    ga = 0.05
+    ka, kd, ks, alpha = 0.1, np.array([0.6, 0.4, 0.2]), np.array([0.5, 0.45, 0.4]), 20.0
+
+    # SPEC section 1: per-pixel primary rays.
+    nrm = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    f = nrm(look - eye)
+    r = nrm(np.cross(f, up))
+    u = np.cross(r, f)
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    tan_half = np.tan(np.deg2rad(fov) / 2)
+    x = (2 * jj / w - 1) * tan_half * w / h
+    y = (1 - 2 * ii / h) * tan_half
+    d = nrm(x[..., None] * r + y[..., None] * u + f)
+    # Plane y = 0 (equation [0, 1, 0, 0]); every ray looks down onto it.
+    t = -eye[1] / d[..., 1]
+    p = eye + t[..., None] * d
+    n = np.broadcast_to([0.0, 1.0, 0.0], p.shape)  # already faces the viewer
+    v = nrm(eye - p)
+    to_l = light_p - p
+    q = np.linalg.norm(to_l, axis=-1, keepdims=True)
+    l = to_l / q
+    att = 1.0 / q**2  # attenuation [0, 0, 1]
+    ln = np.sum(l * n, axis=-1, keepdims=True)
+    refl = 2 * ln * n - l
+    rv = np.sum(refl * v, axis=-1, keepdims=True)
+    spec = np.where(ln > 0, np.maximum(rv, 0.0) ** alpha, 0.0)
+    img = ka * ga + ka * la + att * (kd * ld * np.maximum(ln, 0.0) + ks * ls * spec)
+    assert img.max() < 1.0  # no clamping needed
+    target = np.clip(img, 0.0, 1.0)
+
+    truth = dp.Scene(
+        dp.Camera(eye, look, up, fov, w, h),
+        dp.Materials(ka=ka, kd=[kd], ks=[ks], alpha=[alpha], ke=0.0, names=("plane",)),
+        dp.Spheres([], [], []),
+        dp.Planes([[0, 1, 0, 0]], [0]),
+        dp.Lights(("point",), position=[light_p], ambient=la, diffuse=[ld], specular=ls),
+        dp.RenderOptions(global_ambient=ga),
+    )
+    names = ["materials.plane.kd", "materials.plane.ks", "materials.plane.alpha"]
+    res = fitting.fit(target, perturbed(truth, names, seed=3), names)
+    assert res.success, res.status
+    want = np.concatenate([kd, ks, [alpha]])
+    assert np.max(np.abs(flat(res.value, names) - want) / want) < RECOVERY_RTOL
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+SIGMA = 0.01
+N_DRAWS = 24
+
+
+@pytest.fixture(scope="module")
+def noise_study(scene_a, target_a):
+    """``N_DRAWS`` Gaussian noise draws of known sigma on the same target, one batch fit."""
+    rng = np.random.default_rng(12345)
+    noisy = target_a[None] + SIGMA * rng.standard_normal((N_DRAWS,) + target_a.shape)
+    start = perturbed(scene_a, MATERIAL)
+    results = fitting.fit_batch(noisy, start, MATERIAL, sigma=SIGMA, scale_covariance=False)
+    return noisy, start, results
+
+
+def test_standard_errors_match_the_empirical_spread(noise_study, scene_a):
+    _, _, results = noise_study
+    assert len(results) == N_DRAWS and all(r.success for r in results)
+    values = np.stack([flat(r.value, MATERIAL) for r in results])
+    stderrs = np.stack([flat(r.stderr, MATERIAL) for r in results])
+    truth = theta_of(scene_a, MATERIAL)
+    # For n Gaussian draws the sample std has relative standard deviation ~ 1/sqrt(2(n-1)):
+    # the ratio empirical std / reported stderr must lie within 3 of those of 1.
+    ratio = values.std(axis=0, ddof=1) / stderrs.mean(axis=0)
+    half_width = 3.0 / np.sqrt(2 * (N_DRAWS - 1))
+    assert np.all(np.abs(ratio - 1.0) < half_width), ratio
+    # Each fit lies within 4 of its own standard errors of the truth.
+    z = (values - truth) / stderrs
+    assert np.all(np.abs(z) < 4.0), np.abs(z).max()
+    # With weights 1/sigma the residual variance is ~ 1 at the solution.
+    assert all(abs(r.loss / (r.n_residuals - truth.size) - 1) < 0.1 for r in results)
+
+
+def test_batch_fit_equals_individual_fits(noise_study):
+    noisy, start, batch = noise_study
+    for k in (0, 7):
+        single = fitting.fit(noisy[k], start, MATERIAL, sigma=SIGMA, scale_covariance=False)
+        a, b = flat(single.value, MATERIAL), flat(batch[k].value, MATERIAL)
+        assert np.allclose(a, b, rtol=1e-6, atol=1e-9)
+        sa, sb = flat(single.stderr, MATERIAL), flat(batch[k].stderr, MATERIAL)
+        assert np.allclose(sa, sb, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- identifiability
+
+
+def test_ambient_reflectance_and_light_ambient_are_degenerate(scene_a):
+    # Light 0's ambient reaches only the sphere (floor ka = 0, no global ambient), where it
+    # appears as the product ka_red * La_0.
+    s = with_leaves(scene_a, **{"materials.ka": [[0.1] * 3, [0.0] * 3],
+                                "options.global_ambient": [0.0] * 3})
+    names = ["materials.red.ka", "lights.0.ambient"]
+    res = fitting.fit(render(s), perturbed(s, names, seed=4), names)
+    assert not res.identifiable
+    joined = " ".join(res.warnings)
+    assert "materials.red.ka" in joined and "lights.0.ambient" in joined
+    assert any("materials.red.ka" in w and "lights.0.ambient" in w for w in res.warnings)
+    assert np.all(np.isinf(res.stderr["materials.red.ka"]))
+    assert np.all(np.isinf(res.stderr["lights.0.ambient"]))
+    # The product itself is still recovered.
+    prod = res.value["materials.red.ka"] * res.value["lights.0.ambient"]
+    assert np.allclose(prod, 0.1 * 0.1, rtol=1e-4)
+
+
+def test_diffuse_reflectance_and_light_diffuse_are_degenerate(scene_a):
+    # Light 0 is the only diffuse light and the sphere the only diffuse surface.
+    s = with_leaves(scene_a, **{"materials.kd": [[0.7, 0.2, 0.2], [0.0] * 3],
+                                "lights.diffuse": [[20.0] * 3, [0.0] * 3]})
+    names = ["materials.red.kd", "lights.0.diffuse"]
+    res = fitting.fit(render(s), perturbed(s, names, seed=5), names)
+    assert not res.identifiable
+    assert any("materials.red.kd" in w and "lights.0.diffuse" in w for w in res.warnings)
+    assert np.all(np.isinf(res.stderr["materials.red.kd"]))
+    prod = res.value["materials.red.kd"] * res.value["lights.0.diffuse"]
+    assert np.allclose(prod, [14.0, 4.0, 4.0], rtol=1e-4)
+
+
+def test_identifiable_fit_reports_no_warnings(material_fit):
+    assert material_fit.identifiable and material_fit.warnings == []
+    assert np.all(np.isfinite(material_fit.covariance))
+    assert np.allclose(np.diag(material_fit.correlation), 1.0)
+
+
+# ----------------------------------------------------------------------------- saturation
+
+
+@pytest.fixture(scope="module")
+def saturation_setup(scene_a):
+    # A bright, broad highlight on the sphere that clips at 1.0 in every channel.
+    truth = with_leaves(light0(scene_a, "specular", [100.0] * 3),
+                        **{"materials.alpha": [16.0, 8.0]})
+    target = render(truth)  # clamp = true
+    assert np.all((target >= 1.0).sum(axis=(0, 1)) >= 8)
+    names = ["materials.red.ks", "materials.red.alpha"]
+    start = perturbed(truth, names, seed=6).replace_options(clamp=False)  # an HDR model
+    return truth, target, start, names
+
+
+def test_plain_fit_of_a_clipped_highlight_is_biased(saturation_setup):
+    truth, target, start, names = saturation_setup
+    res = fitting.fit(target, start, names)
+    assert rel_err(res, truth, names) > 0.1
+
+
+def test_saturation_aware_fit_recovers_a_clipped_highlight(saturation_setup):
+    truth, target, start, names = saturation_setup
+    res = fitting.fit(target, start, names, saturation_aware=True)
+    assert res.success, res.status
+    assert rel_err(res, truth, names) < RECOVERY_RTOL
+
+
+# ----------------------------------------------------------------------------- multi-start
+
+
+def test_multi_start_escapes_a_local_minimum(scene_a):
+    # The light's only effect is a specular highlight (no diffuse): from the wrong side
+    # (x = -3 instead of +3) the highlights do not overlap, and descent pushes the light
+    # away to dim the wrong highlight instead of moving it across.
+    truth = light0(light0(scene_a, "diffuse", [0.0] * 3), "specular", [30.0] * 3)
+    truth = with_leaves(truth, **{"materials.alpha": [24.0, 8.0]})
+    target = render(truth)
+    start = light0(truth, "position", [-3.0, 4.0, 3.0])
+    single = fitting.fit(target, start, POSITION)
+    assert np.linalg.norm(single.value["lights.0.position"] - [3.0, 4.0, 3.0]) > 1.0
+    # seed 0 is typical: 10 of seeds 0..11 find the truth with 8 starts in this box.
+    multi = fitting.fit(target, start, POSITION, starts=8, seed=0,
+                        boxes={"lights.0.position": (-4.0, 5.0)})
+    assert np.allclose(multi.value["lights.0.position"], [3.0, 4.0, 3.0], rtol=1e-5)
+    assert single.loss > 1e3 * max(multi.loss, 1e-20) and single.loss > 1e-3
+    assert multi.starts is not None and len(multi.starts["losses"]) == 8
+    assert multi.starts["losses"][multi.starts["best"]] == min(multi.starts["losses"])
+    assert np.all(multi.starts["min"]["lights.0.position"] >= -4.0)
+    assert np.all(multi.starts["max"]["lights.0.position"] <= 5.0)
+
+
+# ----------------------------------------------------------------------------- fit_multi
+
+
+def test_fit_multi_shares_the_material_across_two_lightings(scene_a):
+    truths = [scene_a, light0(scene_a, "position", [-3.0, 3.0, 2.0])]
+    targets = [render(s) for s in truths]
+    starts = [perturbed(s, MATERIAL, seed=7) for s in truths]
+    res = fitting.fit_multi(targets, starts, MATERIAL)
+    assert res.success, res.status
+    assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+    assert len(res.scenes) == 2
+    assert np.allclose(np.asarray(res.scenes[1].lights.position[0]), [-3.0, 3.0, 2.0])
+    for fitted, want in zip(res.scenes, targets):
+        assert np.allclose(render(fitted), want, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_target_shape_must_match_the_camera(scene_a, target_a):
+    with pytest.raises(FitError, match=r"shape \(16, 32, 3\).*renders \(32, 32, 3\)"):
+        fitting.fit(target_a[:16], scene_a, KD)
+
+
+def test_nan_pixels_are_an_error_by_default(scene_a, target_a):
+    bad = target_a.copy()
+    bad[3, 5, 1] = np.nan
+    bad[10, 10] = np.inf
+    with pytest.raises(FitError, match=r"2 pixels with NaN or inf.*nan_policy='mask'"):
+        fitting.fit(bad, scene_a, KD)
+    with pytest.raises(FitError, match=r"nan_policy = 'drop'"):
+        fitting.fit(bad, scene_a, KD, nan_policy="drop")
+
+
+def test_nan_pixels_can_be_masked(scene_a, target_a):
+    bad = target_a.copy()
+    bad[14:18, 12:20] = np.nan  # on the sphere
+    res = fitting.fit(bad, perturbed(scene_a, MATERIAL), MATERIAL, nan_policy="mask")
+    assert res.success
+    assert res.n_residuals == 3 * (W * H - 32)
+    assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+
+
+def test_unknown_parameter_name_lists_valid_names(scene_a, target_a):
+    with pytest.raises(FitError, match=r"unknown parameter name 'materials\.blue\.kd'"
+                                       r".*Valid names: .*materials\.red\.kd.*lights\.0\."):
+        fitting.fit(target_a, scene_a, ["materials.blue.kd"])
+    with pytest.raises(FitError, match=r"Did you mean materials\.red\.kd"):
+        fitting.fit(target_a, scene_a, "materials.red.kdd")
+
+
+@pytest.mark.parametrize("free", [[], "", " , "])
+def test_empty_free_set(scene_a, target_a, free):
+    with pytest.raises(FitError, match="free set is empty"):
+        fitting.fit(target_a, scene_a, free)
+
+
+def test_initial_value_outside_its_bounds(scene_a, target_a):
+    s = with_leaves(scene_a, **{"materials.ka": [[1.5] * 3, [0.1] * 3]})
+    with pytest.raises(FitError, match=r"initial value of materials\.red\.ka = \[1\.5, 1\.5, "
+                                       r"1\.5\] is outside its bounds \[0, 1\]"):
+        fitting.fit(target_a, s, ["materials.red.ka"])
+    with pytest.raises(FitError, match=r"lights\.0\.position .*outside its bounds \[-1, 1\]"):
+        fitting.fit(target_a, scene_a, POSITION, boxes={"lights.0.position": (-1, 1)})
+
+
+def test_other_bad_options(scene_a, target_a):
+    with pytest.raises(FitError, match="solver = 'newton'"):
+        fitting.fit(target_a, scene_a, KD, solver="newton")
+    with pytest.raises(FitError, match=r"box given for parameters that are not free"):
+        fitting.fit(target_a, scene_a, KD, boxes={"lights.0.position": (0, 1)})
+    with pytest.raises(FitError, match=r"mask shape \(4, 4\)"):
+        fitting.fit(target_a, scene_a, KD, mask=np.ones((4, 4), bool))
+    with pytest.raises(FitError, match="every pixel is masked out"):
+        fitting.fit(target_a, scene_a, KD, mask=np.zeros((H, W), bool))
+    with pytest.raises(FitError, match="sigma = -1"):
+        fitting.fit(target_a, scene_a, KD, sigma=-1.0)
+    with pytest.raises(FitError, match="2 targets but 1 scenes"):
+        fitting.fit_multi([target_a, target_a], [scene_a], KD)
+
+
+# ----------------------------------------------------------------------------- result
+
+
+def test_result_report(material_fit, scene_a, tmp_path):
+    res = material_fit
+    assert res.names == MATERIAL
+    assert set(res.value) == set(res.initial) == set(res.stderr) == set(MATERIAL)
+    assert res.value["materials.red.kd"].shape == (3,)
+    assert res.value["materials.red.alpha"].shape == (1,)
+    assert res.covariance.shape == (10, 10)
+    assert res.iterations > 0 and res.time_s > 0
+    # The fitted scene renders the target.
+    assert np.allclose(render(res.scene), render(scene_a), atol=1e-7)
+    table = res.table()
+    assert "materials.red.kd[g]" in table and "materials.red.alpha" in table
+    import json
+
+    path = tmp_path / "report.json"
+    res.to_json(path)
+    rep = json.loads(path.read_text())
+    assert rep["status"] == "successful" and rep["iterations"] == res.iterations
+    assert rep["parameters"]["materials.red.alpha"]["value"] == pytest.approx(32.0, rel=1e-6)
+    assert rep["parameters"]["materials.red.kd"]["initial"] == pytest.approx(
+        res.initial["materials.red.kd"].tolist())

@@ -1,0 +1,131 @@
+"""The benchmark suite: its smallest level end to end, its CLI, and its Cramér-Rao bound
+against the closed form of a Lambertian plane."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+import diffphong as dp
+from benchmarks import _problem, _report, suite
+
+
+def _leaves(x, path=""):
+    if isinstance(x, dict):
+        for k, v in x.items():
+            yield from _leaves(v, f"{path}.{k}")
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            yield from _leaves(v, f"{path}[{i}]")
+    else:
+        yield path, x
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    lines = []
+    suite.run_suite(str(out), level="tiny", log=lines.append)
+    return out, json.loads((out / "results.json").read_text()), "\n".join(map(str, lines))
+
+
+def test_tiny_level_writes_every_section_with_finite_numbers(tiny):
+    out, results, log = tiny
+    for name in suite.SECTIONS:
+        assert isinstance(results[name], dict) and results[name], name
+        assert "error" not in results[name], (name, results[name].get("error"), log)
+        numbers = [(p, v) for p, v in _leaves(results[name])
+                   if isinstance(v, int | float) and not isinstance(v, bool)]
+        assert numbers, name
+        bad = [(p, v) for p, v in numbers if not math.isfinite(v)]
+        assert not bad, bad
+        # Non-finite floats would have been written as strings.
+        assert not [p for p, v in _leaves(results[name]) if v in ("inf", "-inf", "nan")]
+    meta = results["meta"]
+    assert meta["device"] and meta["cpu_count"] >= 1 and meta["level"] == "tiny"
+    assert set(meta["section_s"]) == set(suite.SECTIONS)
+    if importlib.util.find_spec("mitsuba") is None:
+        assert results["render_speed"]["mitsuba"] == "not installed"
+    assert {"fwd_vs_pixels_no_shadows", "fwd_vs_lights_x_objects_no_shadows"} <= set(
+        results["render_speed"]["exponents"])
+    rec = results["recovery"]
+    assert set(rec["solvers"]) == {"lm", "gn", "bfgs", "adam"}
+    for s in rec["solvers"].values():
+        assert [lv["noise"] for lv in s["levels"]] == [0.0, 0.01, 0.02, 0.05]
+        assert set(s["levels"][0]["groups"]) == set(_problem.GROUPS)
+        assert len(s["time_to_accuracy"]) >= 2
+    assert len(results["efficiency"]["params"]) == 13
+    assert all(t["name"] and isinstance(t["passed"], bool) for t in results["targets"])
+
+
+def test_tiny_level_writes_report_and_plots(tiny):
+    out, results, _ = tiny
+    report = (out / "report.md").read_text()
+    for heading in ("## Targets", "## 1. Render speed", "## 2. Gradient cost",
+                    "## 3. Recovery accuracy", "## 4. Statistical efficiency",
+                    "## 5. Batch throughput", results["meta"]["device"]):
+        assert heading in report
+    for name in _report.PLOTS.values():
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    readme = _report.readme_sections(results)
+    assert readme.startswith("## Performance") and "## Recovery accuracy" in readme
+
+
+def test_existing_results_are_not_overwritten_without_force(tiny):
+    out, _, _ = tiny
+    with pytest.raises(FileExistsError, match="--force"):
+        suite.run_suite(str(out), level="tiny", sections=["throughput"], log=lambda *a: None)
+
+
+def test_cli_options():
+    parser = argparse.ArgumentParser()
+    suite.add_arguments(parser)
+    args = parser.parse_args(["--quick", "--out", "d", "--sections", "recovery,efficiency"])
+    assert args.quick and not args.tiny and args.out == "d"
+    assert args.sections == ["recovery", "efficiency"]
+    assert parser.parse_args([]).out == "bench_out"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--sections", "nope"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--quick", "--tiny"])
+
+    from diffphong.cli import build_parser
+
+    bench = build_parser().parse_args(["bench", "--tiny", "--force"])
+    assert bench.tiny and bench.force and bench.func.__name__ == "_cmd_bench"
+
+
+def _lambertian_plane(kd, light_diffuse, direction, width=8, height=6):
+    """A plane y = 0 filling the view of a camera looking straight down; ka = ks = 0, one
+    directional light and nothing else, so I = kd * Ld * (n . l) at every pixel."""
+    cam = dp.Camera([0.0, 3.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -1.0], 45, width, height)
+    mats = dp.Materials(ka=0.0, kd=[kd], ks=0.0, alpha=1.0, ke=0.0, names=("floor",))
+    lights = dp.Lights(("directional",), direction=[direction], diffuse=[light_diffuse])
+    return dp.Scene(cam, mats, dp.Spheres([], [], []), dp.Planes([[0, 1, 0, 0]], [0]),
+                    lights, dp.RenderOptions())
+
+
+def test_cramer_rao_bound_of_a_lambertian_plane_matches_the_closed_form():
+    kd, ld, direction = [0.5, 0.4, 0.3], np.array([0.8, 0.6, 0.7]), [-1.0, -2.0, -0.5]
+    scene = _lambertian_plane(kd, ld, direction)
+    n_dot_l = 2.0 / np.linalg.norm(direction)  # n = (0, 1, 0), l = -direction / |direction|
+    image = np.asarray(dp.render(scene))
+    np.testing.assert_allclose(image, np.broadcast_to(np.asarray(kd) * ld * n_dot_l,
+                                                      image.shape), rtol=1e-12)
+    n_pixels = image.shape[0] * image.shape[1]
+
+    # I is linear in kd: dI_c / dkd_c = Ld_c (n . l) at every pixel, 0 across channels.
+    jac, names = _problem.render_jacobian(scene, ["materials.floor.kd"])
+    expected_jac = np.tile(np.diag(ld * n_dot_l), (n_pixels, 1))
+    np.testing.assert_allclose(jac, expected_jac, rtol=1e-12, atol=1e-14)
+    assert names == ["materials.floor.kd[r]", "materials.floor.kd[g]", "materials.floor.kd[b]"]
+
+    sigma = 0.01
+    crb, _ = _problem.cramer_rao(scene, ["materials.floor.kd"], sigma)
+    closed_form = sigma / np.sqrt(n_pixels * (ld * n_dot_l) ** 2)
+    np.testing.assert_allclose(crb, closed_form, rtol=1e-6)

@@ -114,25 +114,37 @@ class Residual(eqx.Module):
     def __call__(self, u, args):
         return self._from_unconstrained_parts(self._split(u), args)
 
-    def value_and_jacobian(self, u, args):
-        """Residuals and their forward-mode Jacobian ``(n, p)`` w.r.t. ``u``.
-
-        One JVP per parameter (vmapped over its components) with the other parameters
-        closed over as constants: JAX then propagates tangents only along the operations
-        that parameter reaches (kd's tangent never enters the geometry, say) instead of
-        pushing all p tangents through every operation. XLA shares the identical primals.
-        """
-        parts = self._split(u)
-        r, cols = None, []
+    def _jvp_blocks(self, parts, fn):
+        r, blocks = None, []
         for k, part in enumerate(parts):
             def g(x, k=k):
-                return self._from_unconstrained_parts(parts[:k] + [x] + parts[k + 1:], args)
+                return fn(parts[:k] + [x] + parts[k + 1:])
 
-            basis = jnp.eye(part.shape[0], dtype=u.dtype)
+            basis = jnp.eye(part.shape[0], dtype=part.dtype)
             r, jt = jax.vmap(lambda t, g=g, part=part: jax.jvp(g, (part,), (t,)),
                              out_axes=(None, 0))(basis)
-            cols.append(jt)
-        return r, jnp.concatenate(cols, axis=0).T
+            blocks.append(jt)
+        return r, tuple(blocks)
+
+    def value_and_jacobian(self, u, args):
+        """Residuals ``(n,)`` and the Jacobian w.r.t. ``u`` as blocks: ``blocks[k]`` is
+        ``(p_k, n)``, the rows of ``J^T`` belonging to free parameter k.
+
+        One JVP per parameter (vmapped over its components) with the other parameters
+        closed over as constants, so tangents only follow the operations each parameter
+        reaches (kd's never enters the geometry), and XLA shares the identical primals.
+        The blocks are not concatenated inside the program: on CPU, XLA fuses such a
+        concatenate (or transpose) with the renders into a per-element branch that
+        recomputes them (3x the cost of the blocks themselves at 128^2).
+        """
+        return self._jvp_blocks(self._split(u),
+                                lambda ps: self._from_unconstrained_parts(ps, args))
+
+    def natural_value_and_jacobian(self, theta, args):
+        """:meth:`value_and_jacobian` with respect to the natural-unit values."""
+        return self._jvp_blocks(
+            self._split(theta),
+            lambda ps: self._residual_of_scenes(self._scenes_from_parts(ps, args[0]), args))
 
 
 class _FusedJacobian(eqx.Module):
@@ -158,10 +170,12 @@ def _fused(residual, u, args):
 def _fused_jvp(primals, tangents):
     residual, u, args = primals
     _, du, _ = tangents
-    r, jac = residual.value_and_jacobian(u, args)
+    r, blocks = residual.value_and_jacobian(u, args)
     if du is None:
         return r, jnp.zeros_like(r)
-    return r, jac @ du
+    offs = residual.view.offsets
+    dr = sum(du[int(a):int(b)] @ blk for blk, a, b in zip(blocks, offs[:-1], offs[1:]))
+    return r, dr
 
 
 @eqx.filter_jit
@@ -181,13 +195,8 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int):
 
 @eqx.filter_jit
 def _jacobian(residual: Residual, theta, args):
-    """Residuals and forward-mode Jacobian ``(B, n, p)`` at natural ``theta`` ``(B, p)``."""
-
-    def one(t, a):
-        f = lambda x: residual.natural(x, a)  # noqa: E731
-        return f(t), jax.jacfwd(f)(t)
-
-    return jax.vmap(one)(theta, args)
+    """Residuals ``(B, n)`` and Jacobian blocks ``(B, p_k, n)`` at natural ``theta``."""
+    return jax.vmap(residual.natural_value_and_jacobian)(theta, args)
 
 
 def _result_message(code: int) -> tuple[str, str]:
@@ -447,10 +456,10 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     best = np.argmin(np.where(np.isfinite(losses_np), losses_np, np.inf), axis=1)
     u_best = np.asarray(u_all)[np.arange(b), best]
     theta_best = to_natural(s0.view, jnp.asarray(u_best, dtype))
-    res, jac = _jacobian(s0.residual, theta_best, args)
-    jax.block_until_ready(jac)
+    res, blocks = _jacobian(s0.residual, theta_best, args)
+    jac = np.swapaxes(np.concatenate([np.asarray(b) for b in blocks], axis=1), 1, 2)
     elapsed = (time.perf_counter() - t0) / b
-    res, jac = np.asarray(res), np.asarray(jac)
+    res = np.asarray(res)
     out = []
     for k, st in enumerate(setups):
         out.append(_finish(st, scenes_b[k], np.asarray(u_all[k]), np.asarray(codes[k]),

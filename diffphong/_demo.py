@@ -101,8 +101,8 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
     se = np.concatenate([np.ravel(result.stderr[n]) for n in result.names])
     z = np.abs(theta_fit - theta_true) / se
     print(f"status: {result.status} after {result.iterations} iterations; "
-          f"fit took {t_fit:.2f} s including compilation; RMS residual {result.rms:.4g} "
-          f"(noise sigma {sigma})")
+          f"fit took {t_fit:.2f} s including compilation; RMS residual / sigma = "
+          f"{result.rms:.3f} (1 for a fit down to the noise)")
     print(f"max |fitted - true| / std. error = {np.max(z):.2f} "
           f"({int(np.sum(z < 2))}/{z.size} parameters within 2 std. errors)")
     for w in result.warnings:

@@ -52,3 +52,23 @@ def tree_allclose(a, b, rtol=1e-6, atol=1e-8):
     return len(la) == len(lb) and all(
         np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb)
     )
+
+
+def lights_from_rows(kinds, rows):
+    """``dp.Lights`` from one dict per light (missing keys take the SPEC defaults)."""
+
+    def col(key, default, size=3):
+        return [np.broadcast_to(np.asarray(r.get(key, default), float), (size,)) for r in rows]
+
+    return dp.Lights(
+        tuple(kinds),
+        position=col("position", 0.0),
+        direction=col("direction", 0.0),
+        ambient=col("ambient", 0.0),
+        diffuse=col("diffuse", 0.0),
+        specular=col("specular", 0.0),
+        attenuation=col("attenuation", [0.0, 0.0, 1.0]),
+        cutoff=[float(r.get("cutoff", 90.0)) for r in rows],
+        exponent=[float(r.get("exponent", 0.0)) for r in rows],
+        smooth=[float(r.get("smooth", 0.0)) for r in rows],
+    )

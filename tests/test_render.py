@@ -116,21 +116,7 @@ def std_scene(
     planes = dp.Planes([plane], [1])
     rows = [d or {} for d in (ambient, point, directional, spot)]
 
-    def col(key, default, size=3):
-        return [np.broadcast_to(np.asarray(r.get(key, default), float), (size,)) for r in rows]
-
-    lights = dp.Lights(
-        KINDS,
-        position=col("position", 0.0),
-        direction=col("direction", 0.0),
-        ambient=col("ambient", 0.0),
-        diffuse=col("diffuse", 0.0),
-        specular=col("specular", 0.0),
-        attenuation=col("attenuation", [0.0, 0.0, 1.0]),
-        cutoff=[float(r.get("cutoff", 90.0)) for r in rows],
-        exponent=[float(r.get("exponent", 0.0)) for r in rows],
-        smooth=[float(r.get("smooth", 0.0)) for r in rows],
-    )
+    lights = helpers.lights_from_rows(KINDS, rows)
     opts = dict(clamp=False)
     opts.update(options)
     ro = dp.RenderOptions(background=background, global_ambient=global_ambient, **opts)

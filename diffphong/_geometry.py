@@ -70,16 +70,6 @@ def _split(origin, direction):
     return o, d
 
 
-def all_distances(origin, direction, spheres: Spheres, planes: Planes):
-    """Distances ``(..., n_spheres + n_planes)`` for rays in ``(..., 3)`` layout."""
-    o, d = _split(origin, direction)
-    ts = object_distances(o, d, spheres, planes)
-    shape = jnp.shape(direction)[:-1]
-    if not ts:
-        return jnp.full(shape + (0,), jnp.inf, jnp.result_type(direction))
-    return jnp.stack([jnp.broadcast_to(t, shape) for t in ts], axis=-1)
-
-
 class Hit(eqx.Module):
     """The nearest hit of each ray: distance, object index, point and viewer-facing normal.
 
@@ -143,9 +133,3 @@ def occluded_v3(o: V3, d: V3, t_max, spheres: Spheres, planes: Planes):
     for t in object_distances(o, d, spheres, planes):
         blocked = blocked | (t < t_max)
     return blocked
-
-
-def occluded(origin, direction, t_max, spheres: Spheres, planes: Planes) -> Bool[Array, "..."]:
-    """Whether any surface lies on the segment ``origin + t direction``, ``0 < t < t_max``."""
-    o, d = _split(origin, direction)
-    return occluded_v3(o, d, jnp.asarray(t_max), spheres, planes)

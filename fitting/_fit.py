@@ -103,10 +103,6 @@ class Residual(eqx.Module):
             parts.append((w * r).ravel())
         return jnp.concatenate(parts)
 
-    def natural(self, theta, args):
-        """Residual vector for natural-unit parameters ``theta``."""
-        return self._residual_of_scenes(self.scenes(theta, args[0]), args)
-
     def _from_unconstrained_parts(self, parts_u, args):
         parts = [bound_forward(s.bound, p) for s, p in zip(self.specs, parts_u)]
         return self._residual_of_scenes(self._scenes_from_parts(parts, args[0]), args)
@@ -353,13 +349,8 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     return _Setup(residual, view, theta0, args, n_used)
 
 
-def _batched(tree, b):
-    return jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, (b,) + x.shape) if eqx.is_array(x) else x, tree)
-
-
 def _finish(setup: _Setup, scenes, u_all, codes, steps, losses, res, jac, t_solve, solver,
-            starts, b, scale_cov, rcond) -> FitResult:
+            starts, scale_cov, rcond) -> FitResult:
     view = setup.view
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
     u_best = u_all[best]
@@ -413,8 +404,7 @@ def _finish(setup: _Setup, scenes, u_all, codes, steps, losses, res, jac, t_solv
 def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None, atol=None,
          max_steps=None, learning_rate=0.05, scale_covariance=True, rcond=1e-5, boxes=None,
          mask=None, weights=None, noise="gaussian", sigma=None, saturation_aware=False,
-         clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3,
-         initial_u=None) -> list[FitResult]:
+         clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3) -> list[FitResult]:
     """Shared driver: ``targets_b[k]`` and ``scenes_b[k]`` are the images of batch item k."""
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
@@ -444,8 +434,6 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                  for _ in range(int(starts) - 1)]
         u0.append(np.stack(rows))
     u0 = jnp.asarray(np.stack(u0), dtype)
-    if initial_u is not None:
-        u0 = jnp.asarray(initial_u, dtype)
     b = len(setups)
     args = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0],
                                   *[st.args for st in setups])
@@ -464,7 +452,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     for k, st in enumerate(setups):
         out.append(_finish(st, scenes_b[k], np.asarray(u_all[k]), np.asarray(codes[k]),
                            np.asarray(steps[k]), losses_np[k], res[k], jac[k], elapsed,
-                           solver, int(starts), b, scale_covariance, rcond))
+                           solver, int(starts), scale_covariance, rcond))
     return out
 
 

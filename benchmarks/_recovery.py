@@ -3,7 +3,8 @@ problems, per noise level and solver, and time-to-accuracy curves.
 
 The problems are solved exactly as :func:`fitting.fit_batch` solves them (the same
 :class:`fitting._fit.Residual`, the same optimistix solvers and tolerances, the fused
-Jacobian for the Gauss-Newton family, one vmapped ``optx.least_squares`` over the batch),
+Jacobian for the Gauss-Newton family, one compiled ``optx.least_squares`` over the batch,
+vmapped or lax.mapped as ``fit_batch`` chooses),
 with one addition: the solver is wrapped so that it also stops after ``cap`` steps, where
 ``cap`` is an array. ``max_steps`` is a static argument of a compiled solve, so running
 ``fit_batch`` at several ``max_steps`` would compile once per value; with a dynamic cap
@@ -26,7 +27,7 @@ import optimistix as optx
 import diffphong as dp
 import fitting
 from fitting._bounds import to_natural, to_unconstrained
-from fitting._fit import _default_tols, _FusedJacobian, _setup
+from fitting._fit import _default_tols, _FusedJacobian, _setup, resolve_batch_mode
 
 from . import _problem as P
 
@@ -74,16 +75,19 @@ def capped(solver, cap: int):
 
 
 @eqx.filter_jit
-def _solve(residual, solver, u0, args, max_steps: int):
-    """``u0`` ``(B, p)``, ``args`` batched: fitted ``u``, steps, converged flags."""
+def _solve(residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
+    """``u0`` ``(B, p)``, ``args`` batched: fitted ``u``, steps, converged flags.
+    ``gate``: ``jnp.asarray(True)`` (see ``fitting._fit._FusedJacobian``)."""
     minimiser = isinstance(solver.inner, optx.AbstractMinimiser)
-    fn = residual if minimiser else _FusedJacobian(residual)
+    fn = residual if minimiser else _FusedJacobian(residual, gate)
 
     def one(u, a):
         sol = optx.least_squares(fn, solver, u, a, max_steps=max_steps, throw=False)
         return sol.value, sol.stats["num_steps"], sol.stats["converged"]
 
-    return jax.vmap(one)(u0, args)
+    if batch_mode == "vmap":
+        return jax.vmap(one)(u0, args)
+    return jax.lax.map(lambda x: one(*x), (u0, args))
 
 
 class Problems:
@@ -136,7 +140,8 @@ class Runner:
         for _ in range(repeats):
             t0 = time.perf_counter()
             u, steps, conv = _solve(residual, capped(self.solver, cap), self.u0, args,
-                                    self.max_steps)
+                                    self.max_steps, jnp.asarray(True),
+                                    resolve_batch_mode("auto"))
             jax.block_until_ready(u)
             walls.append(time.perf_counter() - t0)
         theta = np.asarray(to_natural(self.problems.view, u), np.float64)

@@ -4,8 +4,9 @@ The scene is one sphere, one plane and one point light (the SPEC section 6 scene
 its directional light), rendered at several square sizes with shadows off and on. The
 numpy reference below implements the same equation (SPEC sections 1-4) directly, with
 vectorised arrays: primary rays, sphere and plane intersection, Phong shading and a shadow
-ray. Both sides work in float32. Each timing is the median of ``repeats`` runs after a
-warm-up (which also compiles the JAX programs), with ``block_until_ready``.
+ray. Both sides work in float32. Each timing is the best of ``repeats`` interleaved rounds
+(numpy once per round, the JAX programs best of 5 per round) after a warm-up (which also
+compiles the JAX programs), with ``block_until_ready``.
 
     python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N]
 
@@ -16,7 +17,6 @@ Targets: forward >= 50x numpy at 512^2; value-and-grad <= 3x forward.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import equinox as eqx
@@ -156,14 +156,24 @@ def numpy_render(size: int, shadows: bool, dtype=np.float32) -> np.ndarray:
 # ----------------------------------------------------------------------------- timing
 
 
-def _median_ms(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # warm-up (and compile)
-    times = []
+def _best_ms(fns, repeats: int, inner=(1, 5, 5)) -> list[float]:
+    """Best-of seconds (as ms) of each of ``fns``, called in interleaved rounds.
+
+    The machine may be shared: load from other processes only ever adds time, so the
+    minimum is the least-disturbed measurement, and interleaving exposes the baseline and
+    the JAX programs to the same conditions. Each round calls ``fns[i]`` ``inner[i]``
+    times (the numpy baseline, ~100x slower, once).
+    """
+    for fn in fns:
+        jax.block_until_ready(fn())  # warm-up (and compile)
+    best = [float("inf")] * len(fns)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        for i, fn in enumerate(fns):
+            for _ in range(inner[i]):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn())
+                best[i] = min(best[i], time.perf_counter() - t0)
+    return [1e3 * b for b in best]
 
 
 @eqx.filter_jit
@@ -183,9 +193,9 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
             img = np.asarray(dp.render(scene))
             diff = np.abs(img - ref)
             max_diff = float(diff.max())
-            np_ms = _median_ms(lambda: numpy_render(size, shadows), max(1, min(repeats, 3)))
-            fwd_ms = _median_ms(lambda: dp.render(scene), repeats)
-            vg_ms = _median_ms(lambda: _mean_image(scene), repeats)
+            np_ms, fwd_ms, vg_ms = _best_ms(
+                [lambda: numpy_render(size, shadows), lambda: dp.render(scene),
+                 lambda: _mean_image(scene)], repeats)
             rows.append(
                 dict(
                     size=size,

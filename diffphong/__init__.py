@@ -9,6 +9,7 @@ from ._render import radiance as radiance
 from ._render import render as render
 from ._render import render_aux as render_aux
 from ._render import render_nojit as render_nojit
+from ._render import render_planes as render_planes
 from ._scene import Camera as Camera
 from ._scene import Lights as Lights
 from ._scene import Materials as Materials

@@ -59,14 +59,33 @@ def radiance(scene: Scene, origin, direction):
     return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 
 
-def _render(scene: Scene, aux: bool):
+def _planes(scene: Scene):
+    """The box-filtered colour as three ``(H, W)`` planes, and the hits of every sample."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s)  # components (k, H, W)
     colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d)
     shape = jnp.shape(d.x)
-    image = colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)).stack()
+    return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
+
+
+def render_planes(scene: Scene) -> tuple[Array, Array, Array]:
+    """The red, green and blue planes ``(H, W)`` of :func:`render` (not jit-compiled).
+
+    For losses inside a larger jitted program (the fitting residual): the planes are the
+    same values as ``render(scene)[..., c]``, but never interleaved into one ``(H, W, 3)``
+    array, whose one-hot construction XLA fuses into every consumer (in forward-mode
+    Jacobians that costs ~1.7x).
+    """
+    c, _ = _planes(scene)
+    return c.x, c.y, c.z
+
+
+def _render(scene: Scene, aux: bool):
+    colour, hit = _planes(scene)
+    image = colour.stack()
     if not aux:
         return image
+    s = scene.options.samples
     if s % 2:
         k = s * s // 2
         c = _public(hit)

@@ -127,7 +127,11 @@ def safe_pow(base, exponent, threshold=1e-10):
     """
     ok = base > threshold
     b = jnp.where(ok, base, 1.0)
-    return jnp.where(ok, b**exponent, jnp.where(exponent == 0, 1.0, 0.0))
+    # exp(e log b) rather than b ** e: XLA:CPU lowers a float ``power`` to a scalar libm
+    # call per element, while exp and log are vectorised (the specular pow was 40 % of a
+    # 512^2 render). The derivatives are the same expressions; the relative error is
+    # ~eps |e log b|, ~1e-5 in float32 for the largest highlights' exponents.
+    return jnp.where(ok, jnp.exp(exponent * jnp.log(b)), jnp.where(exponent == 0, 1.0, 0.0))
 
 
 def safe_div(num, den, eps=TINY):

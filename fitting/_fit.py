@@ -3,14 +3,15 @@
 One calling convention (optimistix's): the solver sees ``fn(u, args)`` where ``u`` is the
 unconstrained free-parameter vector and ``args`` carries everything fixed (base scenes,
 targets, weights). Single fits, multi-start, several images with shared parameters and
-batches of targets all go through the same jit-compiled, vmapped solve.
+batches of targets all go through the same jit-compiled solve (vmapped, or lax.mapped on
+CPU: see BATCH_MODES).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -33,26 +34,175 @@ from ._uncertainty import analyse
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
 NOISE_MODELS = ("gaussian", "poisson", "none")
 SPACES = ("linear", "srgb")
+# How a batch of items (and the starts of one item) are solved inside the one compiled
+# program: "vmap" solves them in lock step (each while-loop step advances every item, until
+# the slowest has converged); "map" solves them one after another with lax.map. On CPU
+# "map" is 2-3x faster: vmap gains no arithmetic there, its steps run until the slowest
+# item is done, and its batched small matmuls are slower per item. "auto" picks "map" on
+# CPU and "vmap" on accelerators.
+BATCH_MODES = ("auto", "vmap", "map")
 
 
-def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05):
-    """The optimistix solver for ``name`` (one of :data:`SOLVERS`)."""
+def resolve_batch_mode(batch: str) -> str:
+    """"vmap" or "map" for a :data:`BATCH_MODES` value on the default backend."""
+    if batch not in BATCH_MODES:
+        raise FitError(f"batch = {batch!r}: must be one of {', '.join(BATCH_MODES)}")
+    if batch != "auto":
+        return batch
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+STALL_PATIENCE = 5
+
+
+def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05,
+                patience: int = STALL_PATIENCE):
+    """The optimistix solver for ``name`` (one of :data:`SOLVERS`).
+
+    The Gauss-Newton family (LM, GN, dogleg) also stops once the loss has not fallen for
+    ``patience`` consecutive steps (see :class:`Patient`).
+    """
     # The Gauss-Newton family solves its steps through the normal equations (p x p, with
     # p the handful of free parameters) instead of a QR of the tall (n + p) x p Jacobian:
     # an order of magnitude faster per step at image sizes. GN, undamped, uses an SVD so
     # that rank-deficient (unidentifiable) free sets still give a least-norm step.
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol,
-                                       linear_solver=lx.Normal(lx.Cholesky()))
+        return Patient(LevenbergMarquardt(rtol=rtol, atol=atol), patience)
     if name == "gn":
-        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.SVD()))
+        return Patient(optx.GaussNewton(rtol=rtol, atol=atol,
+                                        linear_solver=lx.Normal(lx.SVD())), patience)
     if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+        return Patient(optx.Dogleg(rtol=rtol, atol=atol,
+                                   linear_solver=lx.Normal(lx.Cholesky())), patience)
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     if name == "adam":
         return optx.OptaxMinimiser(optax.adam(learning_rate), rtol=rtol, atol=atol)
     raise FitError(f"solver = {name!r}: must be one of {', '.join(SOLVERS)}")
+
+
+class _GramState(eqx.Module):
+    gram: jax.Array  # J^T J at the last accepted point, (p, p)
+    grad: jax.Array  # J^T r there, (p,)
+
+
+class GramDampedNewtonDescent(optx.AbstractDescent):
+    """optimistix's damped-Newton (Levenberg-Marquardt) descent, with ``J^T J`` and
+    ``J^T r`` formed once per accepted point instead of once per trial step.
+
+    The step for step size ``s`` (damping ``lambda = 1 / s``) is the solution of
+    ``(J^T J + lambda I) dy = -J^T r``, exactly what
+    ``optx.DampedNewtonDescent(lx.Normal(lx.Cholesky()))`` solves; that descent, however,
+    re-materialises the Jacobian through lineax's composed operators at every trial step
+    (rejected ones included), several large matrix products each time, where only the
+    p x p damped system changes. For a flat (1-D) ``y`` only.
+    """
+
+    def init(self, y, f_info_struct):
+        p = y.shape[0]
+        return _GramState(jnp.zeros((p, p), y.dtype), jnp.zeros((p,), y.dtype))
+
+    def query(self, y, f_info, state):
+        del state
+        p = y.shape[0]
+        # J^T as one (p, n_j) matrix per residual part (the linearised map applied to the
+        # unit vectors), then the p x p Gram matrix and the gradient.
+        cols = jax.vmap(f_info.jac.mv)(jnp.eye(p, dtype=y.dtype))
+        parts = jax.tree_util.tree_leaves(cols)
+        res = jax.tree_util.tree_leaves(f_info.residual)
+        gram = sum(m.reshape(p, -1) @ m.reshape(p, -1).T for m in parts)
+        grad = sum(m.reshape(p, -1) @ r.reshape(-1) for m, r in zip(parts, res))
+        return _GramState(gram, grad)
+
+    def step(self, step_size, state):
+        ok = step_size > jnp.finfo(step_size.dtype).eps
+        lam = jnp.where(ok, 1.0 / jnp.where(ok, step_size, 1.0),
+                        jnp.finfo(step_size.dtype).max)
+        p = state.grad.shape[0]
+        factor = jax.scipy.linalg.cho_factor(state.gram + lam * jnp.eye(p, dtype=lam.dtype))
+        dy = -jax.scipy.linalg.cho_solve(factor, state.grad)
+        finite = jnp.all(jnp.isfinite(dy))
+        return (jnp.where(finite, dy, 0.0),
+                optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.singular))
+
+
+class LevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg-Marquardt: optimistix's Gauss-Newton machinery with its classical trust
+    region (the search of ``optx.LevenbergMarquardt``) and :class:`GramDampedNewtonDescent`.
+    Same iterates as ``optx.LevenbergMarquardt(linear_solver=lx.Normal(lx.Cholesky()))``
+    up to rounding; 2-3x cheaper per step at image sizes."""
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: GramDampedNewtonDescent
+    search: optx.ClassicalTrustRegion
+    verbose: Callable
+
+    def __init__(self, rtol, atol, norm=optx.max_norm):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = norm
+        self.descent = GramDampedNewtonDescent()
+        self.search = optx.ClassicalTrustRegion()
+        self.verbose = optx.LevenbergMarquardt(rtol=rtol, atol=atol).verbose
+
+
+class Patient(optx.AbstractLeastSquaresSolver):
+    """A Gauss-Newton-family solver that also stops when the loss has stopped falling.
+
+    optimistix tests its (Cauchy) step and loss tolerances only on accepted steps. Once the
+    loss is at its rounding floor (in float32, typically after 8-10 steps of a 13-parameter
+    fit) LM and dogleg reject every trial step and shrink their trust region for another
+    10-20 full Jacobian evaluations until a step small enough to pass the step test is
+    accepted; undamped Gauss-Newton accepts every step and wanders at the floor until
+    ``max_steps``. Neither changes the answer. This wrapper ends the solve once the loss at
+    the current iterate has not reached a new minimum for ``patience`` consecutive steps,
+    counted only after it has fallen at least once below its value at the start (so a
+    trust region that must first shrink from a too-large initial step is not cut short).
+    For LM that is ``patience`` rejections in a row: the trust region has shrunk by
+    ``4**patience`` without lowering the loss. The iterate returned is the current one,
+    which for LM and dogleg is the best point found; the status is the inner solver's
+    (successful unless something else failed). Ceres' analogous limit on consecutive
+    invalid steps is also 5.
+    """
+
+    inner: optx.AbstractLeastSquaresSolver
+    patience: int = eqx.field(static=True)
+
+    @property
+    def rtol(self):
+        return self.inner.rtol
+
+    @property
+    def atol(self):
+        return self.inner.atol
+
+    @property
+    def norm(self):
+        return self.inner.norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+        dt = jnp.result_type(*jax.tree_util.tree_leaves(f_struct))
+        return state, jnp.asarray(jnp.inf, dt), jnp.array(0), jnp.array(0)
+
+    def step(self, fn, y, args, options, state, tags):
+        inner, best, improvements, since = state
+        y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
+        res = jax.tree_util.tree_leaves(inner.f_info.residual)
+        loss = sum(jnp.sum(r * r) for r in res)
+        better = loss < best
+        return y, (inner, jnp.where(better, loss, best), improvements + better,
+                   jnp.where(better, 0, since + 1)), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        inner, _, improvements, since = state
+        done, result = self.inner.terminate(fn, y, args, options, inner, tags)
+        return done | ((improvements >= 2) & (since >= self.patience)), result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
 
 
 class Residual(eqx.Module):
@@ -89,19 +239,23 @@ class Residual(eqx.Module):
         return out
 
     def _residual_of_scenes(self, scenes, args):
+        """The weighted residuals as a tuple of ``(H * W,)`` arrays, one per image and
+        colour channel (image-major, then R, G, B): the least-squares problem does not
+        care about the order, and keeping the channel planes apart lets XLA compute each
+        without the per-element channel select of an interleaved ``(H, W, 3)`` image."""
         _, targets, weights, saturated = args
         parts = []
         for scene, y, w, sat in zip(scenes, targets, weights, saturated):
             if self.saturation_aware:
                 scene = scene.replace_options(clamp=False)
-            pred = dp.render(scene)
-            if self.space == "srgb":
-                pred = srgb_encode_jax(jnp.clip(pred, 0.0, 1.0))
-            r = pred - y
-            if self.saturation_aware:
-                r = jnp.where(sat, jnp.minimum(pred - self.clip, 0.0), r)
-            parts.append((w * r).ravel())
-        return jnp.concatenate(parts)
+            for c, pred in enumerate(dp.render_planes(scene)):
+                if self.space == "srgb":
+                    pred = srgb_encode_jax(jnp.clip(pred, 0.0, 1.0))
+                r = pred - y[..., c]
+                if self.saturation_aware:
+                    r = jnp.where(sat[..., c], jnp.minimum(pred - self.clip, 0.0), r)
+                parts.append((w[..., c] * r).ravel())
+        return tuple(parts)
 
     def _from_unconstrained_parts(self, parts_u, args):
         parts = [bound_forward(s.bound, p) for s, p in zip(self.specs, parts_u)]
@@ -123,8 +277,9 @@ class Residual(eqx.Module):
         return r, tuple(blocks)
 
     def value_and_jacobian(self, u, args):
-        """Residuals ``(n,)`` and the Jacobian w.r.t. ``u`` as blocks: ``blocks[k]`` is
-        ``(p_k, n)``, the rows of ``J^T`` belonging to free parameter k.
+        """Residuals (the tuple of :meth:`_residual_of_scenes`) and the Jacobian w.r.t.
+        ``u`` as blocks: ``blocks[k][j]`` is ``(p_k, n_j)``, the rows of ``J^T`` belonging
+        to free parameter k and residual part j (see :func:`flatten_jacobian`).
 
         One JVP per parameter (vmapped over its components) with the other parameters
         closed over as constants, so tangents only follow the operations each parameter
@@ -149,50 +304,91 @@ class _FusedJacobian(eqx.Module):
     optimistix's Gauss-Newton family linearises the residual and then materialises the
     linear map column by column; with this JVP rule the linearisation *is* the explicit
     Jacobian (one fused forward-mode pass), and every later product is a small matmul.
+
+    ``gate`` must be a traced ``True`` (an argument of the jitted caller, not a constant):
+    the Jacobian is computed inside ``lax.cond(gate, ...)`` so that XLA materialises the
+    blocks before they are concatenated and multiplied. Without that boundary XLA:CPU
+    fuses the last operations of every tangent into the concatenate (and into the matmuls
+    of the normal equations), where they run unvectorised: 2-3x the cost of the Jacobian
+    itself per solver step at 128^2. A constant predicate would be folded away.
     """
 
     residual: Residual
+    gate: jax.Array
 
     def __call__(self, u, args):
-        return _fused(self.residual, u, args)
+        return _fused(self.residual, self.gate, u, args)
 
 
 @eqx.filter_custom_jvp
-def _fused(residual, u, args):
+def _fused(residual, gate, u, args):
     return residual(u, args)
+
+
+def _materialised(gate, fn, *xs):
+    """``fn(*xs)`` behind a conditional that XLA cannot remove or fuse across."""
+    shapes = jax.eval_shape(fn, *xs)
+    return jax.lax.cond(gate, fn,
+                        lambda *_: jax.tree_util.tree_map(
+                            lambda s: jnp.zeros(s.shape, s.dtype), shapes), *xs)
 
 
 @_fused.def_jvp
 def _fused_jvp(primals, tangents):
-    residual, u, args = primals
-    _, du, _ = tangents
-    r, blocks = residual.value_and_jacobian(u, args)
+    residual, gate, u, args = primals
+    du = tangents[2]
+    r, blocks = _materialised(gate, residual.value_and_jacobian, u, args)
     if du is None:
-        return r, jnp.zeros_like(r)
-    offs = residual.view.offsets
-    dr = sum(du[int(a):int(b)] @ blk for blk, a, b in zip(blocks, offs[:-1], offs[1:]))
-    return r, dr
+        return r, jax.tree_util.tree_map(jnp.zeros_like, r)
+    # One (p, n_j) matrix per residual part j: J_j du.
+    return r, tuple(du @ jnp.concatenate([blk[j] for blk in blocks], axis=0)
+                    for j in range(len(r)))
+
+
+def flatten_jacobian(r, blocks) -> tuple[np.ndarray, np.ndarray]:
+    """Host arrays from :meth:`Residual.value_and_jacobian` output with a leading batch
+    axis: residuals ``(B, n)`` and the Jacobian ``(B, n, p)``, parts concatenated."""
+    res = np.concatenate([np.asarray(x) for x in r], axis=-1)
+    jt = np.concatenate([np.concatenate([np.asarray(x) for x in blk], axis=-1)
+                         for blk in blocks], axis=-2)
+    return res, np.swapaxes(jt, -1, -2)
 
 
 @eqx.filter_jit
-def _solve(residual: Residual, solver, u0, args, max_steps: int):
-    """Solve from every start in ``u0`` ``(B, N, p)`` for every batch element of ``args``."""
+def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
+    """Solve from every start in ``u0`` ``(B, N, p)`` for every batch element of ``args``.
 
-    fn = residual if isinstance(solver, optx.AbstractMinimiser) else _FusedJacobian(residual)
+    ``gate``: ``jnp.asarray(True)``, passed in so that it is traced (see _FusedJacobian).
+    """
+
+    fn = (residual if isinstance(solver, optx.AbstractMinimiser)
+          else _FusedJacobian(residual, gate))
 
     def one(u0_, args_):
         sol = optx.least_squares(fn, solver, u0_, args_, max_steps=max_steps, throw=False)
-        r = residual(sol.value, args_)
-        return sol.value, sol.result._value, sol.stats["num_steps"], jnp.sum(r * r)
+        loss = sum(jnp.sum(r * r) for r in residual(sol.value, args_))
+        return (sol.value, to_natural(residual.view, sol.value), sol.result._value,
+                sol.stats["num_steps"], loss)
 
-    starts = jax.vmap(one, in_axes=(0, None))
-    return jax.vmap(starts, in_axes=(0, 0))(u0, args)
+    if batch_mode == "vmap":
+        starts = jax.vmap(one, in_axes=(0, None))
+        return jax.vmap(starts, in_axes=(0, 0))(u0, args)
+    return jax.lax.map(lambda x: jax.lax.map(lambda u: one(u, x[1]), x[0]), (u0, args))
 
 
 @eqx.filter_jit
-def _jacobian(residual: Residual, theta, args):
-    """Residuals ``(B, n)`` and Jacobian blocks ``(B, p_k, n)`` at natural ``theta``."""
-    return jax.vmap(residual.natural_value_and_jacobian)(theta, args)
+def _at_solution(residual: Residual, theta, args, batch_mode: str):
+    """At natural ``theta`` ``(B, p)``: residuals and Jacobian blocks (as
+    :meth:`Residual.value_and_jacobian`, with a leading batch axis) and the fitted scenes
+    (leaves batched), in one compiled call for the batch."""
+
+    def one(theta_, args_):
+        r, blocks = residual.natural_value_and_jacobian(theta_, args_)
+        return r, blocks, residual.scenes(theta_, args_[0])
+
+    if batch_mode == "vmap":
+        return jax.vmap(one)(theta, args)
+    return jax.lax.map(lambda x: one(*x), (theta, args))
 
 
 def _result_message(code: int) -> tuple[str, str]:
@@ -330,7 +526,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
         for s in found:
             if s.name not in filled:
                 a, b = offs[s.name]
-                theta0[a:b] = np.asarray(s.get(sc), dtype=np.float64)
+                theta0[a:b] = np.asarray(s.leaf(sc), np.float64)[s.index].reshape(-1)
                 filled.add(s.name)
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
@@ -349,20 +545,18 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     return _Setup(residual, view, theta0, args, n_used)
 
 
-def _finish(setup: _Setup, scenes, u_all, codes, steps, losses, res, jac, t_solve, solver,
-            starts, scale_cov, rcond) -> FitResult:
+def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, res, jac, t_solve,
+            solver, starts, scale_cov, rcond) -> FitResult:
+    """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
+    natural values of every start, ``res`` / ``jac`` at the best one."""
     view = setup.view
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
-    u_best = u_all[best]
-    theta = np.asarray(to_natural(view, jnp.asarray(u_best)), dtype=np.float64)
+    theta = thetas[best]
     comp = view.component_names()
     bases = [s.name for s in view.specs for _ in range(s.size)]
     unc = analyse(jac, res, comp, bases, setup.n_used, rcond=rcond,
                   scale_by_residuals=scale_cov)
     name, msg = _result_message(int(codes[best]))
-    fitted_scenes = setup.residual.scenes(jnp.asarray(theta, scenes[0].camera.eye.dtype),
-                                          scenes)
-    thetas = np.asarray(to_natural(view, jnp.asarray(u_all)), dtype=np.float64)
     spread = None
     if starts > 1:
         spread = {
@@ -404,8 +598,10 @@ def _finish(setup: _Setup, scenes, u_all, codes, steps, losses, res, jac, t_solv
 def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None, atol=None,
          max_steps=None, learning_rate=0.05, scale_covariance=True, rcond=1e-5, boxes=None,
          mask=None, weights=None, noise="gaussian", sigma=None, saturation_aware=False,
-         clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3) -> list[FitResult]:
+         clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3,
+         batch="auto") -> list[FitResult]:
     """Shared driver: ``targets_b[k]`` and ``scenes_b[k]`` are the images of batch item k."""
+    batch_mode = resolve_batch_mode(batch)
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
     if int(starts) < 1:
@@ -438,21 +634,22 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     args = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0],
                                   *[st.args for st in setups])
     t0 = time.perf_counter()
-    u_all, codes, steps, losses = _solve(s0.residual, opt, u0, args, int(max_steps))
-    jax.block_until_ready(losses)
+    _, thetas, codes, steps, losses = _solve(s0.residual, opt, u0, args, int(max_steps),
+                                             jnp.asarray(True), batch_mode)
     losses_np = np.asarray(losses, dtype=np.float64)
     best = np.argmin(np.where(np.isfinite(losses_np), losses_np, np.inf), axis=1)
-    u_best = np.asarray(u_all)[np.arange(b), best]
-    theta_best = to_natural(s0.view, jnp.asarray(u_best, dtype))
-    res, blocks = _jacobian(s0.residual, theta_best, args)
-    jac = np.swapaxes(np.concatenate([np.asarray(b) for b in blocks], axis=1), 1, 2)
+    theta_best = jnp.asarray(np.asarray(thetas)[np.arange(b), best], dtype)
+    post = jax.device_get((thetas, codes, steps) + _at_solution(s0.residual, theta_best, args,
+                                                                 batch_mode))
     elapsed = (time.perf_counter() - t0) / b
-    res = np.asarray(res)
+    thetas, codes, steps, res, blocks, fitted = post
+    res, jac = flatten_jacobian(res, blocks)
     out = []
     for k, st in enumerate(setups):
-        out.append(_finish(st, scenes_b[k], np.asarray(u_all[k]), np.asarray(codes[k]),
-                           np.asarray(steps[k]), losses_np[k], res[k], jac[k], elapsed,
-                           solver, int(starts), scale_covariance, rcond))
+        fitted_k = jax.device_put(jax.tree_util.tree_map(lambda x, k=k: x[k], fitted))
+        out.append(_finish(st, fitted_k, np.asarray(thetas[k], np.float64), codes[k],
+                           steps[k], losses_np[k], res[k], jac[k], elapsed, solver,
+                           int(starts), scale_covariance, rcond))
     return out
 
 
@@ -465,8 +662,9 @@ def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult
     hi)} for unbounded values), ``mask`` (bool (H, W) array or image path), ``weights``,
     ``noise`` (gaussian | poisson | none), ``sigma``, ``saturation_aware``, ``clip``,
     ``space`` (linear | srgb), ``nan_policy`` (error | mask), ``scale_covariance``,
-    ``rcond``. Failures to converge come back in ``result.status``; bad input raises
-    :class:`FitError`.
+    ``rcond``, ``batch`` (auto | vmap | map: how several starts or batch items share the
+    compiled solve, see :data:`BATCH_MODES`). Failures to converge come back in
+    ``result.status``; bad input raises :class:`FitError`.
     """
     return _run([[target]], [[scene]], free, **options)[0]
 
@@ -478,7 +676,8 @@ def fit_multi(targets: Sequence, scenes: Sequence[Scene], free, **options) -> Fi
 
 
 def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[FitResult]:
-    """Independent fits of a batch of targets ``(B, H, W, 3)`` in one vmapped solve.
+    """Independent fits of a batch of targets ``(B, H, W, 3)`` in one compiled solve
+    (vmapped on accelerators, lax.mapped on CPU; option ``batch``).
 
     ``scene`` is the initial scene of every item, or one scene per item (same structure).
     """

@@ -64,11 +64,19 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
     dof = max(n_used - p, 1)
     s2 = float(r @ r) / dof if scale_by_residuals else 1.0
 
-    col = np.linalg.norm(J, axis=0)
-    dead = col <= 1e-300
+    # Everything below needs only the p x p Gram matrix (in float64): its eigen-
+    # decomposition gives the singular values and right singular vectors of J D^-1
+    # (squared singular values are resolved to ~1e-16 relative, far below rcond**2), at a
+    # fraction of the cost of an SVD of the tall n x p Jacobian.
+    G = J.T @ J
+    col = np.sqrt(np.maximum(np.diag(G), 0.0))
+    dead = col <= 1e-150
     col_safe = np.where(dead, 1.0, col)
-    Js = J / col_safe
-    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
+    Gs = G / np.outer(col_safe, col_safe)
+    ev, vecs = np.linalg.eigh(Gs)
+    order = np.argsort(ev)[::-1]
+    sv = np.sqrt(np.maximum(ev[order], 0.0))
+    vt = vecs[:, order].T
     smax = sv[0] if sv.size and sv[0] > 0 else 1.0
     null = [vt[k] for k in range(len(sv)) if sv[k] <= rcond * smax]
     for k in np.flatnonzero(dead):

@@ -264,6 +264,19 @@ def test_batch_fit_equals_individual_fits(noise_study):
         assert np.allclose(sa, sb, rtol=1e-5)
 
 
+def test_vmapped_batch_equals_mapped_batch(noise_study):
+    # "map" (lax.map, the CPU default) and "vmap" (lock step) solve the same problems.
+    noisy, start, mapped = noise_study
+    kw = dict(sigma=SIGMA, scale_covariance=False)
+    vmapped = fitting.fit_batch(noisy[:3], start, MATERIAL, batch="vmap", **kw)
+    for a, b in zip(vmapped, mapped[:3]):
+        assert a.success
+        assert np.allclose(flat(a.value, MATERIAL), flat(b.value, MATERIAL), rtol=1e-6,
+                           atol=1e-9)
+    with pytest.raises(fitting.FitError, match="batch = 'lockstep'"):
+        fitting.fit_batch(noisy[:2], start, MATERIAL, batch="lockstep", **kw)
+
+
 # ----------------------------------------------------------------------------- identifiability
 
 

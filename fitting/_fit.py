@@ -356,8 +356,12 @@ def flatten_jacobian(r, blocks) -> tuple[np.ndarray, np.ndarray]:
 
 @eqx.filter_jit
 def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
-    """Solve from every start in ``u0`` ``(B, N, p)`` for every batch element of ``args``.
+    """Solve from every start in ``u0`` ``(B, N, p)`` for every batch element of ``args``,
+    and evaluate each element at its best start, all in one compiled call.
 
+    Returns, with leading axis B: natural values ``(B, N, p)``, result codes, step counts
+    and losses ``(B, N)``; then at the best start: residuals and Jacobian blocks w.r.t.
+    the natural values (as :meth:`Residual.value_and_jacobian`) and the fitted scenes.
     ``gate``: ``jnp.asarray(True)``, passed in so that it is traced (see _FusedJacobian).
     """
 
@@ -367,28 +371,22 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     def one(u0_, args_):
         sol = optx.least_squares(fn, solver, u0_, args_, max_steps=max_steps, throw=False)
         loss = sum(jnp.sum(r * r) for r in residual(sol.value, args_))
-        return (sol.value, to_natural(residual.view, sol.value), sol.result._value,
+        return (to_natural(residual.view, sol.value), sol.result._value,
                 sol.stats["num_steps"], loss)
 
-    if batch_mode == "vmap":
-        starts = jax.vmap(one, in_axes=(0, None))
-        return jax.vmap(starts, in_axes=(0, 0))(u0, args)
-    return jax.lax.map(lambda x: jax.lax.map(lambda u: one(u, x[1]), x[0]), (u0, args))
-
-
-@eqx.filter_jit
-def _at_solution(residual: Residual, theta, args, batch_mode: str):
-    """At natural ``theta`` ``(B, p)``: residuals and Jacobian blocks (as
-    :meth:`Residual.value_and_jacobian`, with a leading batch axis) and the fitted scenes
-    (leaves batched), in one compiled call for the batch."""
-
-    def one(theta_, args_):
-        r, blocks = residual.natural_value_and_jacobian(theta_, args_)
-        return r, blocks, residual.scenes(theta_, args_[0])
+    def item(u0_b, args_):
+        if batch_mode == "vmap":
+            thetas, codes, steps, losses = jax.vmap(one, in_axes=(0, None))(u0_b, args_)
+        else:
+            thetas, codes, steps, losses = jax.lax.map(lambda u: one(u, args_), u0_b)
+        best = jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))
+        theta = thetas[best]
+        r, blocks = residual.natural_value_and_jacobian(theta, args_)
+        return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
 
     if batch_mode == "vmap":
-        return jax.vmap(one)(theta, args)
-    return jax.lax.map(lambda x: one(*x), (theta, args))
+        return jax.vmap(item)(u0, args)
+    return jax.lax.map(lambda x: item(*x), (u0, args))
 
 
 def _result_message(code: int) -> tuple[str, str]:
@@ -634,15 +632,11 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     args = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0],
                                   *[st.args for st in setups])
     t0 = time.perf_counter()
-    _, thetas, codes, steps, losses = _solve(s0.residual, opt, u0, args, int(max_steps),
-                                             jnp.asarray(True), batch_mode)
-    losses_np = np.asarray(losses, dtype=np.float64)
-    best = np.argmin(np.where(np.isfinite(losses_np), losses_np, np.inf), axis=1)
-    theta_best = jnp.asarray(np.asarray(thetas)[np.arange(b), best], dtype)
-    post = jax.device_get((thetas, codes, steps) + _at_solution(s0.residual, theta_best, args,
-                                                                 batch_mode))
+    out = jax.device_get(_solve(s0.residual, opt, u0, args, int(max_steps), jnp.asarray(True),
+                                batch_mode))
     elapsed = (time.perf_counter() - t0) / b
-    thetas, codes, steps, res, blocks, fitted = post
+    thetas, codes, steps, losses, res, blocks, fitted = out
+    losses_np = np.asarray(losses, dtype=np.float64)
     res, jac = flatten_jacobian(res, blocks)
     out = []
     for k, st in enumerate(setups):

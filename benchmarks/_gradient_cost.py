@@ -66,7 +66,7 @@ def _jacobian(res, u, args):
 
 @eqx.filter_jit
 def _value_and_grad(res, u, args):
-    return jax.value_and_grad(lambda v: 0.5 * jnp.sum(res(v, args) ** 2))(u)
+    return jax.value_and_grad(lambda v: 0.5 * sum(jnp.sum(r**2) for r in res(v, args)))(u)
 
 
 def run(size: int, ps, vg_ps, repeats: int, log=print) -> dict:

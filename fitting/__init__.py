@@ -12,3 +12,4 @@ from ._params import available_params as available_params
 from ._params import resolve as resolve
 from ._result import FitResult as FitResult
 from ._uncertainty import analyse as analyse
+from ._uncertainty import analyse_gram as analyse_gram

@@ -29,7 +29,7 @@ from ._bounds import _forward as bound_forward
 from ._bounds import check_initial, random_natural, to_natural, to_unconstrained
 from ._params import FitError, ParamSpec, ParamView, available_params, resolve
 from ._result import FitResult
-from ._uncertainty import analyse
+from ._uncertainty import analyse_gram
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
 NOISE_MODELS = ("gaussian", "poisson", "none")
@@ -279,7 +279,7 @@ class Residual(eqx.Module):
     def value_and_jacobian(self, u, args):
         """Residuals (the tuple of :meth:`_residual_of_scenes`) and the Jacobian w.r.t.
         ``u`` as blocks: ``blocks[k][j]`` is ``(p_k, n_j)``, the rows of ``J^T`` belonging
-        to free parameter k and residual part j (see :func:`flatten_jacobian`).
+        to free parameter k and residual part j (see :func:`gram_and_rss`).
 
         One JVP per parameter (vmapped over its components) with the other parameters
         closed over as constants, so tangents only follow the operations each parameter
@@ -345,13 +345,16 @@ def _fused_jvp(primals, tangents):
                     for j in range(len(r)))
 
 
-def flatten_jacobian(r, blocks) -> tuple[np.ndarray, np.ndarray]:
-    """Host arrays from :meth:`Residual.value_and_jacobian` output with a leading batch
-    axis: residuals ``(B, n)`` and the Jacobian ``(B, n, p)``, parts concatenated."""
-    res = np.concatenate([np.asarray(x) for x in r], axis=-1)
-    jt = np.concatenate([np.concatenate([np.asarray(x) for x in blk], axis=-1)
-                         for blk in blocks], axis=-2)
-    return res, np.swapaxes(jt, -1, -2)
+def gram_and_rss(r, blocks, k: int) -> tuple[np.ndarray, float]:
+    """``J^T J`` ``(p, p)`` and ``r^T r`` in float64 for batch item ``k`` of host arrays
+    from :meth:`Residual.value_and_jacobian` with a leading batch axis."""
+    gram, rss = 0.0, 0.0
+    for j, part in enumerate(r):
+        m = np.concatenate([np.asarray(blk[j][k], np.float64) for blk in blocks], axis=0)
+        gram = gram + m @ m.T
+        x = np.asarray(part[k], np.float64)
+        rss += float(x @ x)
+    return np.asarray(gram), rss
 
 
 @eqx.filter_jit
@@ -462,8 +465,8 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     sat = y >= clip - 1e-6 if saturation_aware else np.zeros(y.shape, bool)
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
-    dt = scene.camera.eye.dtype
-    return jnp.asarray(y, dt), jnp.asarray(w, dt), jnp.asarray(sat), int((w > 0).sum())
+    dt = np.dtype(scene.camera.eye.dtype)  # host arrays: one transfer per batch, in _run
+    return y.astype(dt), w.astype(dt), np.asarray(sat), int((w > 0).sum())
 
 
 def _has(scene: Scene, name: str) -> bool:
@@ -543,17 +546,17 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     return _Setup(residual, view, theta0, args, n_used)
 
 
-def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, res, jac, t_solve,
+def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
             solver, starts, scale_cov, rcond) -> FitResult:
     """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
-    natural values of every start, ``res`` / ``jac`` at the best one."""
+    natural values of every start, ``gram`` (J^T J) and ``rss`` at the best one."""
     view = setup.view
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
     theta = thetas[best]
     comp = view.component_names()
     bases = [s.name for s in view.specs for _ in range(s.size)]
-    unc = analyse(jac, res, comp, bases, setup.n_used, rcond=rcond,
-                  scale_by_residuals=scale_cov)
+    unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
+                       scale_by_residuals=scale_cov)
     name, msg = _result_message(int(codes[best]))
     spread = None
     if starts > 1:
@@ -566,7 +569,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, res, jac
             "n_at_best": int(np.sum(np.abs(losses - losses[best])
                                     <= 1e-6 * max(abs(float(losses[best])), 1e-30) + 1e-12)),
         }
-    loss = float(res @ res)
+    loss = float(rss)
     return FitResult(
         names=view.names,
         component_names=comp,
@@ -627,23 +630,27 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         rows += [to_unconstrained(st.view, random_natural(st.view, st.theta0, rng))
                  for _ in range(int(starts) - 1)]
         u0.append(np.stack(rows))
-    u0 = jnp.asarray(np.stack(u0), dtype)
+    u0 = jax.device_put(np.stack(u0).astype(np.dtype(dtype)))
     b = len(setups)
-    args = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0],
-                                  *[st.args for st in setups])
+    # Stacked on the host and transferred once (eager jnp.stack costs a dispatch per leaf).
+    args = jax.device_put(jax.tree_util.tree_map(
+        lambda *xs: np.stack([np.asarray(x) for x in xs]) if eqx.is_array(xs[0]) else xs[0],
+        *[st.args for st in setups]))
     t0 = time.perf_counter()
     out = jax.device_get(_solve(s0.residual, opt, u0, args, int(max_steps), jnp.asarray(True),
                                 batch_mode))
     elapsed = (time.perf_counter() - t0) / b
     thetas, codes, steps, losses, res, blocks, fitted = out
     losses_np = np.asarray(losses, dtype=np.float64)
-    res, jac = flatten_jacobian(res, blocks)
+    # Fitted scenes: sliced on the host, moved back to the device in one transfer.
+    fitted_all = jax.device_put([jax.tree_util.tree_map(lambda x, k=k: x[k], fitted)
+                                 for k in range(b)])
     out = []
     for k, st in enumerate(setups):
-        fitted_k = jax.device_put(jax.tree_util.tree_map(lambda x, k=k: x[k], fitted))
-        out.append(_finish(st, fitted_k, np.asarray(thetas[k], np.float64), codes[k],
-                           steps[k], losses_np[k], res[k], jac[k], elapsed, solver,
-                           int(starts), scale_covariance, rcond))
+        gram, rss = gram_and_rss(res, blocks, k)
+        out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
+                           steps[k], losses_np[k], gram, rss, elapsed, solver, int(starts),
+                           scale_covariance, rcond))
     return out
 
 

@@ -60,15 +60,24 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
     """
     J = np.asarray(jac, dtype=np.float64)
     r = np.asarray(residuals, dtype=np.float64)
-    p = J.shape[1]
+    return analyse_gram(J.T @ J, float(r @ r), names, bases, n_used, rcond=rcond,
+                        scale_by_residuals=scale_by_residuals)
+
+
+def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str],
+                 n_used: int, rcond: float = 1e-5,
+                 scale_by_residuals: bool = True) -> Uncertainty:
+    """:func:`analyse` from the Gram matrix ``J^T J`` ``(p, p)`` (float64) and the residual
+    sum of squares: everything needed, without the tall Jacobian."""
+    G = np.asarray(gram, dtype=np.float64)
+    p = G.shape[0]
     dof = max(n_used - p, 1)
-    s2 = float(r @ r) / dof if scale_by_residuals else 1.0
+    s2 = float(rss) / dof if scale_by_residuals else 1.0
 
     # Everything below needs only the p x p Gram matrix (in float64): its eigen-
     # decomposition gives the singular values and right singular vectors of J D^-1
     # (squared singular values are resolved to ~1e-16 relative, far below rcond**2), at a
     # fraction of the cost of an SVD of the tall n x p Jacobian.
-    G = J.T @ J
     col = np.sqrt(np.maximum(np.diag(G), 0.0))
     dead = col <= 1e-150
     col_safe = np.where(dead, 1.0, col)

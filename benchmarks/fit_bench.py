@@ -5,7 +5,7 @@
 Free set: ``materials.red.ka, kd, ks, alpha`` and ``lights.0.position`` (3 + 3 + 3 + 1 + 3
 = 13 scalars), fitted to a noise-free render of the true scene from a start 15-30 % off, in
 float32. Reported, per solver: wall time of the first ``fitting.fit`` call (compilation
-included) and the median of ``repeats`` warm calls (the whole call: input checks, solve,
+included) and the best of ``repeats`` warm calls (the whole call: input checks, solve,
 Jacobian, covariance and result), iterations, and the largest relative error of the 13
 values with respect to the truth.
 
@@ -15,7 +15,8 @@ values with respect to the truth.
   LM's time to that accuracy. The ratio is Adam's warm time over that.
 - *Batch*: ``fit_batch`` of ``batch`` targets at 64 x 64 (each rendered from its own
   random truth, within 15 % of the nominal scene), from the nominal scene; fits/s = batch /
-  wall time of one warm call (the whole call, per-item checks and covariances included).
+  wall time of the best of ``repeats`` warm calls (the whole call, per-item checks and
+  covariances included).
 - *Jacobian / forward*: jitted ``fitting._fit.Residual.value_and_jacobian`` (residuals and
   the 13-column forward-mode Jacobian) against the jitted residual alone, at the benchmark
   size; best of 30 interleaved calls each (the machine may be shared).
@@ -27,7 +28,6 @@ LM >= 10x faster than Adam to equal error; >= 50 batch fits/s; Jacobian/forward 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
@@ -83,7 +83,10 @@ def _max_rel_err(result, truth_theta) -> float:
 
 
 def _timed(fn, repeats: int):
-    """(first-call seconds, median warm seconds, last result)."""
+    """(first-call seconds, best warm seconds of ``repeats``, last result).
+
+    The best (minimum) rather than the median: the machine may be shared, and load from
+    other processes only ever adds time."""
     t0 = time.perf_counter()
     out = fn()
     cold = time.perf_counter() - t0
@@ -92,7 +95,7 @@ def _timed(fn, repeats: int):
         t0 = time.perf_counter()
         out = fn()
         warm.append(time.perf_counter() - t0)
-    return cold, statistics.median(warm), out
+    return cold, min(warm), out
 
 
 def _interleaved_min(fns, repeats: int) -> list[float]:
@@ -159,7 +162,7 @@ def batch_fits(batch: int, repeats: int, seed: int = 0) -> dict:
     targets = np.stack([np.asarray(dp.render(view.inject(base, jnp.asarray(t, jnp.float32))))
                         for t in truths])
     start = base  # the nominal scene: every truth is within 15 % of it
-    cold, warm, res = _timed(lambda: fitting.fit_batch(targets, start, FREE), 1)
+    cold, warm, res = _timed(lambda: fitting.fit_batch(targets, start, FREE), repeats)
     errs = [float(np.max(np.abs(np.concatenate([np.ravel(r.value[n]) for n in FREE]) - t)
                          / np.abs(t))) for r, t in zip(res, truths)]
     return dict(batch=batch, size=BATCH_SIZE_PX, cold_s=cold, warm_s=warm,
@@ -199,7 +202,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=128, help="image side for the solver table")
     ap.add_argument("--batch", type=int, default=64, help="number of 64x64 batch targets")
-    ap.add_argument("--repeats", type=int, default=3, help="warm repetitions (median)")
+    ap.add_argument("--repeats", type=int, default=3, help="warm repetitions (best of)")
     a = ap.parse_args(argv)
     out = run(a.size, a.batch, a.repeats)
     print(f"device: {out['device']}   float32   {a.size}x{a.size}   13 free parameters")

@@ -81,71 +81,114 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05
     raise FitError(f"solver = {name!r}: must be one of {', '.join(SOLVERS)}")
 
 
-class _GramState(eqx.Module):
-    gram: jax.Array  # J^T J at the last accepted point, (p, p)
+class _LMState(eqx.Module):
+    first_step: jax.Array
+    y_eval: jax.Array  # the trial point of the next step
+    residual: tuple  # at the accepted point
+    gram: jax.Array  # J^T J there, (p, p)
     grad: jax.Array  # J^T r there, (p,)
+    step_size: jax.Array  # trust-region size; the damping is 1 / step_size
+    aux: object
+    terminate: jax.Array
+    result: optx.RESULTS
 
 
-class GramDampedNewtonDescent(optx.AbstractDescent):
-    """optimistix's damped-Newton (Levenberg-Marquardt) descent, with ``J^T J`` and
-    ``J^T r`` formed once per accepted point instead of once per trial step.
+def _tree_sum_squares(tree):
+    return sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(tree))
 
-    The step for step size ``s`` (damping ``lambda = 1 / s``) is the solution of
-    ``(J^T J + lambda I) dy = -J^T r``, exactly what
-    ``optx.DampedNewtonDescent(lx.Normal(lx.Cholesky()))`` solves; that descent, however,
-    re-materialises the Jacobian through lineax's composed operators at every trial step
-    (rejected ones included), several large matrix products each time, where only the
-    p x p damped system changes. For a flat (1-D) ``y`` only.
+
+def _cauchy_converged(rtol, atol, norm, y, y_diff, f, f_diff):
+    """optimistix's Cauchy test: small changes in both ``y`` and the residuals."""
+    y_scale = atol + rtol * jnp.abs(y)
+    f_ok = norm(jax.tree_util.tree_map(lambda d, x: jnp.abs(d) / (atol + rtol * jnp.abs(x)),
+                                       f_diff, f)) < 1
+    return (norm(jnp.abs(y_diff) / y_scale) < 1) & f_ok
+
+
+class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+    """Levenberg-Marquardt with optimistix's classical trust region, evaluating the
+    Jacobian only at accepted points.
+
+    The iteration is that of ``optx.LevenbergMarquardt`` (damped Gauss-Newton steps
+    ``(J^T J + I / s) dy = -J^T r`` with the trust-region size ``s`` updated by the rule
+    of ``optx.ClassicalTrustRegion``: x3.5 after a very good step, x0.25 after a rejected
+    one; the same Cauchy termination test on accepted steps), run by ``optx.least_squares``.
+    What differs is the cost of a step: optimistix linearises the residual at every trial
+    point, so a rejected trial costs a full Jacobian, and re-materialises ``J^T J``
+    through lineax's composed operators at every step. Here a trial point costs one
+    residual evaluation; the Jacobian, ``J^T J`` and ``J^T r`` are formed once per
+    accepted point (inside a ``lax.cond``), and the predicted reduction
+    ``g.dy + dy^T (J^T J) dy / 2`` uses them. For a flat (1-D) ``y``.
     """
-
-    def init(self, y, f_info_struct):
-        p = y.shape[0]
-        return _GramState(jnp.zeros((p, p), y.dtype), jnp.zeros((p,), y.dtype))
-
-    def query(self, y, f_info, state):
-        del state
-        p = y.shape[0]
-        # J^T as one (p, n_j) matrix per residual part (the linearised map applied to the
-        # unit vectors), then the p x p Gram matrix and the gradient.
-        cols = jax.vmap(f_info.jac.mv)(jnp.eye(p, dtype=y.dtype))
-        parts = jax.tree_util.tree_leaves(cols)
-        res = jax.tree_util.tree_leaves(f_info.residual)
-        gram = sum(m.reshape(p, -1) @ m.reshape(p, -1).T for m in parts)
-        grad = sum(m.reshape(p, -1) @ r.reshape(-1) for m, r in zip(parts, res))
-        return _GramState(gram, grad)
-
-    def step(self, step_size, state):
-        ok = step_size > jnp.finfo(step_size.dtype).eps
-        lam = jnp.where(ok, 1.0 / jnp.where(ok, step_size, 1.0),
-                        jnp.finfo(step_size.dtype).max)
-        p = state.grad.shape[0]
-        factor = jax.scipy.linalg.cho_factor(state.gram + lam * jnp.eye(p, dtype=lam.dtype))
-        dy = -jax.scipy.linalg.cho_solve(factor, state.grad)
-        finite = jnp.all(jnp.isfinite(dy))
-        return (jnp.where(finite, dy, 0.0),
-                optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.singular))
-
-
-class LevenbergMarquardt(optx.AbstractGaussNewton):
-    """Levenberg-Marquardt: optimistix's Gauss-Newton machinery with its classical trust
-    region (the search of ``optx.LevenbergMarquardt``) and :class:`GramDampedNewtonDescent`.
-    Same iterates as ``optx.LevenbergMarquardt(linear_solver=lx.Normal(lx.Cholesky()))``
-    up to rounding; 2-3x cheaper per step at image sizes."""
 
     rtol: float
     atol: float
-    norm: Callable
-    descent: GramDampedNewtonDescent
-    search: optx.ClassicalTrustRegion
-    verbose: Callable
+    norm: Callable = optx.max_norm
+    low_cutoff: float = 0.01
+    high_cutoff: float = 0.99
+    high_constant: float = 3.5
+    low_constant: float = 0.25
 
-    def __init__(self, rtol, atol, norm=optx.max_norm):
-        self.rtol = rtol
-        self.atol = atol
-        self.norm = norm
-        self.descent = GramDampedNewtonDescent()
-        self.search = optx.ClassicalTrustRegion()
-        self.verbose = optx.LevenbergMarquardt(rtol=rtol, atol=atol).verbose
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        zeros = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: jnp.zeros(x.shape, x.dtype), t)
+        p = y.shape[0]
+        return _LMState(
+            first_step=jnp.array(True), y_eval=y, residual=zeros(f_struct),
+            gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
+            step_size=jnp.array(1.0, y.dtype), aux=zeros(aux_struct),
+            terminate=jnp.array(False), result=optx.RESULTS.successful)
+
+    def _normal_equations(self, fn, y, args):
+        """Residuals, ``J^T J`` and ``J^T r`` at ``y`` (one linearisation)."""
+        r, lin, aux = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
+        p = y.shape[0]
+        cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
+        res = jax.tree_util.tree_leaves(r)
+        gram = sum(c.reshape(p, -1) @ c.reshape(p, -1).T for c in cols)
+        grad = sum(c.reshape(p, -1) @ x.reshape(-1) for c, x in zip(cols, res))
+        return r, aux, gram, grad
+
+    def step(self, fn, y, args, options, state, tags):
+        first = state.first_step
+        r_eval, aux_eval = fn(state.y_eval, args)
+        dy = state.y_eval - y
+        predicted = state.grad @ dy + 0.5 * dy @ (state.gram @ dy)  # < 0 for descent
+        actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
+        accept = first | (actual <= self.low_cutoff * predicted)
+        good = (actual < self.high_cutoff * predicted) & (predicted < 0) & ~first
+        mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
+        step_size = (mul * state.step_size).astype(state.step_size.dtype)
+
+        def accepted():
+            r, aux, gram, grad = self._normal_equations(fn, state.y_eval, args)
+            f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r, state.residual)
+            done = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, dy, r,
+                                     f_diff)
+            return state.y_eval, r, aux, gram, grad, done
+
+        def rejected():
+            return y, state.residual, state.aux, state.gram, state.grad, jnp.array(False)
+
+        y_new, res, aux, gram, grad, done = jax.lax.cond(accept, accepted, rejected)
+        ok = step_size > jnp.finfo(step_size.dtype).eps
+        lam = jnp.where(ok, 1.0 / jnp.where(ok, step_size, 1.0),
+                        jnp.finfo(step_size.dtype).max)
+        p = y.shape[0]
+        factor = jax.scipy.linalg.cho_factor(gram + lam * jnp.eye(p, dtype=gram.dtype))
+        step = -jax.scipy.linalg.cho_solve(factor, grad)
+        finite = jnp.all(jnp.isfinite(step))
+        result = optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.singular)
+        new = _LMState(first_step=jnp.array(False), y_eval=y_new + jnp.where(finite, step, 0.0),
+                       residual=res, gram=gram, grad=grad, step_size=step_size, aux=aux,
+                       terminate=done | ~finite, result=result)
+        return y_new, new, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
 
 
 class Patient(optx.AbstractLeastSquaresSolver):
@@ -190,8 +233,10 @@ class Patient(optx.AbstractLeastSquaresSolver):
     def step(self, fn, y, args, options, state, tags):
         inner, best, improvements, since = state
         y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
-        res = jax.tree_util.tree_leaves(inner.f_info.residual)
-        loss = sum(jnp.sum(r * r) for r in res)
+        # The residuals at the current iterate (optimistix's GN family keeps them in
+        # f_info, LevenbergMarquardt above in residual).
+        loss = _tree_sum_squares(inner.f_info.residual if hasattr(inner, "f_info")
+                                 else inner.residual)
         better = loss < best
         return y, (inner, jnp.where(better, loss, best), improvements + better,
                    jnp.where(better, 0, since + 1)), aux

@@ -277,6 +277,34 @@ def test_vmapped_batch_equals_mapped_batch(noise_study):
         fitting.fit_batch(noisy[:2], start, MATERIAL, batch="lockstep", **kw)
 
 
+@pytest.mark.parametrize("y0", [(-1.2, 1.0), (3.0, -2.0), (-4.0, 10.0)])
+def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
+    # fitting's LM changes only where the Jacobian is evaluated (at accepted points) and
+    # how the predicted reduction is computed, not the iteration: on Rosenbrock's function
+    # as least squares, where trial steps are rejected, it must sit after every k steps
+    # where optx.LevenbergMarquardt (normal-equation steps, same trust region) does.
+    import lineax as lx
+    import optimistix as optx
+
+    from fitting._fit import LevenbergMarquardt
+
+    def rosenbrock(y, args):
+        return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
+
+    ref = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.Normal(lx.Cholesky()))
+    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    y0 = jnp.asarray(y0)
+    rejected = 0
+    for k in (3, 8, 20, 200):
+        a = optx.least_squares(rosenbrock, ref, y0, None, max_steps=k, throw=False)
+        b = optx.least_squares(rosenbrock, ours, y0, None, max_steps=k, throw=False)
+        rejected = int(a.state.num_steps - a.state.num_accepted_steps)
+        assert np.allclose(np.asarray(b.value), np.asarray(a.value), rtol=1e-12, atol=1e-12)
+    assert rejected >= 1  # the comparison covered rejected steps
+    # ... and both reach the minimum at (1, 1).
+    assert np.allclose(np.asarray(b.value), [1.0, 1.0], atol=1e-6)
+
+
 # ----------------------------------------------------------------------------- identifiability
 
 

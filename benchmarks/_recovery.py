@@ -130,6 +130,9 @@ class Runner:
         dtype = problems.base.camera.eye.dtype
         self.solver = fitting.make_solver(solver, *_default_tols(dtype), learning_rate)
         self.u0 = jnp.asarray(to_unconstrained(problems.view, problems.theta0), dtype)
+        self.batch_mode = resolve_batch_mode(
+            "auto", minimiser=isinstance(self.solver, optx.AbstractMinimiser),
+            items=int(self.u0.shape[0]))
 
     def solve(self, batch, cap: int | None = None, repeats: int = 1) -> dict:
         """Solve every problem of ``batch`` (:meth:`Problems.batch`) in at most ``cap``
@@ -141,7 +144,7 @@ class Runner:
             t0 = time.perf_counter()
             u, steps, conv = _solve(residual, capped(self.solver, cap), self.u0, args,
                                     self.max_steps, jnp.asarray(True),
-                                    resolve_batch_mode("auto"))
+                                    self.batch_mode)
             jax.block_until_ready(u)
             walls.append(time.perf_counter() - t0)
         theta = np.asarray(to_natural(self.problems.view, u), np.float64)

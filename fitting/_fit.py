@@ -36,20 +36,26 @@ NOISE_MODELS = ("gaussian", "poisson", "none")
 SPACES = ("linear", "srgb")
 # How a batch of items (and the starts of one item) are solved inside the one compiled
 # program: "vmap" solves them in lock step (each while-loop step advances every item, until
-# the slowest has converged); "map" solves them one after another with lax.map. On CPU
-# "map" is 2-3x faster: vmap gains no arithmetic there, its steps run until the slowest
-# item is done, and its batched small matmuls are slower per item. "auto" picks "map" on
-# CPU and "vmap" on accelerators.
+# the slowest has converged); "map" solves them one after another with lax.map. "auto"
+# picks "vmap" on accelerators. On CPU, where vmap gains no arithmetic, it picks "map" for
+# the Gauss-Newton family (few, expensive steps: 2-3x faster than vmap, whose steps run
+# until the slowest item is done) and for a single item (vmap over one item made Adam and
+# BFGS 2-3x slower), and "vmap" for the minimisers (BFGS, Adam) over several items: their
+# hundreds of cheap steps are dominated by per-step overhead, which lock step shares (at
+# 24^2, 8 Adam fits: 16 ms/fit vmapped against 108 ms/fit mapped).
 BATCH_MODES = ("auto", "vmap", "map")
 
 
-def resolve_batch_mode(batch: str) -> str:
-    """"vmap" or "map" for a :data:`BATCH_MODES` value on the default backend."""
+def resolve_batch_mode(batch: str, *, minimiser: bool = False, items: int = 1) -> str:
+    """"vmap" or "map" for a :data:`BATCH_MODES` value on the default backend, for
+    ``items`` solves (batch items x starts) with a minimiser (BFGS, Adam) or not."""
     if batch not in BATCH_MODES:
         raise FitError(f"batch = {batch!r}: must be one of {', '.join(BATCH_MODES)}")
     if batch != "auto":
         return batch
-    return "map" if jax.default_backend() == "cpu" else "vmap"
+    if jax.default_backend() != "cpu":
+        return "vmap"
+    return "vmap" if minimiser and items > 1 else "map"
 
 
 STALL_PATIENCE = 5
@@ -647,7 +653,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
          clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3,
          batch="auto") -> list[FitResult]:
     """Shared driver: ``targets_b[k]`` and ``scenes_b[k]`` are the images of batch item k."""
-    batch_mode = resolve_batch_mode(batch)
+    batch_mode = resolve_batch_mode(batch, minimiser=solver in ("bfgs", "adam"),
+                                    items=len(targets_b) * int(starts))
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
     if int(starts) < 1:

@@ -182,12 +182,13 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                         jnp.finfo(step_size.dtype).max)
         p = y.shape[0]
         factor = jax.scipy.linalg.cho_factor(gram + lam * jnp.eye(p, dtype=gram.dtype))
+        # A (near-)singular damped system (an unidentifiable free set with little damping)
+        # gives a non-finite step: its trial residuals are non-finite, the step is
+        # rejected and the damping grows, as in optimistix's LM.
         step = -jax.scipy.linalg.cho_solve(factor, grad)
-        finite = jnp.all(jnp.isfinite(step))
-        result = optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.singular)
-        new = _LMState(first_step=jnp.array(False), y_eval=y_new + jnp.where(finite, step, 0.0),
-                       residual=res, gram=gram, grad=grad, step_size=step_size, aux=aux,
-                       terminate=done | ~finite, result=result)
+        new = _LMState(first_step=jnp.array(False), y_eval=y_new + step, residual=res,
+                       gram=gram, grad=grad, step_size=step_size, aux=aux, terminate=done,
+                       result=optx.RESULTS.successful)
         return y_new, new, aux
 
     def terminate(self, fn, y, args, options, state, tags):

@@ -315,6 +315,8 @@ def test_ambient_reflectance_and_light_ambient_are_degenerate(scene_a):
                                 "options.global_ambient": [0.0] * 3})
     names = ["materials.red.ka", "lights.0.ambient"]
     res = fitting.fit(render(s), perturbed(s, names, seed=4), names)
+    # The solve itself still ends well (the damping handles the singular J^T J) ...
+    assert res.success and res.rms < 1e-8
     assert not res.identifiable
     joined = " ".join(res.warnings)
     assert "materials.red.ka" in joined and "lights.0.ambient" in joined

@@ -96,7 +96,6 @@ class _LMState(eqx.Module):
     step_size: jax.Array  # trust-region size; the damping is 1 / step_size
     aux: object
     terminate: jax.Array
-    result: optx.RESULTS
 
 
 def _tree_sum_squares(tree):
@@ -143,17 +142,17 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             first_step=jnp.array(True), y_eval=y, residual=zeros(f_struct),
             gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
             step_size=jnp.array(1.0, y.dtype), aux=zeros(aux_struct),
-            terminate=jnp.array(False), result=optx.RESULTS.successful)
+            terminate=jnp.array(False))
 
-    def _normal_equations(self, fn, y, args):
-        """Residuals, ``J^T J`` and ``J^T r`` at ``y`` (one linearisation)."""
-        r, lin, aux = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
+    def _normal_equations(self, fn, y, args, r):
+        """``J^T J`` and ``J^T r`` at ``y``, whose residuals are ``r``."""
+        _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         p = y.shape[0]
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
         res = jax.tree_util.tree_leaves(r)
         gram = sum(c.reshape(p, -1) @ c.reshape(p, -1).T for c in cols)
         grad = sum(c.reshape(p, -1) @ x.reshape(-1) for c, x in zip(cols, res))
-        return r, aux, gram, grad
+        return gram, grad
 
     def step(self, fn, y, args, options, state, tags):
         first = state.first_step
@@ -167,11 +166,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         step_size = (mul * state.step_size).astype(state.step_size.dtype)
 
         def accepted():
-            r, aux, gram, grad = self._normal_equations(fn, state.y_eval, args)
-            f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r, state.residual)
-            done = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, dy, r,
-                                     f_diff)
-            return state.y_eval, r, aux, gram, grad, done
+            gram, grad = self._normal_equations(fn, state.y_eval, args, r_eval)
+            f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
+            done = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, dy,
+                                     r_eval, f_diff)
+            return state.y_eval, r_eval, aux_eval, gram, grad, done
 
         def rejected():
             return y, state.residual, state.aux, state.gram, state.grad, jnp.array(False)
@@ -187,12 +186,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # rejected and the damping grows, as in optimistix's LM.
         step = -jax.scipy.linalg.cho_solve(factor, grad)
         new = _LMState(first_step=jnp.array(False), y_eval=y_new + step, residual=res,
-                       gram=gram, grad=grad, step_size=step_size, aux=aux, terminate=done,
-                       result=optx.RESULTS.successful)
+                       gram=gram, grad=grad, step_size=step_size, aux=aux, terminate=done)
         return y_new, new, aux
 
     def terminate(self, fn, y, args, options, state, tags):
-        return state.terminate, state.result
+        return state.terminate, optx.RESULTS.successful
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
 import fitting
+from diffphong._compile import jit
 from fitting._bounds import to_unconstrained
 from fitting._fit import Residual
 
@@ -54,17 +54,17 @@ def _residual(specs, scene, target):
     return res, u, args
 
 
-@eqx.filter_jit
+@jit
 def _forward(res, u, args):
     return res(u, args)
 
 
-@eqx.filter_jit
+@jit
 def _jacobian(res, u, args):
     return res.value_and_jacobian(u, args)
 
 
-@eqx.filter_jit
+@jit
 def _value_and_grad(res, u, args):
     return jax.value_and_grad(lambda v: 0.5 * sum(jnp.sum(r**2) for r in res(v, args)))(u)
 

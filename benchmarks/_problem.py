@@ -20,6 +20,7 @@ import numpy as np
 
 import diffphong as dp
 import fitting
+from diffphong._compile import jit
 from diffphong._demo import FREE
 
 #: The free parameters (SPEC section 8 names), the demo's.
@@ -118,7 +119,7 @@ def render_jacobian(scene: dp.Scene, free) -> tuple[np.ndarray, list[str]]:
     respect to the free parameters in natural units, at ``scene``; and component names."""
     view = fitting.ParamView(fitting.resolve(scene, list(free)))
     theta = view.extract(scene)
-    jac = jax.jit(jax.jacfwd(lambda t: dp.render(view.inject(scene, t)).ravel()))(theta)
+    jac = jit(jax.jacfwd(lambda t: dp.render(view.inject(scene, t)).ravel()))(theta)
     return np.asarray(jac, np.float64), view.component_names()
 
 

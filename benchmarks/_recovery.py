@@ -15,8 +15,6 @@ time-to-accuracy curve (``cap`` = 1, 2, 4, ... steps, each a fresh solve from th
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -26,64 +24,21 @@ import optimistix as optx
 
 import diffphong as dp
 import fitting
+from diffphong._compile import jit
 from fitting._bounds import to_natural, to_unconstrained
-from fitting._fit import _default_tols, _FusedJacobian, _setup, resolve_batch_mode
+from fitting._fit import _default_tols, _setup, least_squares, resolve_batch_mode, step_capped
 
 from . import _problem as P
 
 
-def _capped(base):
-    class Capped(base):
-        """``inner``, stopping also once it has taken ``cap`` steps."""
-
-        inner: Any
-        cap: jax.Array
-        rtol: float
-        atol: float
-        norm: Callable
-
-        def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-            state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
-            return state, jnp.array(0)
-
-        def step(self, fn, y, args, options, state, tags):
-            inner, k = state
-            y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
-            return y, (inner, k + 1), aux
-
-        def terminate(self, fn, y, args, options, state, tags):
-            done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
-            return done | (state[1] >= self.cap), result
-
-        def postprocess(self, fn, y, aux, args, options, state, tags, result):
-            done, _ = self.inner.terminate(fn, y, args, options, state[0], tags)
-            y, aux, stats = self.inner.postprocess(fn, y, aux, args, options, state[0], tags,
-                                                   result)
-            return y, aux, {**stats, "converged": done & (result == optx.RESULTS.successful)}
-
-    Capped.__name__ = Capped.__qualname__ = f"Capped{base.__name__.removeprefix('Abstract')}"
-    return Capped
-
-
-_CappedLeastSquares = _capped(optx.AbstractLeastSquaresSolver)
-_CappedMinimiser = _capped(optx.AbstractMinimiser)
-
-
-def capped(solver, cap: int):
-    cls = _CappedMinimiser if isinstance(solver, optx.AbstractMinimiser) else _CappedLeastSquares
-    return cls(solver, jnp.asarray(cap), solver.rtol, solver.atol, solver.norm)
-
-
-@eqx.filter_jit
+@jit
 def _solve(residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
     """``u0`` ``(B, p)``, ``args`` batched: fitted ``u``, steps, converged flags.
     ``gate``: ``jnp.asarray(True)`` (see ``fitting._fit._FusedJacobian``)."""
-    minimiser = isinstance(solver.inner, optx.AbstractMinimiser)
-    fn = residual if minimiser else _FusedJacobian(residual, gate)
 
     def one(u, a):
-        sol = optx.least_squares(fn, solver, u, a, max_steps=max_steps, throw=False)
-        return sol.value, sol.stats["num_steps"], sol.stats["converged"]
+        sol = least_squares(residual, solver, u, a, max_steps, gate)
+        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
     if batch_mode == "vmap":
         return jax.vmap(one)(u0, args)
@@ -142,7 +97,7 @@ class Runner:
         walls = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            u, steps, conv = _solve(residual, capped(self.solver, cap), self.u0, args,
+            u, steps, conv = _solve(residual, step_capped(self.solver, cap), self.u0, args,
                                     self.max_steps, jnp.asarray(True),
                                     self.batch_mode)
             jax.block_until_ready(u)

@@ -9,10 +9,12 @@ included) and the best of ``repeats`` warm calls (the whole call: input checks, 
 Jacobian, covariance and result), iterations, and the largest relative error of the 13
 values with respect to the truth.
 
-- *LM vs Adam at equal error*: Adam's error after its default run is the target ``E``;
-  LM is re-run with tightening tolerances from 0.1 (passed as arrays, so one compiled
-  program serves them all) and the warm time of the loosest run whose error is <= ``E`` is
-  LM's time to that accuracy. The ratio is Adam's warm time over that.
+- *LM vs Adam at equal error* (time to accuracy): Adam's error after its default run is
+  the target ``E``. Each solver's time to ``E`` is the best warm time of the whole
+  ``fitting.fit`` call with the fewest ``max_steps`` after which its error is <= ``E``
+  (LM: 1, 2, 3, ... steps; Adam: 25, 50, 75, 90 and 100 % of its default run's steps). A
+  step limit is a traced value, so the sweep reuses one compiled program per solver. The
+  ratio is Adam's time over LM's.
 - *Batch*: ``fit_batch`` of ``batch`` targets at 64 x 64 (each rendered from its own
   random truth, within 15 % of the nominal scene), from the nominal scene; fits/s = batch /
   wall time of the best of ``repeats`` warm calls (the whole call, per-item checks and
@@ -36,6 +38,7 @@ import numpy as np
 
 import diffphong as dp
 import fitting
+from diffphong._compile import jit
 from fitting._bounds import to_unconstrained
 from fitting._fit import _setup
 
@@ -128,29 +131,34 @@ def solver_table(size: int, repeats: int) -> tuple[list[dict], dict]:
     return rows, dict(truth=truth, start=start, target=target, theta=theta)
 
 
+def _first_to_error(ctx: dict, solver: str, caps, goal: float, repeats: int):
+    """The fewest steps from ``caps`` after which ``solver`` is within ``goal`` of the
+    truth: that fit's best warm time, steps and error (``None`` if no cap reaches it)."""
+    for cap in caps:
+        _, warm, res = _timed(lambda cap=cap: fitting.fit(
+            ctx["target"], ctx["start"], FREE, solver=solver, max_steps=int(cap)), repeats)
+        err = _max_rel_err(res, ctx["theta"])
+        if err <= goal:
+            return dict(max_steps=int(cap), warm_s=warm, iterations=res.iterations,
+                        max_rel_err=err)
+    return None
+
+
 def lm_vs_adam(rows: list[dict], ctx: dict, repeats: int) -> dict:
     adam = next(r for r in rows if r["solver"] == "adam")
     lm = next(r for r in rows if r["solver"] == "lm")
     goal = adam["max_rel_err"]
-    chosen = None
-    sweep = []
-    for tol in (1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6):
-        kw = dict(solver="lm", rtol=jnp.asarray(tol, jnp.float32),
-                  atol=jnp.asarray(tol * 1e-2, jnp.float32))
-        _, warm, res = _timed(lambda kw=kw: fitting.fit(ctx["target"], ctx["start"], FREE,
-                                                        **kw), repeats)
-        err = _max_rel_err(res, ctx["theta"])
-        sweep.append(dict(rtol=tol, warm_s=warm, iterations=res.iterations, max_rel_err=err))
-        if err <= goal:
-            chosen = sweep[-1]
-            break
-    if chosen is None:  # Adam beat every LM tolerance tried: compare with the default run
-        chosen = dict(rtol=None, warm_s=lm["warm_s"], iterations=lm["iterations"],
-                      max_rel_err=lm["max_rel_err"])
-    return dict(adam_err=goal, adam_warm_s=adam["warm_s"], adam_iterations=adam["iterations"],
-                lm_rtol=chosen["rtol"], lm_err=chosen["max_rel_err"],
-                lm_iterations=chosen["iterations"], lm_warm_s=chosen["warm_s"],
-                ratio=adam["warm_s"] / chosen["warm_s"], sweep=sweep)
+    repeats = max(repeats, 5)
+    n = adam["iterations"]
+    a = _first_to_error(ctx, "adam", sorted({max(1, round(f * n)) for f in
+                                             (0.25, 0.5, 0.75, 0.9, 1.0)}), goal, repeats)
+    a = a or dict(max_steps=n, warm_s=adam["warm_s"], iterations=n, max_rel_err=goal)
+    b = _first_to_error(ctx, "lm", range(1, lm["iterations"] + 1), goal, repeats)
+    b = b or dict(max_steps=lm["iterations"], warm_s=lm["warm_s"],
+                  iterations=lm["iterations"], max_rel_err=lm["max_rel_err"])
+    return dict(adam_err=goal, adam_warm_s=a["warm_s"], adam_iterations=a["iterations"],
+                lm_err=b["max_rel_err"], lm_iterations=b["iterations"], lm_warm_s=b["warm_s"],
+                ratio=a["warm_s"] / b["warm_s"])
 
 
 def batch_fits(batch: int, repeats: int, seed: int = 0) -> dict:
@@ -179,8 +187,8 @@ def jacobian_ratio(size: int, repeats: int) -> dict:
                 nan_policy="error", poisson_floor=1e-3)
     u = jnp.asarray(to_unconstrained(st.view, st.theta0 * START_FACTORS), jnp.float32)
     residual, args = st.residual, st.args
-    fwd = jax.jit(lambda u_, a: residual(u_, a))
-    jac = jax.jit(lambda u_, a: residual.value_and_jacobian(u_, a))
+    fwd = jit(lambda u_, a: residual(u_, a))
+    jac = jit(lambda u_, a: residual.value_and_jacobian(u_, a))
     t_fwd, t_jac = _interleaved_min([lambda: fwd(u, args), lambda: jac(u, args)],
                                     max(10 * repeats, 20))
     return dict(size=size, params=int(u.shape[0]), fwd_ms=1e3 * t_fwd, jac_ms=1e3 * t_jac,
@@ -217,7 +225,7 @@ def main(argv=None) -> dict:
     c = out["lm_vs_adam"]
     print(f"LM vs Adam at equal error: Adam {c['adam_warm_s']:.3f} s ({c['adam_iterations']} "
           f"steps) to error {c['adam_err']:.2e}; LM {c['lm_warm_s']:.3f} s "
-          f"({c['lm_iterations']} steps, rtol {c['lm_rtol']}) to {c['lm_err']:.2e}; "
+          f"({c['lm_iterations']} steps) to {c['lm_err']:.2e}; "
           f"ratio {c['ratio']:.1f}x (target >= {TARGETS['lm_vs_adam']:g}x): "
           f"{_verdict(c['ratio'] >= TARGETS['lm_vs_adam'])}")
     b = out["batch"]

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
+from diffphong._compile import jit
 
 # ----------------------------------------------------------------------------- the scene
 
@@ -176,7 +177,7 @@ def _best_ms(fns, repeats: int, inner=(1, 5, 5)) -> list[float]:
     return [1e3 * b for b in best]
 
 
-@eqx.filter_jit
+@jit
 @eqx.filter_value_and_grad
 def _mean_image(scene):
     return jnp.mean(dp.render(scene))

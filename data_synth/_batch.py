@@ -10,11 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from diffphong._compile import jit
 from diffphong._render import render
 from diffphong._scene import Scene
 
 #: ``render`` over a leading batch axis of every leaf of a stacked scene (jit-compiled).
-render_stacked = eqx.filter_jit(eqx.filter_vmap(render))
+render_stacked = jit(eqx.filter_vmap(render))
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> Scene:

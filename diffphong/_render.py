@@ -7,6 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import primary_rays
+from ._compile import jit
 from ._geometry import _public, _split, nearest_hit
 from ._safe import V3, where3
 from ._scene import Scene
@@ -97,7 +98,7 @@ def _render(scene: Scene, aux: bool):
     return RenderOutput(image=image, depth=depth, normal=normal, object_id=oid, hit=mask)
 
 
-@eqx.filter_jit
+@jit
 def render(scene: Scene) -> Float[Array, "h w 3"]:
     """Render ``scene`` to a linear RGB image of shape ``(height, width, 3)`` (jit-compiled).
 
@@ -106,7 +107,7 @@ def render(scene: Scene) -> Float[Array, "h w 3"]:
     return _render(scene, aux=False)
 
 
-@eqx.filter_jit
+@jit
 def render_aux(scene: Scene) -> RenderOutput:
     """Like :func:`render`, plus depth, normal, object id and hit-mask buffers."""
     return _render(scene, aux=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -24,6 +25,7 @@ import optimistix as optx
 import diffphong as dp
 from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
+from diffphong._compile import jit
 
 from ._bounds import _forward as bound_forward
 from ._bounds import check_initial, random_natural, to_natural, to_unconstrained
@@ -144,15 +146,25 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             step_size=jnp.array(1.0, y.dtype), aux=zeros(aux_struct),
             terminate=jnp.array(False))
 
-    def _normal_equations(self, fn, y, args, r):
-        """``J^T J`` and ``J^T r`` at ``y``, whose residuals are ``r``."""
-        _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
+    def _normal_equations(self, fn, y, args, options, r):
+        """``J^T J`` and ``J^T r`` at ``y``, whose residuals are ``r``.
+
+        With ``options["jacobian"]`` (a :class:`_FusedJacobian` of the residual) the
+        Jacobian blocks are taken from it directly; otherwise the columns come from
+        ``jax.linearize`` applied to the identity (for a fused residual that is the same
+        Jacobian, copied once more through an identity matmul).
+        """
+        jac = (options or {}).get("jacobian")
+        if jac is not None:
+            res = jax.tree_util.tree_leaves(r)
+            _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
+            cols = [jnp.concatenate([blk[j] for blk in blocks], axis=0)
+                    for j in range(len(res))]
+            return _gram_grad(cols, res, y.shape[0])
         p = y.shape[0]
+        _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
-        res = jax.tree_util.tree_leaves(r)
-        gram = sum(c.reshape(p, -1) @ c.reshape(p, -1).T for c in cols)
-        grad = sum(c.reshape(p, -1) @ x.reshape(-1) for c, x in zip(cols, res))
-        return gram, grad
+        return _gram_grad(cols, jax.tree_util.tree_leaves(r), p)
 
     def step(self, fn, y, args, options, state, tags):
         first = state.first_step
@@ -166,7 +178,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         step_size = (mul * state.step_size).astype(state.step_size.dtype)
 
         def accepted():
-            gram, grad = self._normal_equations(fn, state.y_eval, args, r_eval)
+            gram, grad = self._normal_equations(fn, state.y_eval, args, options, r_eval)
             f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
             done = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, dy,
                                      r_eval, f_diff)
@@ -194,6 +206,14 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
+
+
+def _gram_grad(cols, res, p):
+    """``J^T J`` and ``J^T r`` from the Jacobian's rows ``cols[j]`` ``(p, n_j)`` of each
+    residual part ``res[j]``."""
+    gram = sum(c.reshape(p, -1) @ c.reshape(p, -1).T for c in cols)
+    grad = sum(c.reshape(p, -1) @ x.reshape(-1) for c, x in zip(cols, res))
+    return gram, grad
 
 
 class Patient(optx.AbstractLeastSquaresSolver):
@@ -253,6 +273,65 @@ class Patient(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+
+def _step_capped(base):
+    class StepCapped(base):
+        """``inner``, stopping also after ``cap`` steps (a traced value: a new cap reuses
+        the compiled solve) with status ``nonlinear_max_steps_reached``."""
+
+        inner: Any
+        cap: jax.Array
+
+        @property
+        def rtol(self):
+            return self.inner.rtol
+
+        @property
+        def atol(self):
+            return self.inner.atol
+
+        @property
+        def norm(self):
+            return self.inner.norm
+
+        def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+            state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+            return state, jnp.array(0)
+
+        def step(self, fn, y, args, options, state, tags):
+            inner, k = state
+            y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
+            return y, (inner, k + 1), aux
+
+        def terminate(self, fn, y, args, options, state, tags):
+            done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
+            capped = (state[1] >= self.cap) & ~done
+            result = optx.RESULTS.where(capped & (result == optx.RESULTS.successful),
+                                        optx.RESULTS.nonlinear_max_steps_reached, result)
+            return done | capped, result
+
+        def postprocess(self, fn, y, aux, args, options, state, tags, result):
+            return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+    StepCapped.__name__ = StepCapped.__qualname__ = (
+        f"StepCapped{base.__name__.removeprefix('Abstract')}")
+    return StepCapped
+
+
+_CappedLeastSquares = _step_capped(optx.AbstractLeastSquaresSolver)
+_CappedMinimiser = _step_capped(optx.AbstractMinimiser)
+
+
+def step_capped(solver, cap):
+    """``solver`` limited to ``cap`` steps, where ``cap`` is an array (traced)."""
+    cls = _CappedMinimiser if isinstance(solver, optx.AbstractMinimiser) else _CappedLeastSquares
+    return cls(solver, jnp.asarray(cap))
+
+
+def default_max_steps(solver: str) -> int:
+    """The step limit of :func:`fit` when none is given (also the compiled loop bound)."""
+    return 5000 if solver == "adam" else 256
 
 
 class Residual(eqx.Module):
@@ -395,6 +474,17 @@ def _fused_jvp(primals, tangents):
                     for j in range(len(r)))
 
 
+def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
+    """``optx.least_squares`` of ``residual`` from ``u0``, with the fused Jacobian for the
+    Gauss-Newton family (handed to :class:`LevenbergMarquardt` through ``options``)."""
+    if isinstance(solver, optx.AbstractMinimiser):
+        return optx.least_squares(residual, solver, u0, args, max_steps=max_steps,
+                                  throw=False)
+    fn = _FusedJacobian(residual, gate)
+    return optx.least_squares(fn, solver, u0, args, options={"jacobian": fn},
+                              max_steps=max_steps, throw=False)
+
+
 def gram_and_rss(r, blocks, k: int) -> tuple[np.ndarray, float]:
     """``J^T J`` ``(p, p)`` and ``r^T r`` in float64 for batch item ``k`` of host arrays
     from :meth:`Residual.value_and_jacobian` with a leading batch axis."""
@@ -407,22 +497,20 @@ def gram_and_rss(r, blocks, k: int) -> tuple[np.ndarray, float]:
     return np.asarray(gram), rss
 
 
-@eqx.filter_jit
+@jit
 def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
     """Solve from every start in ``u0`` ``(B, N, p)`` for every batch element of ``args``,
     and evaluate each element at its best start, all in one compiled call.
 
-    Returns, with leading axis B: natural values ``(B, N, p)``, result codes, step counts
-    and losses ``(B, N)``; then at the best start: residuals and Jacobian blocks w.r.t.
-    the natural values (as :meth:`Residual.value_and_jacobian`) and the fitted scenes.
+    Returns ``(numbers, scenes)``. ``numbers``, with leading axis B: natural values
+    ``(B, N, p)``, result codes, step counts and losses ``(B, N)``; then at the best start:
+    residuals and Jacobian blocks w.r.t. the natural values (as
+    :meth:`Residual.value_and_jacobian`). ``scenes``: the B fitted scenes.
     ``gate``: ``jnp.asarray(True)``, passed in so that it is traced (see _FusedJacobian).
     """
 
-    fn = (residual if isinstance(solver, optx.AbstractMinimiser)
-          else _FusedJacobian(residual, gate))
-
     def one(u0_, args_):
-        sol = optx.least_squares(fn, solver, u0_, args_, max_steps=max_steps, throw=False)
+        sol = least_squares(residual, solver, u0_, args_, max_steps, gate)
         loss = sum(jnp.sum(r * r) for r in residual(sol.value, args_))
         return (to_natural(residual.view, sol.value), sol.result._value,
                 sol.stats["num_steps"], loss)
@@ -438,8 +526,14 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
         return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
 
     if batch_mode == "vmap":
-        return jax.vmap(item)(u0, args)
-    return jax.lax.map(lambda x: item(*x), (u0, args))
+        out = jax.vmap(item)(u0, args)
+    else:
+        out = jax.lax.map(lambda x: item(*x), (u0, args))
+    # The fitted scenes one by one, sliced here rather than on the host, so that they stay
+    # on the device and the host fetches only the numbers it needs.
+    fitted = tuple(jax.tree_util.tree_map(lambda x, k=k: x[k], out[-1])
+                   for k in range(u0.shape[0]))
+    return out[:-1], fitted
 
 
 def _result_message(code: int) -> tuple[str, str]:
@@ -671,9 +765,16 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     d_rtol, d_atol = _default_tols(dtype)
     rtol = d_rtol if rtol is None else rtol
     atol = d_atol if atol is None else atol
+    bound = default_max_steps(solver)
     if max_steps is None:
-        max_steps = 5000 if solver == "adam" else 256
-    opt = make_solver(solver, rtol, atol, learning_rate)
+        max_steps = bound
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) \
+            or max_steps < 1:
+        raise FitError(f"max_steps = {max_steps!r}: must be an integer >= 1")
+    # The solve's loop bound is static (a new bound compiles a new program); the limit
+    # itself is traced, so that any max_steps up to the default reuses one program.
+    bound = max(bound, int(max_steps))
+    opt = step_capped(make_solver(solver, rtol, atol, learning_rate), int(max_steps))
     rng = np.random.default_rng(seed)
     u0 = []
     for st in setups:
@@ -688,14 +789,11 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         lambda *xs: np.stack([np.asarray(x) for x in xs]) if eqx.is_array(xs[0]) else xs[0],
         *[st.args for st in setups]))
     t0 = time.perf_counter()
-    out = jax.device_get(_solve(s0.residual, opt, u0, args, int(max_steps), jnp.asarray(True),
-                                batch_mode))
+    numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, jnp.asarray(True),
+                                 batch_mode)
+    thetas, codes, steps, losses, res, blocks = jax.device_get(numbers)
     elapsed = (time.perf_counter() - t0) / b
-    thetas, codes, steps, losses, res, blocks, fitted = out
     losses_np = np.asarray(losses, dtype=np.float64)
-    # Fitted scenes: sliced on the host, moved back to the device in one transfer.
-    fitted_all = jax.device_put([jax.tree_util.tree_map(lambda x, k=k: x[k], fitted)
-                                 for k in range(b)])
     out = []
     for k, st in enumerate(setups):
         gram, rss = gram_and_rss(res, blocks, k)

@@ -305,6 +305,48 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     assert np.allclose(np.asarray(b.value), [1.0, 1.0], atol=1e-6)
 
 
+def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
+    # fitting.least_squares hands LM the fused Jacobian through options; optimistix's own
+    # path linearises the plain residual (JAX's forward mode). Same iterates (float64).
+    import jax
+    import optimistix as optx
+
+    from fitting._bounds import to_unconstrained
+    from fitting._fit import LevenbergMarquardt, _setup, least_squares
+
+    st = _setup([target_a], [perturbed(scene_a, MATERIAL)], MATERIAL, mask=None,
+                weights=None, noise="gaussian", sigma=None, saturation_aware=False, clip=1.0,
+                space="linear", nan_policy="error", poisson_floor=1e-3)
+    u0 = jnp.asarray(to_unconstrained(st.view, st.theta0), scene_a.camera.eye.dtype)
+    lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+    for k in (2, 5):  # (LM's first step only evaluates the start)
+        fused = jax.jit(lambda u, a, k=k: least_squares(st.residual, lm, u, a, k,
+                                                        jnp.asarray(True)).value)(u0, st.args)
+        plain = optx.least_squares(st.residual, lm, u0, st.args, max_steps=k, throw=False)
+        assert np.allclose(np.asarray(fused), np.asarray(plain.value), rtol=1e-9, atol=1e-10)
+        assert not np.allclose(np.asarray(fused), np.asarray(u0), rtol=1e-3)  # it moved
+
+
+def test_max_steps_caps_the_solve_and_reuses_the_compiled_program(scene_a, target_a):
+    import jax
+
+    start = perturbed(scene_a, MATERIAL)
+    full = fitting.fit(target_a, start, MATERIAL)
+    assert full.success and full.iterations > 3
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, *a, **k: compiles.append(name)
+        if name == "/jax/core/compile/backend_compile_duration" else None)
+    for cap in (3, 2):
+        res = fitting.fit(target_a, start, MATERIAL, max_steps=cap)
+        assert res.iterations == cap and res.status == "nonlinear_max_steps_reached"
+        assert not res.success and res.loss > full.loss
+    assert compiles == []  # the step limit is traced: no new program for a new cap
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(FitError, match=f"max_steps = {bad!r}: must be an integer >= 1"):
+            fitting.fit(target_a, start, MATERIAL, max_steps=bad)
+
+
 # ----------------------------------------------------------------------------- identifiability
 
 

@@ -531,6 +531,20 @@ def test_jit_matches_nojit(example_scene):
     )
 
 
+def test_render_inside_a_users_jit_vmap_and_grad(example_scene):
+    # render compiles with its own compiler options at top level; inside another trace it
+    # must be a plain jitted function (JAX refuses compiler options on a nested jit).
+    ref = np.asarray(dp.render(example_scene))
+    inner = jax.jit(lambda s: 2.0 * dp.render(s))(example_scene)
+    np.testing.assert_allclose(inner, 2.0 * ref, rtol=1e-12, atol=1e-14)
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), example_scene)
+    both = jax.vmap(dp.render)(stacked)
+    np.testing.assert_allclose(both[1], ref, rtol=1e-12, atol=1e-14)
+    g = jax.jit(jax.grad(lambda kd: jnp.sum(dp.render(
+        eqx.tree_at(lambda s: s.materials.kd, example_scene, kd)))))(example_scene.materials.kd)
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
 def test_float32_matches_float64(example_scene):
     img64 = np.asarray(dp.render(example_scene))
     img32 = dp.render(example_scene.astype(jnp.float32))

@@ -1,0 +1,40 @@
+"""``jit``: ``equinox.filter_jit`` with the compiler options every entry point uses.
+
+``xla_cpu_prefer_vector_width = 512`` lets XLA:CPU emit 512-bit vector code on CPUs with
+AVX-512 (its default is 256 bits); the renderer's elementwise loops run ~1.3-1.5x faster
+(``benchmarks/render_bench.py``). Other CPUs and other backends ignore the option. It is
+set per compiled function, not through ``XLA_FLAGS``, so importing the package changes no
+global configuration.
+
+JAX accepts compiler options only on a top-level ``jit``, so a function decorated here
+compiles with them when called with concrete arrays, and is a plain ``filter_jit`` when
+called inside another trace (a user's ``jit``, ``vmap`` or ``grad``), where its body is
+inlined into the caller's program: that program decides the options.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+
+COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def _traced(tree) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def jit(fun=None, **kwargs):
+    """``eqx.filter_jit(fun, **kwargs)``, with :data:`COMPILER_OPTIONS` at top level."""
+    if fun is None:
+        return lambda f: jit(f, **kwargs)
+    plain = eqx.filter_jit(fun, **kwargs)
+    tuned = eqx.filter_jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kw):
+        return (plain if _traced((args, kw)) else tuned)(*args, **kw)
+
+    return call

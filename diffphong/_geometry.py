@@ -22,24 +22,29 @@ T_EPSILON = 1e-4
 DISC_EPSILON = 1e-12
 
 
-def sphere_t(o: V3, d: V3, center, radius):
+def sphere_t(o: V3, d: V3, center, radius, unit: bool = False):
     """Distance to the nearest hit with ``t > T_EPSILON`` of one sphere, ``inf`` if none.
 
     Solves ``a t^2 + 2 b t + c = 0`` with the cancellation-free
     ``q = -(b + sign(b) sqrt(disc))``, ``t0 = q / a``, ``t1 = c / q``, and the discriminant
     written as ``a (r^2 - |oc - (b/a) d|^2)`` (Ray Tracing Gems, ch. 7), which keeps float32
-    renders within ~1e-6 of float64.
+    renders within ~1e-6 of float64. ``unit``: the directions are unit vectors (``a =
+    1``, two divisions fewer: the renderer's primary rays).
     """
     oc = o - V3.of(center)
-    a = dot(d, d)
     b = dot(d, oc)
     c = dot(oc, oc) - radius * radius
-    perp = oc - d * safe_div(b, a)
-    disc = a * (radius * radius - dot(perp, perp))
+    if unit:
+        perp = oc - d * b
+        disc = radius * radius - dot(perp, perp)
+    else:
+        a = dot(d, d)
+        perp = oc - d * safe_div(b, a)
+        disc = a * (radius * radius - dot(perp, perp))
     ok = disc > DISC_EPSILON
     root = jnp.sqrt(jnp.where(ok, disc, 1.0))
     q = -(b + jnp.where(b >= 0, 1.0, -1.0) * root)
-    t0 = safe_div(q, a)
+    t0 = q if unit else safe_div(q, a)
     t1 = safe_div(c, q)
     lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
     t = jnp.where(lo > T_EPSILON, lo, jnp.where(hi > T_EPSILON, hi, jnp.inf))
@@ -57,9 +62,11 @@ def plane_t(o: V3, d: V3, equation):
     return jnp.where(ok & (t > T_EPSILON), t, jnp.inf)
 
 
-def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes) -> list:
+def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes,
+                     unit: bool = False) -> list:
     """Per-object distance arrays, spheres first, then planes, in file order."""
-    ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i]) for i in range(len(spheres))]
+    ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i], unit)
+          for i in range(len(spheres))]
     ts += [plane_t(o, d, planes.equation[i]) for i in range(len(planes))]
     return ts
 
@@ -85,10 +92,11 @@ class Hit(eqx.Module):
     normal: object
 
 
-def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes) -> Hit:
-    """Nearest hit of rays from ``o`` along unit directions ``d``."""
+def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False) -> Hit:
+    """Nearest hit of rays from ``o`` along directions ``d`` (``t`` in units of ``|d|``);
+    ``unit``: the directions are known to be unit vectors (see :func:`sphere_t`)."""
     shape = jnp.shape(d.x)
-    ts = object_distances(o, d, spheres, planes)
+    ts = object_distances(o, d, spheres, planes, unit)
     t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
     idx = jnp.full(shape, -1, jnp.int32)
     for i, t in enumerate(ts):
@@ -127,9 +135,45 @@ def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
     return _public(nearest_hit(o, d, spheres, planes))
 
 
+def _sphere_blocks(o: V3, d: V3, t_max, center, radius):
+    """Whether the sphere has a hit with ``T_EPSILON < t < t_max`` on ``o + t d``, ``d``
+    unit (or zero: never blocked).
+
+    The same hits as :func:`sphere_t`, tested without divisions: with ``|d| = 1`` the
+    roots are ``-b -+ sqrt(disc)``, ``disc = r^2 - |oc - b d|^2``. Shadow rays only need
+    the yes/no answer, and XLA:CPU materialises the result of every division that has
+    several users and recomputes its inputs in each consumer, so the division-free form
+    is ~2x cheaper per shadow ray.
+    """
+    oc = o - V3.of(center)
+    b = dot(d, oc)
+    perp = oc - d * b
+    disc = radius * radius - dot(perp, perp)
+    ok = (disc > DISC_EPSILON) & (dot(d, d) > 0.25)
+    root = jnp.sqrt(jnp.where(ok, disc, 1.0))
+    lo, hi = -b - root, -b + root
+    inside = lambda t: (t > T_EPSILON) & (t < t_max)  # noqa: E731
+    return ok & (inside(lo) | inside(hi))
+
+
+def _plane_blocks(o: V3, d: V3, t_max, equation):
+    """Whether ``t = num / denom`` of :func:`plane_t` lies in ``(T_EPSILON, t_max)``,
+    tested as ``T_EPSILON |denom| < num sign(denom) < t_max |denom|``."""
+    n = V3.of(equation)
+    denom = dot(d, n)
+    num = -(dot(o, n) + equation[3])
+    ok = jnp.abs(denom) > 1e-9 * safe_sqrt(dot(n, n))
+    s = jnp.where(denom >= 0, 1.0, -1.0)
+    a = jnp.abs(denom)
+    return ok & (num * s > T_EPSILON * a) & (num * s < t_max * a)
+
+
 def occluded_v3(o: V3, d: V3, t_max, spheres: Spheres, planes: Planes):
-    """Whether any surface lies on ``o + t d`` for ``0 < t < t_max`` (V3 rays)."""
+    """Whether any surface lies on ``o + t d`` for ``T_EPSILON < t < t_max`` (V3 rays with
+    unit directions ``d``, as shadow rays are)."""
     blocked = jnp.zeros(jnp.shape(t_max), bool)
-    for t in object_distances(o, d, spheres, planes):
-        blocked = blocked | (t < t_max)
+    for i in range(len(spheres)):
+        blocked = blocked | _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])
+    for i in range(len(planes)):
+        blocked = blocked | _plane_blocks(o, d, t_max, planes.equation[i])
     return blocked

@@ -39,9 +39,10 @@ def _material_index(scene: Scene, object_id):
     return idx
 
 
-def radiance_v3(scene: Scene, o: V3, d: V3):
-    """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``."""
-    hit = nearest_hit(o, d, scene.spheres, scene.planes)
+def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False):
+    """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``
+    (``unit``: the directions are unit vectors, as primary rays are)."""
+    hit = nearest_hit(o, d, scene.spheres, scene.planes, unit)
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
     else:
@@ -64,7 +65,7 @@ def _planes(scene: Scene):
     """The box-filtered colour as three ``(H, W)`` planes, and the hits of every sample."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s)  # components (k, H, W)
-    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d)
+    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True)
     shape = jnp.shape(d.x)
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
 

@@ -331,6 +331,46 @@ def test_shadows():
     np.testing.assert_allclose(shadowed[2, 0], unshadowed[2, 0], rtol=1e-12)
 
 
+def test_shadow_ray_test_agrees_with_segment_geometry():
+    # The shadow test (division-free) against an independent geometric criterion: a unit
+    # ray o + t d, T_EPSILON < t < t_max, meets the sphere iff a root of |o + t d - c| = r
+    # lies in that interval, the plane iff its crossing t = -(n.o + d0) / (n.d) does.
+    # Random rays, including origins inside the sphere, parallel and backward rays, and
+    # t_max = inf (a directional light).
+    from diffphong._geometry import T_EPSILON, occluded_v3
+    from diffphong._safe import V3
+
+    rng = np.random.default_rng(7)
+    m = 4000
+    c, r = np.array([0.3, -0.2, 0.5]), 0.8
+    eq = np.array([0.0, 1.0, 0.0, 1.1])  # y = -1.1
+    o = rng.uniform(-2, 2, (m, 3))
+    o[:200] = c + 0.5 * rng.uniform(-1, 1, (200, 3))  # inside the sphere
+    d = rng.normal(size=(m, 3))
+    d[200:400, 1] = 0.0  # parallel to the plane
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t_max = rng.uniform(0.0, 4.0, m)
+    t_max[400:600] = np.inf
+    oc = o - c
+    b = np.sum(d * oc, 1)
+    disc = b * b - (np.sum(oc * oc, 1) - r * r)
+    roots = -b[:, None] + np.array([-1.0, 1.0]) * np.sqrt(np.maximum(disc, 0))[:, None]
+    in_range = (roots > T_EPSILON) & (roots < t_max[:, None])
+    hits_sphere = (disc > 1e-9) & in_range.any(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tp = -(o @ eq[:3] + eq[3]) / (d @ eq[:3])
+    hits_plane = (np.abs(d @ eq[:3]) > 1e-9) & (tp > T_EPSILON) & (tp < t_max)
+    spheres = dp.Spheres([c], [r], [0])
+    planes = dp.Planes([eq], [0])
+    for sp, pl, want in ((spheres, dp.Planes([], []), hits_sphere),
+                         (dp.Spheres([], [], []), planes, hits_plane),
+                         (spheres, planes, hits_sphere | hits_plane)):
+        got = occluded_v3(V3.from_last(jnp.asarray(o)), V3.from_last(jnp.asarray(d)),
+                          jnp.asarray(t_max), sp, pl)
+        assert 300 < want.sum() < m - 300  # both outcomes are well represented
+        np.testing.assert_array_equal(np.asarray(got), want)
+
+
 @pytest.mark.parametrize("model", ["phong", "blinn-phong"])
 def test_no_direct_light_from_below(model):
     """Light below the plane, viewer above: l.n < 0, so diffuse and S vanish."""

@@ -7,6 +7,7 @@ scenes and the sensor model; :func:`sample_scenes` draws scenes from it with a s
 resumable, checksummed dataset directory and :class:`Dataset` reads one back.
 """
 
+from ._batch import auto_chunk as auto_chunk
 from ._batch import index_scene as index_scene
 from ._batch import render_batch as render_batch
 from ._batch import render_stacked as render_stacked

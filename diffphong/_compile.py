@@ -26,12 +26,18 @@ def _traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def jit(fun=None, **kwargs):
-    """``eqx.filter_jit(fun, **kwargs)``, with :data:`COMPILER_OPTIONS` at top level."""
+def jit(fun=None, *, arrays_only: bool = False, **kwargs):
+    """``eqx.filter_jit(fun, **kwargs)``, with :data:`COMPILER_OPTIONS` at top level.
+
+    ``arrays_only``: every leaf of every argument is an array or a number (a scene), so
+    plain ``jax.jit`` serves (its C++ dispatch costs ~10 us against filter_jit's ~100 us
+    of Python per call; numbers become traced values instead of compile-time constants).
+    """
     if fun is None:
-        return lambda f: jit(f, **kwargs)
-    plain = eqx.filter_jit(fun, **kwargs)
-    tuned = eqx.filter_jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs)
+        return lambda f: jit(f, arrays_only=arrays_only, **kwargs)
+    make = jax.jit if arrays_only else eqx.filter_jit
+    plain = make(fun, **kwargs)
+    tuned = make(fun, compiler_options=COMPILER_OPTIONS, **kwargs)
 
     @functools.wraps(fun)
     def call(*args, **kw):

@@ -99,7 +99,7 @@ def _render(scene: Scene, aux: bool):
     return RenderOutput(image=image, depth=depth, normal=normal, object_id=oid, hit=mask)
 
 
-@jit
+@jit(arrays_only=True)
 def render(scene: Scene) -> Float[Array, "h w 3"]:
     """Render ``scene`` to a linear RGB image of shape ``(height, width, 3)`` (jit-compiled).
 
@@ -108,7 +108,7 @@ def render(scene: Scene) -> Float[Array, "h w 3"]:
     return _render(scene, aux=False)
 
 
-@jit
+@jit(arrays_only=True)
 def render_aux(scene: Scene) -> RenderOutput:
     """Like :func:`render`, plus depth, normal, object id and hit-mask buffers."""
     return _render(scene, aux=True)

@@ -332,6 +332,9 @@ def test_render_batch_matches_single_renders():
     stacked = ds.stack_scenes(scenes)
     assert stacked.spheres.center.shape == (5, 2, 3)
     np.testing.assert_array_equal(ds.render_batch(stacked, chunk=CHUNK), batch)
+    # The default chunk (by rays per call: all 5 tiny scenes in one call) and a generator.
+    assert ds.auto_chunk(scenes[0]) == 64
+    np.testing.assert_allclose(ds.render_batch(iter(scenes)), batch, rtol=0, atol=1e-6)
     assert leaves_equal(ds.index_scene(stacked, 3), scenes[3])
     other = ds.sample_scenes(TINY.replace(spheres=ds.SpheresConfig(count=3)), seed=2, n=1)
     with pytest.raises(ValueError, match="scene 1 has a different structure"):

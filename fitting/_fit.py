@@ -90,11 +90,10 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05
 
 
 class _LMState(eqx.Module):
-    first_step: jax.Array
-    y_eval: jax.Array  # the trial point of the next step
-    residual: tuple  # at the accepted point
-    gram: jax.Array  # J^T J there, (p, p)
-    grad: jax.Array  # J^T r there, (p,)
+    residual: tuple  # at the current (accepted) point y
+    gram: jax.Array  # J^T J at y, (p, p) (stale: not yet computed for this y)
+    grad: jax.Array  # J^T r at y, (p,)
+    stale: jax.Array  # y changed since gram/grad were formed
     step_size: jax.Array  # trust-region size; the damping is 1 / step_size
     aux: object
     terminate: jax.Array
@@ -114,7 +113,7 @@ def _cauchy_converged(rtol, atol, norm, y, y_diff, f, f_diff):
 
 class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     """Levenberg-Marquardt with optimistix's classical trust region, evaluating the
-    Jacobian only at accepted points.
+    Jacobian only at accepted points, and only when a step is taken from them.
 
     The iteration is that of ``optx.LevenbergMarquardt`` (damped Gauss-Newton steps
     ``(J^T J + I / s) dy = -J^T r`` with the trust-region size ``s`` updated by the rule
@@ -124,8 +123,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     point, so a rejected trial costs a full Jacobian, and re-materialises ``J^T J``
     through lineax's composed operators at every step. Here a trial point costs one
     residual evaluation; the Jacobian, ``J^T J`` and ``J^T r`` are formed once per
-    accepted point (inside a ``lax.cond``), and the predicted reduction
-    ``g.dy + dy^T (J^T J) dy / 2`` uses them. For a flat (1-D) ``y``.
+    accepted point (inside a ``lax.cond``) at the start of the step that leaves it, so a
+    solve that ends on an accepted step (converged, or at ``max_steps``) never pays for a
+    Jacobian it would not use. The predicted reduction ``g.dy + dy^T (J^T J) dy / 2``
+    uses them. optimistix's first step only evaluates the start point; here ``init``
+    does, so step ``k`` here is optimistix's step ``k + 1``. For a flat (1-D) ``y``.
     """
 
     rtol: float
@@ -137,13 +139,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     low_constant: float = 0.25
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        zeros = lambda t: jax.tree_util.tree_map(  # noqa: E731
-            lambda x: jnp.zeros(x.shape, x.dtype), t)
+        r, aux = fn(y, args)
         p = y.shape[0]
         return _LMState(
-            first_step=jnp.array(True), y_eval=y, residual=zeros(f_struct),
-            gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
-            step_size=jnp.array(1.0, y.dtype), aux=zeros(aux_struct),
+            residual=r, gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
+            stale=jnp.array(True), step_size=jnp.array(1.0, y.dtype), aux=aux,
             terminate=jnp.array(False))
 
     def _normal_equations(self, fn, y, args, options, r):
@@ -167,39 +167,37 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return _gram_grad(cols, jax.tree_util.tree_leaves(r), p)
 
     def step(self, fn, y, args, options, state, tags):
-        first = state.first_step
-        r_eval, aux_eval = fn(state.y_eval, args)
-        dy = state.y_eval - y
-        predicted = state.grad @ dy + 0.5 * dy @ (state.gram @ dy)  # < 0 for descent
-        actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
-        accept = first | (actual <= self.low_cutoff * predicted)
-        good = (actual < self.high_cutoff * predicted) & (predicted < 0) & ~first
-        mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
-        step_size = (mul * state.step_size).astype(state.step_size.dtype)
-
-        def accepted():
-            gram, grad = self._normal_equations(fn, state.y_eval, args, options, r_eval)
-            f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
-            done = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, dy,
-                                     r_eval, f_diff)
-            return state.y_eval, r_eval, aux_eval, gram, grad, done
-
-        def rejected():
-            return y, state.residual, state.aux, state.gram, state.grad, jnp.array(False)
-
-        y_new, res, aux, gram, grad, done = jax.lax.cond(accept, accepted, rejected)
-        ok = step_size > jnp.finfo(step_size.dtype).eps
-        lam = jnp.where(ok, 1.0 / jnp.where(ok, step_size, 1.0),
-                        jnp.finfo(step_size.dtype).max)
+        # J^T J and J^T r at y, formed only when y has moved (after an accepted step).
+        gram, grad = jax.lax.cond(
+            state.stale,
+            lambda: self._normal_equations(fn, y, args, options, state.residual),
+            lambda: (state.gram, state.grad))
+        ok = state.step_size > jnp.finfo(state.step_size.dtype).eps
+        lam = jnp.where(ok, 1.0 / jnp.where(ok, state.step_size, 1.0),
+                        jnp.finfo(state.step_size.dtype).max)
         p = y.shape[0]
         factor = jax.scipy.linalg.cho_factor(gram + lam * jnp.eye(p, dtype=gram.dtype))
         # A (near-)singular damped system (an unidentifiable free set with little damping)
         # gives a non-finite step: its trial residuals are non-finite, the step is
         # rejected and the damping grows, as in optimistix's LM.
-        step = -jax.scipy.linalg.cho_solve(factor, grad)
-        new = _LMState(first_step=jnp.array(False), y_eval=y_new + step, residual=res,
-                       gram=gram, grad=grad, step_size=step_size, aux=aux, terminate=done)
-        return y_new, new, aux
+        dy = -jax.scipy.linalg.cho_solve(factor, grad)
+        y_eval = y + dy
+        r_eval, aux_eval = fn(y_eval, args)
+        predicted = grad @ dy + 0.5 * dy @ (gram @ dy)  # < 0 for descent
+        actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
+        accept = actual <= self.low_cutoff * predicted
+        good = (actual < self.high_cutoff * predicted) & (predicted < 0)
+        mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
+        step_size = (mul * state.step_size).astype(state.step_size.dtype)
+        f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
+        done = accept & _cauchy_converged(self.rtol, self.atol, self.norm, y_eval, dy,
+                                          r_eval, f_diff)
+        pick = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
+            lambda x, z: jnp.where(accept, x, z), a, b)
+        new = _LMState(residual=pick(r_eval, state.residual), gram=gram, grad=grad,
+                       stale=accept, step_size=step_size, aux=pick(aux_eval, state.aux),
+                       terminate=done)
+        return jnp.where(accept, y_eval, y), new, new.aux
 
     def terminate(self, fn, y, args, options, state, tags):
         return state.terminate, optx.RESULTS.successful
@@ -253,6 +251,11 @@ class Patient(optx.AbstractLeastSquaresSolver):
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
         dt = jnp.result_type(*jax.tree_util.tree_leaves(f_struct))
+        if isinstance(state, _LMState):
+            # LevenbergMarquardt evaluates the start in init; optimistix's solvers do so
+            # in their first step, which then counts as the first "improvement" (from inf).
+            return (state, _tree_sum_squares(state.residual).astype(dt), jnp.array(1),
+                    jnp.array(0))
         return state, jnp.asarray(jnp.inf, dt), jnp.array(0), jnp.array(0)
 
     def step(self, fn, y, args, options, state, tags):
@@ -509,9 +512,13 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     ``gate``: ``jnp.asarray(True)``, passed in so that it is traced (see _FusedJacobian).
     """
 
+    starts = u0.shape[1]
+
     def one(u0_, args_):
         sol = least_squares(residual, solver, u0_, args_, max_steps, gate)
-        loss = sum(jnp.sum(r * r) for r in residual(sol.value, args_))
+        # With one start there is no best to choose: its loss comes with the Jacobian.
+        loss = (jnp.zeros((), u0_.dtype) if starts == 1 else
+                sum(jnp.sum(r * r) for r in residual(sol.value, args_)))
         return (to_natural(residual.view, sol.value), sol.result._value,
                 sol.stats["num_steps"], loss)
 
@@ -523,6 +530,8 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
         best = jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))
         theta = thetas[best]
         r, blocks = residual.natural_value_and_jacobian(theta, args_)
+        if starts == 1:
+            losses = sum(jnp.sum(x * x) for x in r)[None]
         return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
 
     if batch_mode == "vmap":
@@ -613,9 +622,9 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     return y.astype(dt), w.astype(dt), np.asarray(sat), int((w > 0).sum())
 
 
-def _has(scene: Scene, name: str) -> bool:
-    return any(s.name == name or s.name.startswith(name + ".")
-               for s in available_params(scene))
+def _has(available: list[str], name: str) -> bool:
+    """Whether ``name`` is one of ``available`` (parameter names) or a prefix of one."""
+    return any(a == name or a.startswith(name + ".") for a in available)
 
 
 def _default_tols(dtype):
@@ -646,8 +655,9 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     boxes = dict(boxes or {})
     specs: list[ParamSpec] = []
     per_scene: list[list[ParamSpec]] = []
-    for sc in scenes:
-        here = [n for n in names if _has(sc, n)]
+    available = [[p.name for p in available_params(sc)] for sc in scenes]
+    for sc, avail in zip(scenes, available):
+        here = [n for n in names if _has(avail, n)]
         found = resolve(sc, here) if here else []
         mine = {k: v for k, v in boxes.items() if k in {s.name for s in found}}
         found = resolve(sc, here, boxes=mine) if here else []
@@ -655,7 +665,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
         for s in found:
             if s.name not in [t.name for t in specs]:
                 specs.append(s)
-    missing = [n for n in names if not any(_has(sc, n) for sc in scenes)]
+    missing = [n for n in names if not any(_has(avail, n) for avail in available)]
     if missing:
         resolve(scenes[0], missing)  # raises with the list of valid names
     stray = set(boxes) - {s.name for s in specs}

@@ -282,7 +282,8 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     # fitting's LM changes only where the Jacobian is evaluated (at accepted points) and
     # how the predicted reduction is computed, not the iteration: on Rosenbrock's function
     # as least squares, where trial steps are rejected, it must sit after every k steps
-    # where optx.LevenbergMarquardt (normal-equation steps, same trust region) does.
+    # where optx.LevenbergMarquardt (normal-equation steps, same trust region) does after
+    # k + 1 (optimistix's first step only evaluates the start; ours does that in init).
     import lineax as lx
     import optimistix as optx
 
@@ -296,7 +297,7 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     y0 = jnp.asarray(y0)
     rejected = 0
     for k in (3, 8, 20, 200):
-        a = optx.least_squares(rosenbrock, ref, y0, None, max_steps=k, throw=False)
+        a = optx.least_squares(rosenbrock, ref, y0, None, max_steps=k + 1, throw=False)
         b = optx.least_squares(rosenbrock, ours, y0, None, max_steps=k, throw=False)
         rejected = int(a.state.num_steps - a.state.num_accepted_steps)
         assert np.allclose(np.asarray(b.value), np.asarray(a.value), rtol=1e-12, atol=1e-12)
@@ -319,7 +320,7 @@ def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
                 space="linear", nan_policy="error", poisson_floor=1e-3)
     u0 = jnp.asarray(to_unconstrained(st.view, st.theta0), scene_a.camera.eye.dtype)
     lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
-    for k in (2, 5):  # (LM's first step only evaluates the start)
+    for k in (2, 5):
         fused = jax.jit(lambda u, a, k=k: least_squares(st.residual, lm, u, a, k,
                                                         jnp.asarray(True)).value)(u0, st.args)
         plain = optx.least_squares(st.residual, lm, u0, st.args, max_steps=k, throw=False)

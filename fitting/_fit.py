@@ -523,7 +523,9 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
                 sol.stats["num_steps"], loss)
 
     def item(u0_b, args_):
-        if batch_mode == "vmap":
+        if starts == 1:  # no loop (a one-trip lax.map still copies its operands)
+            thetas, codes, steps, losses = _unsqueezed(one(u0_b[0], args_))
+        elif batch_mode == "vmap":
             thetas, codes, steps, losses = jax.vmap(one, in_axes=(0, None))(u0_b, args_)
         else:
             thetas, codes, steps, losses = jax.lax.map(lambda u: one(u, args_), u0_b)
@@ -534,7 +536,9 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
             losses = sum(jnp.sum(x * x) for x in r)[None]
         return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
 
-    if batch_mode == "vmap":
+    if u0.shape[0] == 1:
+        out = _unsqueezed(item(u0[0], jax.tree_util.tree_map(lambda x: x[0], args)))
+    elif batch_mode == "vmap":
         out = jax.vmap(item)(u0, args)
     else:
         out = jax.lax.map(lambda x: item(*x), (u0, args))
@@ -543,6 +547,10 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     fitted = tuple(jax.tree_util.tree_map(lambda x, k=k: x[k], out[-1])
                    for k in range(u0.shape[0]))
     return out[:-1], fitted
+
+
+def _unsqueezed(tree):
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
 
 
 def _result_message(code: int) -> tuple[str, str]:

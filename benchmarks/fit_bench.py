@@ -14,7 +14,10 @@ values with respect to the truth.
   ``fitting.fit`` call with the fewest ``max_steps`` after which its error is <= ``E``
   (LM: 1, 2, 3, ... steps; Adam: 25, 50, 75, 90 and 100 % of its default run's steps). A
   step limit is a traced value, so the sweep reuses one compiled program per solver. The
-  ratio is Adam's time over LM's.
+  two chosen fits are then timed in interleaved rounds (best of ``2 * max(repeats, 5)``
+  each); the ratio is Adam's time over LM's. For information, the same ratio of the
+  compiled solves alone (``result.time_s``: without input checks, transfers and the
+  host-side covariance) is printed too.
 - *Batch*: ``fit_batch`` of ``batch`` targets at 64 x 64 (each rendered from its own
   random truth, within 15 % of the nominal scene), from the nominal scene; fits/s = batch /
   wall time of the best of ``repeats`` warm calls (the whole call, per-item checks and
@@ -156,9 +159,21 @@ def lm_vs_adam(rows: list[dict], ctx: dict, repeats: int) -> dict:
     b = _first_to_error(ctx, "lm", range(1, lm["iterations"] + 1), goal, repeats)
     b = b or dict(max_steps=lm["iterations"], warm_s=lm["warm_s"],
                   iterations=lm["iterations"], max_rel_err=lm["max_rel_err"])
-    return dict(adam_err=goal, adam_warm_s=a["warm_s"], adam_iterations=a["iterations"],
-                lm_err=b["max_rel_err"], lm_iterations=b["iterations"], lm_warm_s=b["warm_s"],
-                ratio=a["warm_s"] / b["warm_s"])
+    # The two chosen fits, timed in interleaved rounds so that both see the same machine.
+    calls = [lambda s=s, c=c["max_steps"]: fitting.fit(ctx["target"], ctx["start"], FREE,
+                                                       solver=s, max_steps=int(c))
+             for s, c in (("adam", a), ("lm", b))]
+    best, solve = [float("inf")] * 2, [float("inf")] * 2
+    for _ in range(2 * repeats):
+        for k, call in enumerate(calls):
+            t0 = time.perf_counter()
+            res = call()
+            best[k] = min(best[k], time.perf_counter() - t0)
+            solve[k] = min(solve[k], res.time_s)
+    return dict(adam_err=goal, adam_warm_s=best[0], adam_iterations=a["iterations"],
+                lm_err=b["max_rel_err"], lm_iterations=b["iterations"], lm_warm_s=best[1],
+                ratio=best[0] / best[1], adam_solve_s=solve[0], lm_solve_s=solve[1],
+                solve_ratio=solve[0] / solve[1])
 
 
 def batch_fits(batch: int, repeats: int, seed: int = 0) -> dict:
@@ -227,7 +242,9 @@ def main(argv=None) -> dict:
           f"steps) to error {c['adam_err']:.2e}; LM {c['lm_warm_s']:.3f} s "
           f"({c['lm_iterations']} steps) to {c['lm_err']:.2e}; "
           f"ratio {c['ratio']:.1f}x (target >= {TARGETS['lm_vs_adam']:g}x): "
-          f"{_verdict(c['ratio'] >= TARGETS['lm_vs_adam'])}")
+          f"{_verdict(c['ratio'] >= TARGETS['lm_vs_adam'])}; the compiled solves alone "
+          f"(result.time_s): {c['adam_solve_s']:.3f} s vs {c['lm_solve_s']:.3f} s = "
+          f"{c['solve_ratio']:.1f}x")
     b = out["batch"]
     print(f"batch: {b['batch']} fits at {b['size']}x{b['size']}: cold {b['cold_s']:.2f} s, "
           f"warm {b['warm_s']:.3f} s = {b['fits_per_s']:.1f} fits/s (solve alone "

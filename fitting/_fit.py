@@ -491,13 +491,20 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
 def gram_and_rss(r, blocks, k: int) -> tuple[np.ndarray, float]:
     """``J^T J`` ``(p, p)`` and ``r^T r`` in float64 for batch item ``k`` of host arrays
     from :meth:`Residual.value_and_jacobian` with a leading batch axis."""
-    gram, rss = 0.0, 0.0
-    for j, part in enumerate(r):
-        m = np.concatenate([np.asarray(blk[j][k], np.float64) for blk in blocks], axis=0)
-        gram = gram + m @ m.T
-        x = np.asarray(part[k], np.float64)
-        rss += float(x @ x)
-    return np.asarray(gram), rss
+    rows = [np.shape(blk[0][k])[0] for blk in blocks]
+    widths = [np.size(part[k]) for part in r]
+    # One float64 (p, n) matrix, filled in place, and one product: half the time of a
+    # product per residual part (each with its own converted copy).
+    m = np.empty((sum(rows), sum(widths)))
+    col = 0
+    for j, w in enumerate(widths):
+        row = 0
+        for blk, h in zip(blocks, rows):
+            m[row:row + h, col:col + w] = np.asarray(blk[j][k]).reshape(h, w)
+            row += h
+        col += w
+    x = np.concatenate([np.asarray(part[k], np.float64).ravel() for part in r])
+    return m @ m.T, float(x @ x)
 
 
 @jit

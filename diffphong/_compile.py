@@ -2,9 +2,9 @@
 
 ``xla_cpu_prefer_vector_width = 512`` lets XLA:CPU emit 512-bit vector code on CPUs with
 AVX-512 (its default is 256 bits); the renderer's elementwise loops run ~1.3-1.5x faster
-(``benchmarks/render_bench.py``). Other CPUs and other backends ignore the option. It is
-set per compiled function, not through ``XLA_FLAGS``, so importing the package changes no
-global configuration.
+(``benchmarks/render_bench.py``). Other CPUs ignore the option, and it is passed only when
+the default backend is the CPU. It is set per compiled function, not through
+``XLA_FLAGS``, so importing the package changes no global configuration.
 
 JAX accepts compiler options only on a top-level ``jit``, so a function decorated here
 compiles with them when called with concrete arrays, and is a plain ``filter_jit`` when
@@ -37,10 +37,16 @@ def jit(fun=None, *, arrays_only: bool = False, **kwargs):
         return lambda f: jit(f, arrays_only=arrays_only, **kwargs)
     make = jax.jit if arrays_only else eqx.filter_jit
     plain = make(fun, **kwargs)
-    tuned = make(fun, compiler_options=COMPILER_OPTIONS, **kwargs)
+    tuned = []  # made on the first top-level call, once the backend is known
 
     @functools.wraps(fun)
     def call(*args, **kw):
-        return (plain if _traced((args, kw)) else tuned)(*args, **kw)
+        if _traced((args, kw)):
+            return plain(*args, **kw)
+        if not tuned:
+            cpu = jax.default_backend() == "cpu"
+            tuned.append(make(fun, compiler_options=COMPILER_OPTIONS, **kwargs) if cpu
+                         else plain)
+        return tuned[0](*args, **kw)
 
     return call

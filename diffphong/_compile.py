@@ -21,9 +21,19 @@ import jax
 
 COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
+try:  # JAX's own "not inside any trace" test (private; the fallback below covers its loss)
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:  # pragma: no cover
+    _trace_state_clean = None
+
 
 def _traced(tree) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+    """Whether this call happens inside another trace: an argument is a tracer, or JAX's
+    trace state is not clean (a function closing over concrete values, called in a
+    user's ``jit``)."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree)):
+        return True
+    return _trace_state_clean is not None and not _trace_state_clean()
 
 
 def jit(fun=None, *, arrays_only: bool = False, **kwargs):
@@ -47,6 +57,11 @@ def jit(fun=None, *, arrays_only: bool = False, **kwargs):
             cpu = jax.default_backend() == "cpu"
             tuned.append(make(fun, compiler_options=COMPILER_OPTIONS, **kwargs) if cpu
                          else plain)
-        return tuned[0](*args, **kw)
+        try:
+            return tuned[0](*args, **kw)
+        except ValueError as exc:  # nested after all (a trace _traced could not see)
+            if "compiler_options" not in str(exc):
+                raise
+            return plain(*args, **kw)
 
     return call

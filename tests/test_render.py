@@ -583,6 +583,9 @@ def test_render_inside_a_users_jit_vmap_and_grad(example_scene):
     g = jax.jit(jax.grad(lambda kd: jnp.sum(dp.render(
         eqx.tree_at(lambda s: s.materials.kd, example_scene, kd)))))(example_scene.materials.kd)
     assert np.all(np.isfinite(g)) and np.any(g != 0)
+    # A concrete scene closed over inside the user's jit (no traced argument at all).
+    closed = jax.jit(lambda x: dp.render(example_scene) * x)(3.0)
+    np.testing.assert_allclose(closed, 3.0 * ref, rtol=1e-12, atol=1e-14)
 
 
 def test_float32_matches_float64(example_scene):

@@ -214,7 +214,23 @@ def _gram_grad(cols, res, p):
     return gram, grad
 
 
-class Patient(optx.AbstractLeastSquaresSolver):
+class _Wrapping:
+    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers)."""
+
+    @property
+    def rtol(self):
+        return self.inner.rtol
+
+    @property
+    def atol(self):
+        return self.inner.atol
+
+    @property
+    def norm(self):
+        return self.inner.norm
+
+
+class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
     """A Gauss-Newton-family solver that also stops when the loss has stopped falling.
 
     optimistix tests its (Cauchy) step and loss tolerances only on accepted steps. Once the
@@ -235,18 +251,6 @@ class Patient(optx.AbstractLeastSquaresSolver):
 
     inner: optx.AbstractLeastSquaresSolver
     patience: int = eqx.field(static=True)
-
-    @property
-    def rtol(self):
-        return self.inner.rtol
-
-    @property
-    def atol(self):
-        return self.inner.atol
-
-    @property
-    def norm(self):
-        return self.inner.norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
@@ -279,24 +283,12 @@ class Patient(optx.AbstractLeastSquaresSolver):
 
 
 def _step_capped(base):
-    class StepCapped(base):
+    class StepCapped(_Wrapping, base):
         """``inner``, stopping also after ``cap`` steps (a traced value: a new cap reuses
         the compiled solve) with status ``nonlinear_max_steps_reached``."""
 
         inner: Any
         cap: jax.Array
-
-        @property
-        def rtol(self):
-            return self.inner.rtol
-
-        @property
-        def atol(self):
-            return self.inner.atol
-
-        @property
-        def norm(self):
-            return self.inner.norm
 
         def init(self, fn, y, args, options, f_struct, aux_struct, tags):
             state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)

@@ -134,16 +134,16 @@ def solver_table(size: int, repeats: int) -> tuple[list[dict], dict]:
     return rows, dict(truth=truth, start=start, target=target, theta=theta)
 
 
-def _first_to_error(ctx: dict, solver: str, caps, goal: float, repeats: int):
+def _first_to_error(ctx: dict, solver: str, caps, goal: float):
     """The fewest steps from ``caps`` after which ``solver`` is within ``goal`` of the
-    truth: that fit's best warm time, steps and error (``None`` if no cap reaches it)."""
+    truth: that cap, the steps taken and the error (``None`` if no cap reaches it). Not
+    timed here: :func:`lm_vs_adam` times the chosen fits side by side."""
     for cap in caps:
-        _, warm, res = _timed(lambda cap=cap: fitting.fit(
-            ctx["target"], ctx["start"], FREE, solver=solver, max_steps=int(cap)), repeats)
+        res = fitting.fit(ctx["target"], ctx["start"], FREE, solver=solver,
+                          max_steps=int(cap))
         err = _max_rel_err(res, ctx["theta"])
         if err <= goal:
-            return dict(max_steps=int(cap), warm_s=warm, iterations=res.iterations,
-                        max_rel_err=err)
+            return dict(max_steps=int(cap), iterations=res.iterations, max_rel_err=err)
     return None
 
 
@@ -154,11 +154,11 @@ def lm_vs_adam(rows: list[dict], ctx: dict, repeats: int) -> dict:
     repeats = max(repeats, 5)
     n = adam["iterations"]
     a = _first_to_error(ctx, "adam", sorted({max(1, round(f * n)) for f in
-                                             (0.25, 0.5, 0.75, 0.9, 1.0)}), goal, repeats)
-    a = a or dict(max_steps=n, warm_s=adam["warm_s"], iterations=n, max_rel_err=goal)
-    b = _first_to_error(ctx, "lm", range(1, lm["iterations"] + 1), goal, repeats)
-    b = b or dict(max_steps=lm["iterations"], warm_s=lm["warm_s"],
-                  iterations=lm["iterations"], max_rel_err=lm["max_rel_err"])
+                                             (0.25, 0.5, 0.75, 0.9, 1.0)}), goal)
+    a = a or dict(max_steps=n, iterations=n, max_rel_err=goal)
+    b = _first_to_error(ctx, "lm", range(1, lm["iterations"] + 1), goal)
+    b = b or dict(max_steps=lm["iterations"], iterations=lm["iterations"],
+                  max_rel_err=lm["max_rel_err"])
     # The two chosen fits, timed in interleaved rounds so that both see the same machine.
     calls = [lambda s=s, c=c["max_steps"]: fitting.fit(ctx["target"], ctx["start"], FREE,
                                                        solver=s, max_steps=int(c))

@@ -31,9 +31,9 @@ def _traced(tree) -> bool:
     """Whether this call happens inside another trace: an argument is a tracer, or JAX's
     trace state is not clean (a function closing over concrete values, called in a
     user's ``jit``)."""
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree)):
-        return True
-    return _trace_state_clean is not None and not _trace_state_clean()
+    if _trace_state_clean is not None:
+        return not _trace_state_clean()  # also covers traced arguments
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
 def jit(fun=None, *, arrays_only: bool = False, **kwargs):

@@ -158,9 +158,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         if jac is not None:
             res = jax.tree_util.tree_leaves(r)
             _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
-            cols = [jnp.concatenate([blk[j] for blk in blocks], axis=0)
-                    for j in range(len(res))]
-            return _gram_grad(cols, res, y.shape[0])
+            return _gram_grad(_jacobian_rows(blocks, len(res)), res, y.shape[0])
         p = y.shape[0]
         _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
@@ -204,6 +202,12 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
+
+
+def _jacobian_rows(blocks, n_parts):
+    """The ``(p, n_j)`` rows of ``J^T`` of each residual part ``j`` from the per-parameter
+    blocks of :meth:`Residual.value_and_jacobian`."""
+    return [jnp.concatenate([blk[j] for blk in blocks], axis=0) for j in range(n_parts)]
 
 
 def _gram_grad(cols, res, p):
@@ -464,9 +468,7 @@ def _fused_jvp(primals, tangents):
     r, blocks = _materialised(gate, residual.value_and_jacobian, u, args)
     if du is None:
         return r, jax.tree_util.tree_map(jnp.zeros_like, r)
-    # One (p, n_j) matrix per residual part j: J_j du.
-    return r, tuple(du @ jnp.concatenate([blk[j] for blk in blocks], axis=0)
-                    for j in range(len(r)))
+    return r, tuple(du @ rows for rows in _jacobian_rows(blocks, len(r)))  # J_j du
 
 
 def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):

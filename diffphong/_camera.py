@@ -24,15 +24,23 @@ def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
     return jnp.stack([sx.ravel(), sy.ravel()], axis=-1)
 
 
-def primary_rays(camera: Camera, samples: int = 1) -> V3:
-    """Unit ray directions, each component of shape ``(s*s, H, W)`` (origin: the eye)."""
+def primary_rays(camera: Camera, samples: int = 1, row0=0, rows: int | None = None) -> V3:
+    """Unit ray directions, each component of shape ``(s*s, H, W)`` (origin: the eye).
+
+    ``row0``, ``rows``: only the image rows ``row0 .. row0 + rows - 1`` (shape
+    ``(s*s, rows, W)``); ``row0`` may be traced. Rows past the image's last row continue
+    the same formula.
+    """
     dtype = camera.eye.dtype
     W, H = camera.width, camera.height
     f, r, u = camera_frame(camera)
     tan_half = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
     off = sample_offsets(samples, dtype)  # (k, 2)
     j = jnp.arange(W, dtype=dtype)[None, None, :] + off[:, 0, None, None]  # (k, 1, W)
-    i = jnp.arange(H, dtype=dtype)[None, :, None] + off[:, 1, None, None]  # (k, H, 1)
+    rows_i = jnp.arange(H if rows is None else rows, dtype=dtype)
+    if rows is not None:
+        rows_i = rows_i + jnp.asarray(row0).astype(dtype)  # integers: exact in float
+    i = rows_i[None, :, None] + off[:, 1, None, None]  # (k, rows, 1)
     x = (2 * j / W - 1) * (tan_half * (W / H))
     y = (1 - 2 * i / H) * tan_half
     x, y = jnp.broadcast_arrays(x, y)  # (k, H, W)

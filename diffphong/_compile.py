@@ -46,7 +46,10 @@ def jit(fun=None, *, arrays_only: bool = False, **kwargs):
     if fun is None:
         return lambda f: jit(f, arrays_only=arrays_only, **kwargs)
     make = jax.jit if arrays_only else eqx.filter_jit
-    plain = make(fun, **kwargs)
+    # Inside another jit the body is inlined into the caller's program: as a nested call
+    # JAX's reverse mode of the renderer's blocks of rows (lax.map + checkpoint) keeps
+    # ~1.4x more work at 512^2. Outside any jit (a user's eager vmap or grad) it compiles.
+    plain = jax.jit(fun, inline=True, **kwargs) if arrays_only else make(fun, **kwargs)
     tuned = []  # made on the first top-level call, once the backend is known
 
     @functools.wraps(fun)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -61,13 +64,81 @@ def radiance(scene: Scene, origin, direction):
     return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 
 
-def _planes(scene: Scene):
-    """The box-filtered colour as three ``(H, W)`` planes, and the hits of every sample."""
+TILE_RAYS = 1 << 16
+"""Rays per block when an image is rendered in blocks of rows (see :func:`_image`)."""
+
+FORWARD_TILE_RAYS = 1 << 19
+"""Images of more rays are rendered in blocks even when not differentiated (from ~1024^2:
+there the blocks' intermediate values stay in cache; below, one piece is faster)."""
+
+
+def row_tiles(camera, samples: int) -> tuple[int, int]:
+    """``(rows, n)``: the image as ``n`` blocks of ``rows`` rows (``n = 1``: one piece),
+    each of at most :data:`TILE_RAYS` rays (at least one row)."""
+    per_row = camera.width * samples * samples
+    rows = max(1, TILE_RAYS // per_row)
+    if rows >= camera.height:
+        return camera.height, 1
+    n = -(-camera.height // rows)
+    return -(-camera.height // n), n  # balanced: the last block is not nearly empty
+
+
+def _box_filtered(scene: Scene, row0=0, rows=None):
+    """The box-filtered colour of rows ``row0 ..`` (all rows: ``rows=None``) as a
+    :class:`V3` of ``(rows, W)`` planes, and the hits of every sample."""
     s = scene.options.samples
-    d = primary_rays(scene.camera, s)  # components (k, H, W)
+    d = primary_rays(scene.camera, s, row0, rows)  # components (k, rows, W)
     colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True)
     shape = jnp.shape(d.x)
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
+
+
+def _planes(scene: Scene):
+    """The box-filtered colour as three ``(H, W)`` planes, and the hits of every sample."""
+    return _box_filtered(scene)
+
+
+def _in_blocks(scene: Scene):
+    """The image ``(H, W, 3)`` rendered in :func:`row_tiles` blocks (``lax.map``), each
+    rematerialised in reverse mode (``jax.checkpoint``): reverse mode keeps one block's
+    intermediate values, not the whole image's. Same values as the one-piece render."""
+    rows, n = row_tiles(scene.camera, scene.options.samples)
+
+    @functools.partial(jax.checkpoint, prevent_cse=False)  # in a loop: no barrier needed
+    def block(row0):
+        return _box_filtered(scene, row0, rows)[0].stack()  # (rows, W, 3)
+
+    blocks = jax.lax.map(block, jnp.arange(n, dtype=jnp.int32) * rows)  # (n, rows, W, 3)
+    cam = scene.camera
+    return blocks.reshape(n * rows, cam.width, 3)[:cam.height]
+
+
+@jax.custom_jvp
+def _blocked_derivatives(scene: Scene):
+    """The one-piece image, whose derivatives (forward and reverse mode) are those of
+    :func:`_in_blocks`."""
+    return _planes(scene)[0].stack()
+
+
+@_blocked_derivatives.defjvp
+def _blocked_derivatives_jvp(primals, tangents):
+    return jax.jvp(_in_blocks, primals, tangents)
+
+
+def _image(scene: Scene):
+    """The image ``(H, W, 3)``, or ``None`` for one of at most :data:`TILE_RAYS` rays.
+
+    Derivatives of larger images go through blocks of rows: at 512^2 and more, XLA's
+    reverse mode of the one-piece render streams ~80 image-sized intermediate arrays
+    through memory; in blocks they stay in cache (value-and-grad ~1.5x faster at 512^2,
+    ~1.8x at 1024^2, and a fraction of the memory). The plain forward render stays in one
+    piece up to :data:`FORWARD_TILE_RAYS` rays, where that is faster.
+    """
+    cam, s = scene.camera, scene.options.samples
+    rays = cam.height * cam.width * s * s
+    if row_tiles(cam, s)[1] == 1:
+        return None
+    return _in_blocks(scene) if rays > FORWARD_TILE_RAYS else _blocked_derivatives(scene)
 
 
 def render_planes(scene: Scene) -> tuple[Array, Array, Array]:
@@ -78,15 +149,19 @@ def render_planes(scene: Scene) -> tuple[Array, Array, Array]:
     array, whose one-hot construction XLA fuses into every consumer (in forward-mode
     Jacobians that costs ~1.7x).
     """
+    image = _image(scene)
+    if image is not None:
+        return image[..., 0], image[..., 1], image[..., 2]
     c, _ = _planes(scene)
     return c.x, c.y, c.z
 
 
 def _render(scene: Scene, aux: bool):
+    if not aux:
+        image = _image(scene)
+        return _planes(scene)[0].stack() if image is None else image
     colour, hit = _planes(scene)
     image = colour.stack()
-    if not aux:
-        return image
     s = scene.options.samples
     if s % 2:
         k = s * s // 2

@@ -472,3 +472,44 @@ def test_saturated_pixels_have_zero_gradient():
     img, grad = assert_finite_gradient(scene)
     assert np.any(img == 1.0) and np.any(img < 1.0)
     assert np.abs(np.asarray(grad.materials.kd)[1]).max() > 0
+
+
+# ----------------------------------------------------------------------------- blocks of rows
+
+
+@pytest.mark.parametrize("samples, forward_in_blocks", [(1, False), (2, True)])
+def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatch, samples,
+                                                       forward_in_blocks):
+    # Large images are differentiated (and from FORWARD_TILE_RAYS rays also rendered) in
+    # blocks of rows. Forced here on a 48 x 36 image: 5 rows per block at 240 rays (one
+    # sample), 8 blocks = 40 rows, so the last block runs past the image and is cut off.
+    from diffphong import _render as R
+
+    scene = example_scene.replace_options(samples=samples)
+    w = jnp.asarray(np.random.default_rng(3).normal(size=(36, 48, 3)))
+    params, static = eqx.partition(scene, eqx.is_inexact_array)
+
+    rng = np.random.default_rng(4)
+    t = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=x.shape)), params)
+
+    def programs():  # traced afresh: the block sizes are read at trace time
+        def img(p):
+            return R.render_nojit(eqx.combine(p, static))
+
+        def run(p):
+            return (img(p), jax.value_and_grad(lambda q: jnp.sum(img(q) * w))(p),
+                    jax.jvp(img, (p,), (t,))[1])
+
+        return jax.jit(run).lower(params).compile(compiler_options=FAST_COMPILE)(params)
+
+    one_image, (one_loss, one_grad), one_tan = programs()
+    monkeypatch.setattr(R, "TILE_RAYS", 240 * samples * samples)
+    monkeypatch.setattr(R, "FORWARD_TILE_RAYS", 0 if forward_in_blocks else 1 << 30)
+    assert R.row_tiles(scene.camera, samples) == (5, 8)
+    image, (loss_b, grad_b), tan_b = programs()
+    np.testing.assert_allclose(image, one_image, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(loss_b, one_loss, rtol=1e-12)
+    np.testing.assert_allclose(tan_b, one_tan, rtol=1e-10, atol=1e-12)
+    for a, b in zip(jax.tree_util.tree_leaves(grad_b), jax.tree_util.tree_leaves(one_grad)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    assert any(np.any(np.asarray(g) != 0) for g in jax.tree_util.tree_leaves(grad_b))

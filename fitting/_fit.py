@@ -61,6 +61,9 @@ def resolve_batch_mode(batch: str, *, minimiser: bool = False, items: int = 1) -
 
 
 STALL_PATIENCE = 5
+LM_TAU = 1e-3
+"""LM's initial damping relative to the largest diagonal entry of J^T J (Madsen, Nielsen
+and Tingleff's tau)."""
 
 
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05,
@@ -128,6 +131,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     Jacobian it would not use. The predicted reduction ``g.dy + dy^T (J^T J) dy / 2``
     uses them. optimistix's first step only evaluates the start point; here ``init``
     does, so step ``k`` here is optimistix's step ``k + 1``. For a flat (1-D) ``y``.
+
+    The initial damping: optimistix starts at ``1 / s = 1`` in absolute units, so the
+    first steps depend on the scale of the residuals (noise sigma, weights, number of
+    pixels: at 64^2 unweighted that is ~5 % of the largest diagonal entry of ``J^T J``,
+    with sigma = 0.01 at 128^2 ~1e-6). By default (``initial_damping=None``) it is
+    ``tau * max diag(J^T J)`` at the start instead (Madsen, Nielsen and Tingleff, *Methods
+    for non-linear least squares problems*, 2004, section 3.2, tau = 1e-3), and the
+    iterates do not change when every residual is scaled by a constant.
+    ``initial_damping=1.0`` gives optimistix's iteration.
     """
 
     rtol: float
@@ -137,14 +149,28 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     high_cutoff: float = 0.99
     high_constant: float = 3.5
     low_constant: float = 0.25
+    initial_damping: float | None = None
+    tau: float = LM_TAU
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         r, aux = fn(y, args)
         p = y.shape[0]
+        # step_size < 0: not set yet; the first step sets it from J^T J (relative damping).
+        s0 = -1.0 if self.initial_damping is None else 1.0 / self.initial_damping
         return _LMState(
             residual=r, gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
-            stale=jnp.array(True), step_size=jnp.array(1.0, y.dtype), aux=aux,
+            stale=jnp.array(True), step_size=jnp.array(s0, y.dtype), aux=aux,
             terminate=jnp.array(False))
+
+    def _first_step_size(self, gram, step_size):
+        """The trust-region size ``s`` (damping ``1 / s``) of this step: the current one,
+        or, at the first step with relative damping, ``1 / (tau max diag(J^T J))``."""
+        if self.initial_damping is not None:
+            return step_size
+        scale = self.tau * jnp.max(jnp.diag(gram))
+        ok = jnp.isfinite(scale) & (scale > 0)  # an all-zero Jacobian: damping 1
+        s0 = 1.0 / jnp.where(ok, scale, 1.0)
+        return jnp.where(step_size < 0, s0, step_size).astype(step_size.dtype)
 
     def _normal_equations(self, fn, y, args, options, r):
         """``J^T J`` and ``J^T r`` at ``y``, whose residuals are ``r``.
@@ -170,9 +196,9 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             state.stale,
             lambda: self._normal_equations(fn, y, args, options, state.residual),
             lambda: (state.gram, state.grad))
-        ok = state.step_size > jnp.finfo(state.step_size.dtype).eps
-        lam = jnp.where(ok, 1.0 / jnp.where(ok, state.step_size, 1.0),
-                        jnp.finfo(state.step_size.dtype).max)
+        size = self._first_step_size(gram, state.step_size)
+        ok = size > jnp.finfo(size.dtype).eps
+        lam = jnp.where(ok, 1.0 / jnp.where(ok, size, 1.0), jnp.finfo(size.dtype).max)
         p = y.shape[0]
         factor = jax.scipy.linalg.cho_factor(gram + lam * jnp.eye(p, dtype=gram.dtype))
         # A (near-)singular damped system (an unidentifiable free set with little damping)
@@ -186,7 +212,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         accept = actual <= self.low_cutoff * predicted
         good = (actual < self.high_cutoff * predicted) & (predicted < 0)
         mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
-        step_size = (mul * state.step_size).astype(state.step_size.dtype)
+        step_size = (mul * size).astype(size.dtype)
         f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
         done = accept & _cauchy_converged(self.rtol, self.atol, self.norm, y_eval, dy,
                                           r_eval, f_diff)

@@ -293,7 +293,7 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
         return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
 
     ref = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.Normal(lx.Cholesky()))
-    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12, initial_damping=1.0)  # optx's start
     y0 = jnp.asarray(y0)
     rejected = 0
     for k in (3, 8, 20, 200):
@@ -304,6 +304,37 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     assert rejected >= 1  # the comparison covered rejected steps
     # ... and both reach the minimum at (1, 1).
     assert np.allclose(np.asarray(b.value), [1.0, 1.0], atol=1e-6)
+
+
+def test_lm_iterates_do_not_depend_on_the_scale_of_the_residuals(scene_a, target_a):
+    # With the initial damping relative to J^T J (the default), residuals scaled by c
+    # (sigma 1 -> 1/c) scale J^T J, J^T r and the damping by c^2: the same steps. With
+    # optimistix's absolute initial damping they differ (checked, so the test has teeth).
+    import jax
+    import optimistix as optx
+
+    from fitting._bounds import to_unconstrained
+    from fitting._fit import LevenbergMarquardt, _setup
+
+    start = perturbed(scene_a, MATERIAL)
+
+    def after(k, sigma, **kw):
+        st = _setup([target_a], [start], MATERIAL, mask=None, weights=None,
+                    noise="gaussian", sigma=sigma, saturation_aware=False, clip=1.0,
+                    space="linear", nan_policy="error", poisson_floor=1e-3)
+        u0 = jnp.asarray(to_unconstrained(st.view, st.theta0))
+        lm = LevenbergMarquardt(rtol=1e-10, atol=1e-12, **kw)
+        return np.asarray(jax.jit(lambda u: optx.least_squares(
+            st.residual, lm, u, st.args, max_steps=k, throw=False).value)(u0)), np.asarray(u0)
+
+    for k in (1, 3):
+        a, u0 = after(k, 1.0)
+        b, _ = after(k, 1e-3)
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
+        assert not np.allclose(a, u0, rtol=1e-3)  # it moved
+    a, _ = after(1, 1.0, initial_damping=1.0)
+    b, _ = after(1, 1e-3, initial_damping=1.0)
+    assert not np.allclose(a, b, rtol=1e-6)
 
 
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):

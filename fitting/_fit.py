@@ -181,14 +181,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         Jacobian, copied once more through an identity matmul).
         """
         jac = (options or {}).get("jacobian")
-        if jac is not None:
-            res = jax.tree_util.tree_leaves(r)
-            _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
-            return _gram_grad(_jacobian_rows(blocks, len(res)), res, y.shape[0])
         p = y.shape[0]
+        res = jax.tree_util.tree_leaves(r)
+        if jac is not None:
+            _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
+            return _gram_grad(jac.residual.jacobian_rows(blocks), res, p)
         _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
-        return _gram_grad(cols, jax.tree_util.tree_leaves(r), p)
+        every = np.arange(p)
+        return _gram_grad([(every, c.reshape(p, -1)) for c in cols], res, p)
 
     def step(self, fn, y, args, options, state, tags):
         # J^T J and J^T r at y, formed only when y has moved (after an accepted step).
@@ -230,17 +231,17 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return y, aux, {}
 
 
-def _jacobian_rows(blocks, n_parts):
-    """The ``(p, n_j)`` rows of ``J^T`` of each residual part ``j`` from the per-parameter
-    blocks of :meth:`Residual.value_and_jacobian`."""
-    return [jnp.concatenate([blk[j] for blk in blocks], axis=0) for j in range(n_parts)]
-
-
-def _gram_grad(cols, res, p):
-    """``J^T J`` and ``J^T r`` from the Jacobian's rows ``cols[j]`` ``(p, n_j)`` of each
-    residual part ``res[j]``."""
-    gram = sum(c.reshape(p, -1) @ c.reshape(p, -1).T for c in cols)
-    grad = sum(c.reshape(p, -1) @ x.reshape(-1) for c, x in zip(cols, res))
+def _gram_grad(rows, res, p):
+    """``J^T J`` and ``J^T r`` from :meth:`Residual.jacobian_rows` ``rows[j]`` (index,
+    ``(m_j, n_j)`` rows of ``J^T``) of each residual part ``res[j]``."""
+    gram = jnp.zeros((p, p), res[0].dtype)
+    grad = jnp.zeros((p,), res[0].dtype)
+    for part, x in zip(rows, res):
+        if part is None:
+            continue
+        index, a = part
+        gram = gram.at[index[:, None], index[None, :]].add(a @ a.T)
+        grad = grad.at[index].add(a @ x.reshape(-1))
     return gram, grad
 
 
@@ -351,7 +352,7 @@ _CappedMinimiser = _step_capped(optx.AbstractMinimiser)
 def step_capped(solver, cap):
     """``solver`` limited to ``cap`` steps, where ``cap`` is an array (traced)."""
     cls = _CappedMinimiser if isinstance(solver, optx.AbstractMinimiser) else _CappedLeastSquares
-    return cls(solver, jnp.asarray(cap))
+    return cls(solver, np.asarray(cap, np.int32))
 
 
 def default_max_steps(solver: str) -> int:
@@ -418,29 +419,81 @@ class Residual(eqx.Module):
     def __call__(self, u, args):
         return self._from_unconstrained_parts(self._split(u), args)
 
+    def jacobian_layout(self) -> tuple[tuple[tuple[int, ...], ...], ...]:
+        """``layout[k][j]``: the components of free parameter ``k`` whose Jacobian rows
+        for residual part ``j`` are not identically zero (static).
+
+        Part ``j`` is colour channel ``j % 3`` of image ``j // 3``. A parameter reaches no
+        part of an image whose scene does not have it (``fit_multi``), and a colour
+        parameter's red component reaches only red residuals (``ParamSpec.per_channel``:
+        the Phong equation never mixes channels).
+        """
+        present = [{s.name for s, _, _ in m} for m in self.maps]
+        out = []
+        for spec in self.specs:
+            ch = spec.channels()
+            out.append(tuple(
+                () if spec.name not in present[j // 3]
+                else tuple(range(spec.size)) if ch is None
+                else tuple(i for i, c in enumerate(ch) if c == j % 3)
+                for j in range(3 * len(self.maps))))
+        return tuple(out)
+
     def _jvp_blocks(self, parts, fn):
         r, blocks = None, []
+        layout = self.jacobian_layout()
         for k, part in enumerate(parts):
             def g(x, k=k):
                 return fn(parts[:k] + [x] + parts[k + 1:])
 
-            basis = jnp.eye(part.shape[0], dtype=part.dtype)
+            eye = jnp.eye(part.shape[0], dtype=part.dtype)
+            if self.specs[k].per_channel:
+                # One JVP per component: the tangents of the other channels are never
+                # formed (a vmap over the components would compute all three).
+                tan = {}
+                for i in sorted(set().union(*layout[k])):
+                    r, tan[i] = jax.jvp(g, (part,), (eye[i],))
+                blocks.append(tuple(
+                    jnp.stack([tan[i][j] for i in comps]) if comps else None
+                    for j, comps in enumerate(layout[k])))
+                continue
             r, jt = jax.vmap(lambda t, g=g, part=part: jax.jvp(g, (part,), (t,)),
-                             out_axes=(None, 0))(basis)
-            blocks.append(jt)
+                             out_axes=(None, 0))(eye)
+            blocks.append(tuple(b if comps else None for b, comps in zip(jt, layout[k])))
         return r, tuple(blocks)
+
+    def jacobian_rows(self, blocks):
+        """Per residual part ``j``: ``(index, rows)``, the ``(m_j, n_j)`` rows of ``J^T``
+        that are not identically zero and their indices into the free vector, or ``None``
+        for a part no parameter reaches; from :meth:`value_and_jacobian`'s blocks (host
+        or traced arrays)."""
+        layout = self.jacobian_layout()
+        offsets = self.view.offsets
+        out = []
+        for j in range(3 * len(self.maps)):
+            ks = [k for k in range(len(self.specs)) if layout[k][j]]
+            if not ks:
+                out.append(None)
+                continue
+            index = np.asarray([int(offsets[k]) + i for k in ks for i in layout[k][j]])
+            mats = [blocks[k][j] for k in ks]
+            cat = np.concatenate if isinstance(mats[0], np.ndarray) else jnp.concatenate
+            out.append((index, mats[0] if len(mats) == 1 else cat(mats, axis=0)))
+        return out
 
     def value_and_jacobian(self, u, args):
         """Residuals (the tuple of :meth:`_residual_of_scenes`) and the Jacobian w.r.t.
-        ``u`` as blocks: ``blocks[k][j]`` is ``(p_k, n_j)``, the rows of ``J^T`` belonging
-        to free parameter k and residual part j (see :func:`gram_and_rss`).
+        ``u`` as blocks: ``blocks[k][j]`` is ``(m_kj, n_j)``, the rows of ``J^T`` of the
+        components ``jacobian_layout()[k][j]`` of free parameter k in residual part j,
+        ``None`` where there are none (see :meth:`jacobian_rows`).
 
-        One JVP per parameter (vmapped over its components) with the other parameters
-        closed over as constants, so tangents only follow the operations each parameter
-        reaches (kd's never enters the geometry), and XLA shares the identical primals.
-        The blocks are not concatenated inside the program: on CPU, XLA fuses such a
-        concatenate (or transpose) with the renders into a per-element branch that
-        recomputes them (3x the cost of the blocks themselves at 128^2).
+        One JVP per parameter (vmapped over its components; one per component for a
+        colour parameter) with the other parameters closed over as constants, so tangents
+        only follow the operations each parameter reaches (kd's never enters the
+        geometry), and XLA shares the identical primals. The blocks are not concatenated
+        inside the program: on CPU, XLA fuses such a concatenate (or transpose) with the
+        renders into a per-element branch that recomputes them (3x the cost of the blocks
+        themselves at 128^2).
         """
         return self._jvp_blocks(self._split(u),
                                 lambda ps: self._from_unconstrained_parts(ps, args))
@@ -494,7 +547,8 @@ def _fused_jvp(primals, tangents):
     r, blocks = _materialised(gate, residual.value_and_jacobian, u, args)
     if du is None:
         return r, jax.tree_util.tree_map(jnp.zeros_like, r)
-    return r, tuple(du @ rows for rows in _jacobian_rows(blocks, len(r)))  # J_j du
+    return r, tuple(jnp.zeros_like(x) if part is None else du[part[0]] @ part[1]  # J_j du
+                    for part, x in zip(residual.jacobian_rows(blocks), r))
 
 
 def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
@@ -508,23 +562,19 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
                               max_steps=max_steps, throw=False)
 
 
-def gram_and_rss(r, blocks, k: int) -> tuple[np.ndarray, float]:
+def gram_and_rss(residual: Residual, r, blocks, k: int) -> tuple[np.ndarray, float]:
     """``J^T J`` ``(p, p)`` and ``r^T r`` in float64 for batch item ``k`` of host arrays
     from :meth:`Residual.value_and_jacobian` with a leading batch axis."""
-    rows = [np.shape(blk[0][k])[0] for blk in blocks]
-    widths = [np.size(part[k]) for part in r]
-    # One float64 (p, n) matrix, filled in place, and one product: half the time of a
-    # product per residual part (each with its own converted copy).
-    m = np.empty((sum(rows), sum(widths)))
-    col = 0
-    for j, w in enumerate(widths):
-        row = 0
-        for blk, h in zip(blocks, rows):
-            m[row:row + h, col:col + w] = np.asarray(blk[j][k]).reshape(h, w)
-            row += h
-        col += w
+    p = residual.view.size
+    gram = np.zeros((p, p))
+    item = jax.tree_util.tree_map(lambda x: x[k], blocks)
+    for part in residual.jacobian_rows(item):
+        if part is not None:
+            index, a = part
+            a = np.asarray(a, np.float64)
+            gram[np.ix_(index, index)] += a @ a.T
     x = np.concatenate([np.asarray(part[k], np.float64).ravel() for part in r])
-    return m @ m.T, float(x @ x)
+    return gram, float(x @ x)
 
 
 @jit
@@ -827,21 +877,22 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         rows += [to_unconstrained(st.view, random_natural(st.view, st.theta0, rng))
                  for _ in range(int(starts) - 1)]
         u0.append(np.stack(rows))
-    u0 = jax.device_put(np.stack(u0).astype(np.dtype(dtype)))
+    u0 = np.stack(u0).astype(np.dtype(dtype))
     b = len(setups)
-    # Stacked on the host and transferred once (eager jnp.stack costs a dispatch per leaf).
-    args = jax.device_put(jax.tree_util.tree_map(
+    # Stacked on the host and handed to the compiled solve as numpy arrays (transferred in
+    # its dispatch: eager jnp.stack costs a dispatch per leaf, device_put ~1 ms of Python).
+    args = jax.tree_util.tree_map(
         lambda *xs: np.stack([np.asarray(x) for x in xs]) if eqx.is_array(xs[0]) else xs[0],
-        *[st.args for st in setups]))
+        *[st.args for st in setups])
     t0 = time.perf_counter()
-    numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, jnp.asarray(True),
+    numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
                                  batch_mode)
     thetas, codes, steps, losses, res, blocks = jax.device_get(numbers)
     elapsed = (time.perf_counter() - t0) / b
     losses_np = np.asarray(losses, dtype=np.float64)
     out = []
     for k, st in enumerate(setups):
-        gram, rss = gram_and_rss(res, blocks, k)
+        gram, rss = gram_and_rss(s0.residual, res, blocks, k)
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            steps[k], losses_np[k], gram, rss, elapsed, solver, int(starts),
                            scale_covariance, rcond))

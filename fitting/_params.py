@@ -71,10 +71,16 @@ class ParamSpec:
     index: tuple
     labels: tuple[str, ...]
     bound: Bound
+    per_channel: bool = False  # component "r"/"g"/"b" reaches only that colour channel
 
     @property
     def size(self) -> int:
         return len(self.labels)
+
+    def channels(self) -> tuple[int, ...] | None:
+        """The colour channel (0, 1, 2) each component reaches alone, or ``None`` when
+        every component may reach every channel (positions, exponents, ...)."""
+        return tuple(RGB.index(lab) for lab in self.labels) if self.per_channel else None
 
     def component_names(self) -> list[str]:
         if self.size == 1:
@@ -96,12 +102,12 @@ def available_params(scene: Scene) -> list[ParamSpec]:
     add = specs.append
     for k, name in enumerate(scene.materials.names):
         p = f"materials.{name}"
-        add(ParamSpec(f"{p}.ka", lambda s: s.materials.ka, (k,), RGB, UNIT))
-        add(ParamSpec(f"{p}.kd", lambda s: s.materials.kd, (k,), RGB, UNIT))
-        add(ParamSpec(f"{p}.ks", lambda s: s.materials.ks, (k,), RGB, UNIT))
+        add(ParamSpec(f"{p}.ka", lambda s: s.materials.ka, (k,), RGB, UNIT, True))
+        add(ParamSpec(f"{p}.kd", lambda s: s.materials.kd, (k,), RGB, UNIT, True))
+        add(ParamSpec(f"{p}.ks", lambda s: s.materials.ks, (k,), RGB, UNIT, True))
         add(ParamSpec(f"{p}.alpha", lambda s: s.materials.alpha, (k,), ("",),
                       Bound("scaled", 0.0, 1000.0)))
-        add(ParamSpec(f"{p}.ke", lambda s: s.materials.ke, (k,), RGB, NONNEG))
+        add(ParamSpec(f"{p}.ke", lambda s: s.materials.ke, (k,), RGB, NONNEG, True))
     L = scene.lights
     for i, kind in enumerate(L.kind):
         p = f"lights.{i}"
@@ -109,10 +115,12 @@ def available_params(scene: Scene) -> list[ParamSpec]:
             add(ParamSpec(f"{p}.position", lambda s: s.lights.position, (i,), XYZ, FREE))
         if kind in ("directional", "spot"):
             add(ParamSpec(f"{p}.direction", lambda s: s.lights.direction, (i,), XYZ, FREE))
-        add(ParamSpec(f"{p}.ambient", lambda s: s.lights.ambient, (i,), RGB, NONNEG))
+        add(ParamSpec(f"{p}.ambient", lambda s: s.lights.ambient, (i,), RGB, NONNEG, True))
         if kind != "ambient":
-            add(ParamSpec(f"{p}.diffuse", lambda s: s.lights.diffuse, (i,), RGB, NONNEG))
-            add(ParamSpec(f"{p}.specular", lambda s: s.lights.specular, (i,), RGB, NONNEG))
+            add(ParamSpec(f"{p}.diffuse", lambda s: s.lights.diffuse, (i,), RGB, NONNEG,
+                          True))
+            add(ParamSpec(f"{p}.specular", lambda s: s.lights.specular, (i,), RGB, NONNEG,
+                          True))
         if kind in ("point", "spot"):
             add(ParamSpec(f"{p}.attenuation", lambda s: s.lights.attenuation, (i,),
                           ("a", "b", "c"), NONNEG))
@@ -130,7 +138,8 @@ def available_params(scene: Scene) -> list[ParamSpec]:
     add(ParamSpec("camera.target", lambda s: s.camera.target, (), XYZ, FREE))
     add(ParamSpec("camera.fov_y", lambda s: s.camera.fov_y, (), ("",),
                   Bound("scaled", 0.0, 180.0)))
-    add(ParamSpec("render.global_ambient", lambda s: s.options.global_ambient, (), RGB, NONNEG))
+    add(ParamSpec("render.global_ambient", lambda s: s.options.global_ambient, (), RGB, NONNEG,
+                  True))
     return specs
 
 

@@ -337,6 +337,46 @@ def test_lm_iterates_do_not_depend_on_the_scale_of_the_residuals(scene_a, target
     assert not np.allclose(a, b, rtol=1e-6)
 
 
+def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_scene):
+    # The fit's Jacobian keeps only the rows of J^T that can be non-zero: a colour
+    # component reaches its own channel alone, and a parameter no part of an image whose
+    # scene lacks it (lights.1 exists only in scene_a). Against JAX's dense jacfwd.
+    import jax
+
+    from fitting._bounds import to_unconstrained
+    from fitting._fit import _gram_grad, _setup, gram_and_rss
+
+    free = ["materials.red.kd", "lights.0.position", "lights.1.diffuse",
+            "render.global_ambient"]
+    scenes = [scene_a, spot_scene]
+    st = _setup([render(s) for s in scenes], scenes, free, mask=None, weights=None,
+                noise="gaussian", sigma=None, saturation_aware=False, clip=1.0,
+                space="linear", nan_policy="error", poisson_floor=1e-3)
+    res = st.residual
+    u = jnp.asarray(to_unconstrained(st.view, st.theta0))
+    r, blocks = jax.jit(lambda v, a: res.value_and_jacobian(v, a))(u, st.args)
+    dense = np.asarray(jax.jacfwd(lambda v: jnp.concatenate(res(v, st.args)))(u))
+    rows = res.jacobian_rows(jax.device_get(blocks))
+    widths = [x.size for x in r]
+    ends = np.cumsum(widths)
+    rebuilt = np.zeros_like(dense)
+    kept = 0
+    for part, end, w in zip(rows, ends, widths):
+        if part is not None:
+            rebuilt[end - w:end, part[0]] = np.asarray(part[1]).T
+            kept += len(part[0])
+    assert kept < dense.shape[1] * len(widths) / 2  # most rows were dropped ...
+    np.testing.assert_allclose(rebuilt, dense, rtol=1e-10, atol=1e-13)  # ... all zero
+    rvec = np.concatenate([np.asarray(x) for x in r])
+    gram, grad = _gram_grad(res.jacobian_rows(blocks), r, dense.shape[1])
+    np.testing.assert_allclose(gram, dense.T @ dense, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(grad, dense.T @ rvec, rtol=1e-10, atol=1e-12)
+    batched = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], (r, blocks))
+    g64, rss = gram_and_rss(res, *batched, 0)
+    np.testing.assert_allclose(g64, dense.T @ dense, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(rss, rvec @ rvec, rtol=1e-12)
+
+
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
     # fitting.least_squares hands LM the fused Jacobian through options; optimistix's own
     # path linearises the plain residual (JAX's forward mode). Same iterates (float64).

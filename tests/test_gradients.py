@@ -483,6 +483,8 @@ def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatc
     # Large images are differentiated (and from FORWARD_TILE_RAYS rays also rendered) in
     # blocks of rows. Forced here on a 48 x 36 image: 5 rows per block at 240 rays (one
     # sample), 8 blocks = 40 rows, so the last block runs past the image and is cut off.
+    # Image, loss and gradient through render; the JVP through render_planes (the fitting
+    # residual's forward-mode path).
     from diffphong import _render as R
 
     scene = example_scene.replace_options(samples=samples)
@@ -496,9 +498,12 @@ def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatc
         def img(p):
             return R.render_nojit(eqx.combine(p, static))
 
+        def planes(p):  # the fitting residual's view of the image
+            return jnp.stack(R.render_planes(eqx.combine(p, static)), axis=-1)
+
         def run(p):
             return (img(p), jax.value_and_grad(lambda q: jnp.sum(img(q) * w))(p),
-                    jax.jvp(img, (p,), (t,))[1])
+                    jax.jvp(planes, (p,), (t,))[1])
 
         return jax.jit(run).lower(params).compile(compiler_options=FAST_COMPILE)(params)
 

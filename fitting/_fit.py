@@ -140,6 +140,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     for non-linear least squares problems*, 2004, section 3.2, tau = 1e-3), and the
     iterates do not change when every residual is scaled by a constant.
     ``initial_damping=1.0`` gives optimistix's iteration.
+
+    Termination: optimistix's Cauchy test, and, when ``options["loss_floor"]`` is given
+    (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss), an
+    accepted step whose predicted reduction was below it: the loss cannot resolve what the
+    next, smaller step could gain. In float32 a noise-free fit reaches that floor long
+    before the Cauchy test passes (the parameters keep moving by rounding noise): the
+    benchmark fits end after 6-12 steps instead of 11-23, at a rounding-level error.
+    With noisy targets the floor is far below the loss (float64 alike), and the Cauchy test
+    ends the solve as before.
     """
 
     rtol: float
@@ -217,6 +226,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
         done = accept & _cauchy_converged(self.rtol, self.atol, self.norm, y_eval, dy,
                                           r_eval, f_diff)
+        floor = (options or {}).get("loss_floor")
+        if floor is not None:
+            # The step just taken was predicted to gain less than the loss can resolve
+            # (its rounding level): the next, smaller one cannot gain anything either.
+            done = done | (accept & (-predicted < floor))
         pick = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
             lambda x, z: jnp.where(accept, x, z), a, b)
         new = _LMState(residual=pick(r_eval, state.residual), gram=gram, grad=grad,
@@ -558,8 +572,17 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
         return optx.least_squares(residual, solver, u0, args, max_steps=max_steps,
                                   throw=False)
     fn = _FusedJacobian(residual, gate)
-    return optx.least_squares(fn, solver, u0, args, options={"jacobian": fn},
+    return optx.least_squares(fn, solver, u0, args,
+                              options={"jacobian": fn, "loss_floor": loss_floor(args)},
                               max_steps=max_steps, throw=False)
+
+
+def loss_floor(args):
+    """``0.5 sum (eps w y)^2``: the rounding level of the loss ``0.5 |r|^2`` for targets
+    ``y`` and weights ``w`` in ``args`` (a relative error ``eps`` on every prediction)."""
+    _, targets, weights, _ = args
+    eps = jnp.finfo(jnp.result_type(targets[0])).eps
+    return 0.5 * sum(jnp.sum(jnp.square(eps * w * y)) for y, w in zip(targets, weights))
 
 
 def gram_and_rss(residual: Residual, r, blocks, k: int) -> tuple[np.ndarray, float]:

@@ -377,6 +377,51 @@ def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_
     np.testing.assert_allclose(rss, rvec @ rvec, rtol=1e-12)
 
 
+def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
+    # With options["loss_floor"] (as fitting passes it) LM also stops after an accepted
+    # step predicted to gain less than the loss's rounding level: a noise-free float32
+    # fit ends sooner at the same accuracy; a noisy one, whose loss is far above that
+    # level, takes exactly the same steps.
+    import jax
+    import optimistix as optx
+
+    from fitting._bounds import to_natural, to_unconstrained
+    from fitting._fit import LevenbergMarquardt, _FusedJacobian, _setup, loss_floor
+
+    s32 = scene_a.astype(jnp.float32)
+    start = perturbed(s32, MATERIAL)
+    truth = theta_of(s32, MATERIAL)
+    noisy = target_a + np.random.default_rng(5).normal(0.0, SIGMA, target_a.shape)
+
+    def solve(target, sigma, with_floor):
+        st = _setup([np.asarray(target, np.float32)], [start], MATERIAL, mask=None,
+                    weights=None, noise="gaussian", sigma=sigma, saturation_aware=False,
+                    clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3)
+        u0 = jnp.asarray(to_unconstrained(st.view, st.theta0), jnp.float32)
+        lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+
+        def run(u, a, gate):
+            fn = _FusedJacobian(st.residual, gate)
+            opts = {"jacobian": fn}
+            if with_floor:
+                opts["loss_floor"] = loss_floor(a)
+            sol = optx.least_squares(fn, lm, u, a, options=opts, max_steps=60, throw=False)
+            return to_natural(st.view, sol.value), sol.stats["num_steps"]
+
+        theta, steps = jax.jit(run)(u0, st.args, jnp.asarray(True))
+        return np.asarray(theta, np.float64), int(steps)
+
+    theta_f, steps_f = solve(target_a, None, True)
+    theta_n, steps_n = solve(target_a, None, False)
+    assert steps_f < steps_n
+    for theta in (theta_f, theta_n):
+        assert np.max(np.abs(theta - truth) / np.abs(truth)) < 1e-4
+    a, steps_a = solve(noisy, SIGMA, True)
+    b, steps_b = solve(noisy, SIGMA, False)
+    assert steps_a == steps_b
+    np.testing.assert_array_equal(a, b)
+
+
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
     # fitting.least_squares hands LM the fused Jacobian through options; optimistix's own
     # path linearises the plain residual (JAX's forward mode). Same iterates (float64).

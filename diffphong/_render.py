@@ -83,19 +83,14 @@ def row_tiles(camera, samples: int) -> tuple[int, int]:
     return -(-camera.height // n), n  # balanced: the last block is not nearly empty
 
 
-def _box_filtered(scene: Scene, row0=0, rows=None):
-    """The box-filtered colour of rows ``row0 ..`` (all rows: ``rows=None``) as a
-    :class:`V3` of ``(rows, W)`` planes, and the hits of every sample."""
+def _planes(scene: Scene, row0=0, rows=None):
+    """The box-filtered colour as three ``(H, W)`` planes (with ``rows``: of the rows
+    ``row0 ..`` only, ``(rows, W)``), and the hits of every sample."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s, row0, rows)  # components (k, rows, W)
     colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True)
     shape = jnp.shape(d.x)
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
-
-
-def _planes(scene: Scene):
-    """The box-filtered colour as three ``(H, W)`` planes, and the hits of every sample."""
-    return _box_filtered(scene)
 
 
 def _in_blocks(scene: Scene):
@@ -106,7 +101,7 @@ def _in_blocks(scene: Scene):
 
     @functools.partial(jax.checkpoint, prevent_cse=False)  # in a loop: no barrier needed
     def block(row0):
-        return _box_filtered(scene, row0, rows)[0].stack()  # (rows, W, 3)
+        return _planes(scene, row0, rows)[0].stack()  # (rows, W, 3)
 
     blocks = jax.lax.map(block, jnp.arange(n, dtype=jnp.int32) * rows)  # (n, rows, W, 3)
     cam = scene.camera
@@ -131,7 +126,7 @@ def _image(scene: Scene):
     Derivatives of larger images go through blocks of rows: at 512^2 and more, XLA's
     reverse mode of the one-piece render streams ~80 image-sized intermediate arrays
     through memory; in blocks they stay in cache (value-and-grad ~1.5x faster at 512^2,
-    ~1.8x at 1024^2, and a fraction of the memory). The plain forward render stays in one
+    ~1.7x at 1024^2, and a fraction of the memory). The plain forward render stays in one
     piece up to :data:`FORWARD_TILE_RAYS` rays, where that is faster.
     """
     cam, s = scene.camera, scene.options.samples

@@ -484,7 +484,7 @@ class Residual(eqx.Module):
         layout = self.jacobian_layout()
         offsets = self.view.offsets
         out = []
-        for j in range(3 * len(self.maps)):
+        for j in range(len(layout[0])):
             ks = [k for k in range(len(self.specs)) if layout[k][j]]
             if not ks:
                 out.append(None)
@@ -609,7 +609,8 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     ``(B, N, p)``, result codes, step counts and losses ``(B, N)``; then at the best start:
     residuals and Jacobian blocks w.r.t. the natural values (as
     :meth:`Residual.value_and_jacobian`). ``scenes``: the B fitted scenes.
-    ``gate``: ``jnp.asarray(True)``, passed in so that it is traced (see _FusedJacobian).
+    ``gate``: a ``True`` array (numpy or JAX), passed in so that it is traced (see
+    _FusedJacobian).
     """
 
     starts = u0.shape[1]

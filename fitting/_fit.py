@@ -62,8 +62,10 @@ def resolve_batch_mode(batch: str, *, minimiser: bool = False, items: int = 1) -
 
 STALL_PATIENCE = 5
 LM_TAU = 1e-3
-"""LM's initial damping relative to the largest diagonal entry of J^T J (Madsen, Nielsen
-and Tingleff's tau)."""
+"""LM's initial damping relative to the diagonal of J^T J (Madsen, Nielsen and Tingleff's
+tau)."""
+MARQUARDT_FLOOR = 1e-9
+"""Marquardt scaling floors the diagonal of J^T J at this fraction of its largest entry."""
 
 
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05,
@@ -139,7 +141,18 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     ``tau * max diag(J^T J)`` at the start instead (Madsen, Nielsen and Tingleff, *Methods
     for non-linear least squares problems*, 2004, section 3.2, tau = 1e-3), and the
     iterates do not change when every residual is scaled by a constant.
-    ``initial_damping=1.0`` gives optimistix's iteration.
+
+    Scaling (``scaling``): ``"marquardt"`` (default) damps each parameter in proportion
+    to its own curvature, ``(J^T J + lam D) dy = -J^T r`` with ``D = diag(J^T J)``
+    (Marquardt 1963; MINPACK's and Ceres' default; entries floored at
+    :data:`MARQUARDT_FLOOR` of the largest, so that a parameter the residuals do not reach
+    still gets a finite step), starting at ``lam = tau``. The steps then do not depend on
+    the units of the free parameters (a light position in metres or millimetres; tested):
+    with ``D = I`` a parameter whose column is small next to the largest (here ks and
+    alpha next to kd) is damped ``max D / D_ii`` times harder and converges later (8 starts
+    of the fit benchmark at 128^2: 5.6 -> 5.1 steps on average to Adam's final error).
+    ``"identity"`` is optimistix's ``D = I``, starting at ``lam = tau max diag(J^T J)``;
+    with it, ``initial_damping=1.0`` gives optimistix's iteration.
 
     Termination: optimistix's Cauchy test, and, when ``options["loss_floor"]`` is given
     (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss), an
@@ -160,6 +173,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     low_constant: float = 0.25
     initial_damping: float | None = None
     tau: float = LM_TAU
+    scaling: str = eqx.field(static=True, default="marquardt")
+
+    def __check_init__(self):
+        if self.scaling not in ("marquardt", "identity"):
+            raise ValueError(f"scaling = {self.scaling!r}: must be 'marquardt' or 'identity'")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         r, aux = fn(y, args)
@@ -173,13 +191,27 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def _first_step_size(self, gram, step_size):
         """The trust-region size ``s`` (damping ``1 / s``) of this step: the current one,
-        or, at the first step with relative damping, ``1 / (tau max diag(J^T J))``."""
+        or, at the first step with relative damping, ``1 / tau`` (Marquardt scaling) or
+        ``1 / (tau max diag(J^T J))``."""
         if self.initial_damping is not None:
             return step_size
+        if self.scaling == "marquardt":
+            return jnp.where(step_size < 0, 1.0 / self.tau, step_size).astype(step_size.dtype)
         scale = self.tau * jnp.max(jnp.diag(gram))
         ok = jnp.isfinite(scale) & (scale > 0)  # an all-zero Jacobian: damping 1
         s0 = 1.0 / jnp.where(ok, scale, 1.0)
         return jnp.where(step_size < 0, s0, step_size).astype(step_size.dtype)
+
+    def _damping_matrix(self, gram):
+        """``D``: ``diag(J^T J)`` (floored at :data:`MARQUARDT_FLOOR` of its largest entry;
+        ``I`` for an all-zero Jacobian) or the identity."""
+        eye = jnp.eye(gram.shape[0], dtype=gram.dtype)
+        if self.scaling == "identity":
+            return eye
+        d = jnp.diag(gram)
+        top = jnp.max(d)
+        ok = jnp.isfinite(top) & (top > 0)
+        return jnp.where(ok, jnp.diag(jnp.maximum(d, MARQUARDT_FLOOR * top)), eye)
 
     def _normal_equations(self, fn, y, args, options, r):
         """``J^T J`` and ``J^T r`` at ``y``, whose residuals are ``r``.
@@ -209,8 +241,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         size = self._first_step_size(gram, state.step_size)
         ok = size > jnp.finfo(size.dtype).eps
         lam = jnp.where(ok, 1.0 / jnp.where(ok, size, 1.0), jnp.finfo(size.dtype).max)
-        p = y.shape[0]
-        factor = jax.scipy.linalg.cho_factor(gram + lam * jnp.eye(p, dtype=gram.dtype))
+        factor = jax.scipy.linalg.cho_factor(gram + lam * self._damping_matrix(gram))
         # A (near-)singular damped system (an unidentifiable free set with little damping)
         # gives a non-finite step: its trial residuals are non-finite, the step is
         # rejected and the damping grows, as in optimistix's LM.

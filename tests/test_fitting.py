@@ -293,7 +293,8 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
         return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
 
     ref = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.Normal(lx.Cholesky()))
-    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12, initial_damping=1.0)  # optx's start
+    # optimistix's start and its damping lam * I
+    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12, initial_damping=1.0, scaling="identity")
     y0 = jnp.asarray(y0)
     rejected = 0
     for k in (3, 8, 20, 200):
@@ -332,9 +333,40 @@ def test_lm_iterates_do_not_depend_on_the_scale_of_the_residuals(scene_a, target
         b, _ = after(k, 1e-3)
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
         assert not np.allclose(a, u0, rtol=1e-3)  # it moved
-    a, _ = after(1, 1.0, initial_damping=1.0)
-    b, _ = after(1, 1e-3, initial_damping=1.0)
+    a, _ = after(1, 1.0, initial_damping=1.0, scaling="identity")
+    b, _ = after(1, 1e-3, initial_damping=1.0, scaling="identity")
     assert not np.allclose(a, b, rtol=1e-6)
+
+
+def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
+    # With D = diag(J^T J) (the default), fitting z = y / c (parameters in other units)
+    # scales J's columns by c, D by c^2 and the steps by 1 / c: after every k steps the
+    # iterates are the same point. With D = I they are not (checked: the test has teeth).
+    import optimistix as optx
+
+    from fitting._fit import LevenbergMarquardt
+
+    def rosenbrock(y, args):
+        return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
+
+    c = jnp.asarray([1e-2, 30.0])
+    y0 = jnp.asarray([-1.2, 1.0])
+
+    def after(k, **kw):
+        lm = LevenbergMarquardt(rtol=1e-10, atol=1e-12, **kw)
+        a = optx.least_squares(rosenbrock, lm, y0, None, max_steps=k, throw=False).value
+        b = optx.least_squares(lambda z, args: rosenbrock(c * z, args), lm, y0 / c, None,
+                               max_steps=k, throw=False).value
+        return np.asarray(a), np.asarray(c * b)
+
+    for k in (1, 4, 12):
+        a, b = after(k)
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(a, np.asarray(y0))  # it moved
+    a, _ = after(200)
+    np.testing.assert_allclose(a, [1.0, 1.0], atol=1e-6)
+    a, b = after(4, scaling="identity")
+    assert not np.allclose(a, b, rtol=1e-3)
 
 
 def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_scene):

@@ -80,7 +80,8 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05
     # an order of magnitude faster per step at image sizes. GN, undamped, uses an SVD so
     # that rank-deficient (unidentifiable) free sets still give a least-norm step.
     if name == "lm":
-        return Patient(LevenbergMarquardt(rtol=rtol, atol=atol), patience)
+        return Patient(LevenbergMarquardt(rtol=rtol, atol=atol, keep_jacobian=True),
+                       patience)
     if name == "gn":
         return Patient(optx.GaussNewton(rtol=rtol, atol=atol,
                                         linear_solver=lx.Normal(lx.SVD())), patience)
@@ -101,7 +102,10 @@ class _LMState(eqx.Module):
     stale: jax.Array  # y changed since gram/grad were formed
     step_size: jax.Array  # trust-region size; the damping is 1 / step_size
     aux: object
-    terminate: jax.Array
+    terminate: jax.Array  # converged (the final step, with keep_jacobian, may be pending)
+    blocks: object  # keep_jacobian: the natural-unit Jacobian blocks at y (else None)
+    finish: jax.Array  # keep_jacobian: a wrapper asked to stop once the Jacobian is fresh
+    trials: jax.Array  # trial steps taken (not counting the final Jacobian-only step)
 
 
 def _tree_sum_squares(tree):
@@ -162,6 +166,17 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     benchmark fits end after 6-12 steps instead of 11-23, at a rounding-level error.
     With noisy targets the floor is far below the loss (float64 alike), and the Cauchy test
     ends the solve as before.
+
+    ``keep_jacobian`` (with ``options["jacobian"]``, as :func:`least_squares` passes it):
+    the Jacobian is taken in natural units (and scaled by the reparameterisation's
+    derivative for the step), and the solve ends only once it is fresh at the final point:
+    after the last accepted step, or when a wrapper asks to stop (:meth:`request_finish`),
+    one more loop trip evaluates it there without moving. ``state.blocks`` then hold the
+    Jacobian the covariance needs, so the compiled fit contains one copy of the
+    Jacobian's program instead of two (one in the loop, one after it): ~40 % of the
+    compilation of an LM fit. It is the Jacobian the fit would have evaluated after the
+    loop; ``state.trials`` counts the trial steps (the extra trip is not one), and the
+    loop needs room for one trip more than ``max_steps``.
     """
 
     rtol: float
@@ -174,6 +189,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     initial_damping: float | None = None
     tau: float = LM_TAU
     scaling: str = eqx.field(static=True, default="marquardt")
+    keep_jacobian: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.scaling not in ("marquardt", "identity"):
@@ -184,10 +200,34 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         p = y.shape[0]
         # step_size < 0: not set yet; the first step sets it from J^T J (relative damping).
         s0 = -1.0 if self.initial_damping is None else 1.0 / self.initial_damping
+        blocks = None
+        if self.keep_jacobian:
+            jac = self._fused(options)
+            shapes = jax.eval_shape(jac.residual.natural_value_and_jacobian, y, args)[1]
+            blocks = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
         return _LMState(
             residual=r, gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
             stale=jnp.array(True), step_size=jnp.array(s0, y.dtype), aux=aux,
-            terminate=jnp.array(False))
+            terminate=jnp.array(False), blocks=blocks, finish=jnp.array(False),
+            trials=jnp.array(0, jnp.int32))
+
+    def _fused(self, options):
+        jac = (options or {}).get("jacobian")
+        if jac is None:
+            raise ValueError("LevenbergMarquardt(keep_jacobian=True) needs "
+                             "options['jacobian'] (see fitting._fit.least_squares)")
+        return jac
+
+    def request_finish(self, state, flag):
+        """``state`` asked (where ``flag``) to stop as soon as its Jacobian is fresh."""
+        if not self.keep_jacobian:
+            return state
+        return eqx.tree_at(lambda s: s.finish, state, state.finish | flag)
+
+    def ready(self, state):
+        """Whether the solve may stop here: with ``keep_jacobian``, only where the
+        Jacobian at the current point has been evaluated."""
+        return ~state.stale if self.keep_jacobian else jnp.array(True)
 
     def _first_step_size(self, gram, step_size):
         """The trust-region size ``s`` (damping ``1 / s``) of this step: the current one,
@@ -224,20 +264,33 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         jac = (options or {}).get("jacobian")
         p = y.shape[0]
         res = jax.tree_util.tree_leaves(r)
+        if self.keep_jacobian:
+            # Natural-unit blocks (kept for the covariance), scaled row by row by
+            # d theta / d u of the (elementwise) reparameterisation for the step.
+            view = jac.residual.view
+            theta, dtheta = jax.jvp(lambda v: to_natural(view, v), (y,), (jnp.ones_like(y),))
+            _, blocks = _materialised(jac.gate, jac.residual.natural_value_and_jacobian,
+                                      theta, args)
+            rows = [None if part is None else (part[0], part[1] * dtheta[part[0]][:, None])
+                    for part in jac.residual.jacobian_rows(blocks)]
+            return (*_gram_grad(rows, res, p), blocks)
         if jac is not None:
             _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
-            return _gram_grad(jac.residual.jacobian_rows(blocks), res, p)
+            return (*_gram_grad(jac.residual.jacobian_rows(blocks), res, p), None)
         _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
         every = np.arange(p)
-        return _gram_grad([(every, c.reshape(p, -1)) for c in cols], res, p)
+        return (*_gram_grad([(every, c.reshape(p, -1)) for c in cols], res, p), None)
 
     def step(self, fn, y, args, options, state, tags):
         # J^T J and J^T r at y, formed only when y has moved (after an accepted step).
-        gram, grad = jax.lax.cond(
+        gram, grad, blocks = jax.lax.cond(
             state.stale,
             lambda: self._normal_equations(fn, y, args, options, state.residual),
-            lambda: (state.gram, state.grad))
+            lambda: (state.gram, state.grad, state.blocks))
+        # keep_jacobian: after convergence (or a wrapper's request) this trip only
+        # evaluates the Jacobian above; no trial point, no move.
+        hold = (state.terminate | state.finish) if self.keep_jacobian else jnp.array(False)
         size = self._first_step_size(gram, state.step_size)
         ok = size > jnp.finfo(size.dtype).eps
         lam = jnp.where(ok, 1.0 / jnp.where(ok, size, 1.0), jnp.finfo(size.dtype).max)
@@ -247,13 +300,17 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # rejected and the damping grows, as in optimistix's LM.
         dy = -jax.scipy.linalg.cho_solve(factor, grad)
         y_eval = y + dy
-        r_eval, aux_eval = fn(y_eval, args)
+        if self.keep_jacobian:
+            r_eval, aux_eval = jax.lax.cond(hold, lambda: (state.residual, state.aux),
+                                            lambda: fn(y_eval, args))
+        else:
+            r_eval, aux_eval = fn(y_eval, args)
         predicted = grad @ dy + 0.5 * dy @ (gram @ dy)  # < 0 for descent
         actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
-        accept = actual <= self.low_cutoff * predicted
+        accept = (actual <= self.low_cutoff * predicted) & ~hold
         good = (actual < self.high_cutoff * predicted) & (predicted < 0)
         mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
-        step_size = (mul * size).astype(size.dtype)
+        step_size = jnp.where(hold, size, mul * size).astype(size.dtype)
         f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
         done = accept & _cauchy_converged(self.rtol, self.atol, self.norm, y_eval, dy,
                                           r_eval, f_diff)
@@ -266,11 +323,12 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             lambda x, z: jnp.where(accept, x, z), a, b)
         new = _LMState(residual=pick(r_eval, state.residual), gram=gram, grad=grad,
                        stale=accept, step_size=step_size, aux=pick(aux_eval, state.aux),
-                       terminate=done)
+                       terminate=state.terminate | done, blocks=blocks,
+                       finish=state.finish, trials=state.trials + (~hold).astype(jnp.int32))
         return jnp.where(accept, y_eval, y), new, new.aux
 
     def terminate(self, fn, y, args, options, state, tags):
-        return state.terminate, optx.RESULTS.successful
+        return state.terminate & self.ready(state), optx.RESULTS.successful
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
@@ -290,8 +348,50 @@ def _gram_grad(rows, res, p):
     return gram, grad
 
 
+def _request_finish(solver, state, flag):
+    """Ask ``solver`` (and what it wraps) to stop where ``flag`` once its final Jacobian
+    is fresh (:class:`LevenbergMarquardt` with ``keep_jacobian``; others stop at once)."""
+    method = getattr(solver, "request_finish", None)
+    return state if method is None else method(state, flag)
+
+
+def _ready(solver, state):
+    method = getattr(solver, "ready", None)
+    return jnp.array(True) if method is None else method(state)
+
+
+def keeps_jacobian(solver) -> bool:
+    """Whether ``solver`` (or the solver it wraps) is a :class:`LevenbergMarquardt` with
+    ``keep_jacobian``: its final state holds the natural-unit Jacobian at the solution."""
+    while solver is not None:
+        if isinstance(solver, LevenbergMarquardt):
+            return solver.keep_jacobian
+        solver = getattr(solver, "inner", None)
+    return False
+
+
+def _lm_state(state):
+    """The :class:`_LMState` inside the (nested) state of a wrapped solver, or ``None``."""
+    if isinstance(state, _LMState):
+        return state
+    if isinstance(state, tuple):
+        for x in state:
+            found = _lm_state(x)
+            if found is not None:
+                return found
+    return None
+
+
 class _Wrapping:
-    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers)."""
+    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers),
+    and the stop protocol of :class:`LevenbergMarquardt` with ``keep_jacobian``: a wrapper
+    that wants to stop asks the inner solver to finish, and stops once it is ready."""
+
+    def request_finish(self, state, flag):
+        return (_request_finish(self.inner, state[0], flag), *state[1:])
+
+    def ready(self, state):
+        return _ready(self.inner, state[0])
 
     @property
     def rtol(self):
@@ -338,8 +438,12 @@ class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
                     jnp.array(0))
         return state, jnp.asarray(jnp.inf, dt), jnp.array(0), jnp.array(0)
 
+    def _stalled(self, improvements, since):
+        return (improvements >= 2) & (since >= self.patience)
+
     def step(self, fn, y, args, options, state, tags):
         inner, best, improvements, since = state
+        inner = _request_finish(self.inner, inner, self._stalled(improvements, since))
         y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
         # The residuals at the current iterate (optimistix's GN family keeps them in
         # f_info, LevenbergMarquardt above in residual).
@@ -352,7 +456,7 @@ class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
     def terminate(self, fn, y, args, options, state, tags):
         inner, _, improvements, since = state
         done, result = self.inner.terminate(fn, y, args, options, inner, tags)
-        return done | ((improvements >= 2) & (since >= self.patience)), result
+        return done | (self._stalled(improvements, since) & _ready(self.inner, inner)), result
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
@@ -372,12 +476,13 @@ def _step_capped(base):
 
         def step(self, fn, y, args, options, state, tags):
             inner, k = state
+            inner = _request_finish(self.inner, inner, k >= self.cap)
             y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
             return y, (inner, k + 1), aux
 
         def terminate(self, fn, y, args, options, state, tags):
             done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
-            capped = (state[1] >= self.cap) & ~done
+            capped = (state[1] >= self.cap) & ~done & _ready(self.inner, state[0])
             result = optx.RESULTS.where(capped & (result == optx.RESULTS.successful),
                                         optx.RESULTS.nonlinear_max_steps_reached, result)
             return done | capped, result
@@ -603,6 +708,8 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
         return optx.least_squares(residual, solver, u0, args, max_steps=max_steps,
                                   throw=False)
     fn = _FusedJacobian(residual, gate)
+    if keeps_jacobian(solver):
+        max_steps += 1  # room for LM's final Jacobian-only trip
     return optx.least_squares(fn, solver, u0, args,
                               options={"jacobian": fn, "loss_floor": loss_floor(args)},
                               max_steps=max_steps, throw=False)
@@ -645,27 +752,35 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     """
 
     starts = u0.shape[1]
+    keep = keeps_jacobian(solver)
 
     def one(u0_, args_):
         sol = least_squares(residual, solver, u0_, args_, max_steps, gate)
+        out = (to_natural(residual.view, sol.value), sol.result._value)
+        if keep:  # the residuals and Jacobian at the solution come with the final state
+            st = _lm_state(sol.state)
+            return (*out, st.trials, _tree_sum_squares(st.residual), st.residual, st.blocks)
         # With one start there is no best to choose: its loss comes with the Jacobian.
         loss = (jnp.zeros((), u0_.dtype) if starts == 1 else
                 sum(jnp.sum(r * r) for r in residual(sol.value, args_)))
-        return (to_natural(residual.view, sol.value), sol.result._value,
-                sol.stats["num_steps"], loss)
+        return (*out, sol.stats["num_steps"], loss)
 
     def item(u0_b, args_):
         if starts == 1:  # no loop (a one-trip lax.map still copies its operands)
-            thetas, codes, steps, losses = _unsqueezed(one(u0_b[0], args_))
+            outs = _unsqueezed(one(u0_b[0], args_))
         elif batch_mode == "vmap":
-            thetas, codes, steps, losses = jax.vmap(one, in_axes=(0, None))(u0_b, args_)
+            outs = jax.vmap(one, in_axes=(0, None))(u0_b, args_)
         else:
-            thetas, codes, steps, losses = jax.lax.map(lambda u: one(u, args_), u0_b)
+            outs = jax.lax.map(lambda u: one(u, args_), u0_b)
+        thetas, codes, steps, losses = outs[:4]
         best = jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))
         theta = thetas[best]
-        r, blocks = residual.natural_value_and_jacobian(theta, args_)
-        if starts == 1:
-            losses = sum(jnp.sum(x * x) for x in r)[None]
+        if keep:
+            r, blocks = jax.tree_util.tree_map(lambda x: x[best], outs[4:])
+        else:
+            r, blocks = residual.natural_value_and_jacobian(theta, args_)
+            if starts == 1:
+                losses = sum(jnp.sum(x * x) for x in r)[None]
         return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
 
     if u0.shape[0] == 1:

@@ -9,6 +9,8 @@ scene structure (the SPEC section 6 scene at 32 x 32, ``scene_a``) and a few fre
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -367,6 +369,71 @@ def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
     np.testing.assert_allclose(a, [1.0, 1.0], atol=1e-6)
     a, b = after(4, scaling="identity")
     assert not np.allclose(a, b, rtol=1e-3)
+
+
+def test_lm_keeps_the_natural_jacobian_of_its_final_point(scene_a, target_a):
+    # With keep_jacobian (fitting's LM), the solve ends only once the Jacobian at the final
+    # point has been evaluated (one Jacobian-only loop trip after an accepted last step),
+    # and its natural-unit blocks must equal a fresh natural_value_and_jacobian there.
+    # Capped before convergence, the iterates and counted steps are the plain solver's
+    # (which differentiates through the reparameterisation instead: equal up to
+    # rounding); run to convergence both end successful at the same optimum (their last,
+    # rounding-level steps may differ: accept decisions there compare ~1e-13 quantities).
+    import jax
+    import optimistix as optx
+
+    from fitting._bounds import to_natural, to_unconstrained
+    from fitting._fit import (
+        LevenbergMarquardt,
+        Patient,
+        _CappedLeastSquares,
+        _lm_state,
+        _setup,
+        least_squares,
+    )
+
+    noisy = target_a + np.random.default_rng(3).normal(0, 0.01, target_a.shape)
+    st = _setup([noisy], [perturbed(scene_a, MATERIAL + POSITION)], MATERIAL + POSITION,
+                mask=None, weights=None, noise="gaussian", sigma=0.01,
+                saturation_aware=False, clip=1.0, space="linear", nan_policy="error",
+                poisson_floor=1e-3)
+    u0 = jnp.asarray(to_unconstrained(st.view, st.theta0))
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def solve_(keep, cap):  # cap is traced: one program per keep
+        lm = _CappedLeastSquares(Patient(LevenbergMarquardt(rtol=1e-6, atol=1e-8,
+                                                            keep_jacobian=keep), 5), cap)
+        return least_squares(st.residual, lm, u0, st.args, 64, jnp.asarray(True))
+
+    def solve(keep, cap):
+        return solve_(keep, jnp.asarray(cap, jnp.int32))
+
+    fresh = jax.jit(lambda u: st.residual.natural_value_and_jacobian(to_natural(st.view, u),
+                                                                     st.args))
+
+    def check_fresh(sol):
+        lm = _lm_state(sol.state)
+        r, blocks = fresh(sol.value)
+        for a, b in zip(jax.tree_util.tree_leaves((lm.residual, lm.blocks)),
+                        jax.tree_util.tree_leaves((r, blocks))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+        trips = int(sol.stats["num_steps"])
+        assert trips in (int(lm.trials), int(lm.trials) + 1)  # + the Jacobian-only trip
+        return int(lm.trials)
+
+    max_steps = int(optx.RESULTS.nonlinear_max_steps_reached._value)
+    for cap in (3, 6):
+        plain, kept = solve(False, cap), solve(True, cap)
+        np.testing.assert_allclose(np.asarray(kept.value), np.asarray(plain.value),
+                                   rtol=1e-10, atol=1e-12)
+        assert check_fresh(kept) == int(plain.stats["num_steps"]) == cap
+        assert int(kept.result._value) == int(plain.result._value) == max_steps
+    plain, kept = solve(False, 64), solve(True, 64)
+    assert int(kept.result._value) == int(plain.result._value) == int(
+        optx.RESULTS.successful._value)
+    assert check_fresh(kept) < 64
+    np.testing.assert_allclose(np.asarray(kept.value), np.asarray(plain.value), rtol=1e-6,
+                               atol=1e-8)
 
 
 def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_scene):

@@ -146,17 +146,18 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     for non-linear least squares problems*, 2004, section 3.2, tau = 1e-3), and the
     iterates do not change when every residual is scaled by a constant.
 
-    Scaling (``scaling``): ``"marquardt"`` (default) damps each parameter in proportion
-    to its own curvature, ``(J^T J + lam D) dy = -J^T r`` with ``D = diag(J^T J)``
-    (Marquardt 1963; MINPACK's and Ceres' default; entries floored at
-    :data:`MARQUARDT_FLOOR` of the largest, so that a parameter the residuals do not reach
-    still gets a finite step), starting at ``lam = tau``. The steps then do not depend on
-    the units of the free parameters (a light position in metres or millimetres; tested):
-    with ``D = I`` a parameter whose column is small next to the largest (here ks and
-    alpha next to kd) is damped ``max D / D_ii`` times harder and converges later (8 starts
-    of the fit benchmark at 128^2: 5.6 -> 5.1 steps on average to Adam's final error).
-    ``"identity"`` is optimistix's ``D = I``, starting at ``lam = tau max diag(J^T J)``;
-    with it, ``initial_damping=1.0`` gives optimistix's iteration.
+    Scaling (``scaling``): ``"identity"`` (default) is optimistix's damping ``lam * I``,
+    starting at ``lam = tau max diag(J^T J)``; with it, ``initial_damping=1.0`` gives
+    optimistix's iteration. ``"marquardt"`` damps each parameter in proportion to its own
+    curvature, ``(J^T J + lam D) dy = -J^T r`` with ``D = diag(J^T J)`` (Marquardt 1963;
+    MINPACK's and Ceres' choice; entries floored at :data:`MARQUARDT_FLOOR` of the
+    largest, so that a parameter the residuals do not reach still gets a finite step),
+    starting at ``lam = tau``: the steps do not depend on the units of the free parameters
+    (tested). It is not the default: on the fit benchmark's 8 starts at 128^2 it reached
+    Adam's final error in 5.1 instead of 5.6 steps on average, but in the recovery
+    benchmark (``diffphong bench --quick``, 8 problems from starts 30 % off) it lost one
+    of LM's 8 successes at every noise level (with MINPACK's running maximum of the
+    diagonal as well): a parameter with a small column takes correspondingly large steps.
 
     Termination: optimistix's Cauchy test, and, when ``options["loss_floor"]`` is given
     (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss), an
@@ -188,7 +189,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     low_constant: float = 0.25
     initial_damping: float | None = None
     tau: float = LM_TAU
-    scaling: str = eqx.field(static=True, default="marquardt")
+    scaling: str = eqx.field(static=True, default="identity")
     keep_jacobian: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):

@@ -341,7 +341,7 @@ def test_lm_iterates_do_not_depend_on_the_scale_of_the_residuals(scene_a, target
 
 
 def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
-    # With D = diag(J^T J) (the default), fitting z = y / c (parameters in other units)
+    # With D = diag(J^T J) (scaling="marquardt"), fitting z = y / c (parameters in other units)
     # scales J's columns by c, D by c^2 and the steps by 1 / c: after every k steps the
     # iterates are the same point. With D = I they are not (checked: the test has teeth).
     import optimistix as optx
@@ -354,8 +354,8 @@ def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
     c = jnp.asarray([1e-2, 30.0])
     y0 = jnp.asarray([-1.2, 1.0])
 
-    def after(k, **kw):
-        lm = LevenbergMarquardt(rtol=1e-10, atol=1e-12, **kw)
+    def after(k, scaling="marquardt"):
+        lm = LevenbergMarquardt(rtol=1e-10, atol=1e-12, scaling=scaling)
         a = optx.least_squares(rosenbrock, lm, y0, None, max_steps=k, throw=False).value
         b = optx.least_squares(lambda z, args: rosenbrock(c * z, args), lm, y0 / c, None,
                                max_steps=k, throw=False).value

@@ -62,8 +62,8 @@ def resolve_batch_mode(batch: str, *, minimiser: bool = False, items: int = 1) -
 
 STALL_PATIENCE = 5
 LM_TAU = 1e-3
-"""LM's initial damping relative to the diagonal of J^T J (Madsen, Nielsen and Tingleff's
-tau)."""
+"""LM's initial damping relative to J^T J (Madsen, Nielsen and Tingleff's tau): to its
+largest diagonal entry (``lam * I``, the default), or to each one (Marquardt scaling)."""
 MARQUARDT_FLOOR = 1e-9
 """Marquardt scaling floors the diagonal of J^T J at this fraction of its largest entry."""
 

@@ -279,6 +279,11 @@ def test_vmapped_batch_equals_mapped_batch(noise_study):
         fitting.fit_batch(noisy[:2], start, MATERIAL, batch="lockstep", **kw)
 
 
+def rosenbrock(y, args):
+    """Rosenbrock's function as two residuals; least squares minimum at (1, 1)."""
+    return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
+
+
 @pytest.mark.parametrize("y0", [(-1.2, 1.0), (3.0, -2.0), (-4.0, 10.0)])
 def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     # fitting's LM changes only where the Jacobian is evaluated (at accepted points) and
@@ -290,9 +295,6 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     import optimistix as optx
 
     from fitting._fit import LevenbergMarquardt
-
-    def rosenbrock(y, args):
-        return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
 
     ref = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.Normal(lx.Cholesky()))
     # optimistix's start and its damping lam * I
@@ -347,9 +349,6 @@ def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
     import optimistix as optx
 
     from fitting._fit import LevenbergMarquardt
-
-    def rosenbrock(y, args):
-        return (10.0 * (y[1] - y[0] ** 2), 1.0 - y[0])
 
     c = jnp.asarray([1e-2, 30.0])
     y0 = jnp.asarray([-1.2, 1.0])

@@ -99,13 +99,12 @@ class _LMState(eqx.Module):
     residual: tuple  # at the current (accepted) point y
     gram: jax.Array  # J^T J at y, (p, p) (stale: not yet computed for this y)
     grad: jax.Array  # J^T r at y, (p,)
-    stale: jax.Array  # y changed since gram/grad were formed
+    stale: jax.Array  # y changed since gram/grad were formed (keep_jacobian: y unevaluated)
     step_size: jax.Array  # trust-region size; the damping is 1 / step_size
     aux: object
-    terminate: jax.Array  # converged (the final step, with keep_jacobian, may be pending)
+    terminate: jax.Array  # converged
     blocks: object  # keep_jacobian: the natural-unit Jacobian blocks at y (else None)
-    finish: jax.Array  # keep_jacobian: a wrapper asked to stop once the Jacobian is fresh
-    trials: jax.Array  # trial steps taken (not counting the final Jacobian-only step)
+    trials: jax.Array  # trial steps taken (keep_jacobian: not counting the first trip)
 
 
 def _tree_sum_squares(tree):
@@ -169,15 +168,19 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     ends the solve as before.
 
     ``keep_jacobian`` (with ``options["jacobian"]``, as :func:`least_squares` passes it):
-    the Jacobian is taken in natural units (and scaled by the reparameterisation's
-    derivative for the step), and the solve ends only once it is fresh at the final point:
-    after the last accepted step, or when a wrapper asks to stop (:meth:`request_finish`),
-    one more loop trip evaluates it there without moving. ``state.blocks`` then hold the
-    Jacobian the covariance needs, so the compiled fit contains one copy of the
-    Jacobian's program instead of two (one in the loop, one after it): ~40 % of the
-    compilation of an LM fit. It is the Jacobian the fit would have evaluated after the
-    loop; ``state.trials`` counts the trial steps (the extra trip is not one), and the
-    loop needs room for one trip more than ``max_steps``.
+    every trial point is evaluated with its Jacobian, in one fused program (the residuals
+    come with the forward-mode Jacobian), taken in natural units and scaled by the
+    reparameterisation's derivative for the step. An accepted step then already has the
+    Jacobian it leaves from, and the final point's is in ``state.blocks``: the covariance
+    needs no Jacobian after the loop, so the compiled fit contains one copy of its program
+    (one fewer: ~40 % of the compilation of an LM fit), and no separate residual program
+    in the loop. The start is evaluated by the first loop trip, which takes no trial step
+    (as optimistix's solvers do): the loop needs room for one trip more than
+    ``max_steps``, and ``state.trials`` counts the trial steps. Cost per trial point: one
+    Jacobian (at 128^2 ~2.9 forward renders), against one forward render plus a Jacobian
+    at each accepted point without it: cheaper unless more than about half the trial
+    steps are rejected (the fits of the benchmarks reject few), and no ``lax.cond``, which
+    vmap would turn into evaluating both branches.
     """
 
     rtol: float
@@ -197,20 +200,23 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             raise ValueError(f"scaling = {self.scaling!r}: must be 'marquardt' or 'identity'")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        r, aux = fn(y, args)
         p = y.shape[0]
         # step_size < 0: not set yet; the first step sets it from J^T J (relative damping).
         s0 = -1.0 if self.initial_damping is None else 1.0 / self.initial_damping
         blocks = None
-        if self.keep_jacobian:
+        if self.keep_jacobian:  # the first loop trip evaluates the start
+            zeros = lambda t: jax.tree_util.tree_map(  # noqa: E731
+                lambda x: jnp.zeros(x.shape, x.dtype), t)
             jac = self._fused(options)
-            shapes = jax.eval_shape(jac.residual.natural_value_and_jacobian, y, args)[1]
-            blocks = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            r, blocks = zeros(jax.eval_shape(jac.residual.natural_value_and_jacobian, y,
+                                             args))
+            aux = zeros(jax.eval_shape(fn, y, args)[1])
+        else:
+            r, aux = fn(y, args)
         return _LMState(
             residual=r, gram=jnp.zeros((p, p), y.dtype), grad=jnp.zeros((p,), y.dtype),
             stale=jnp.array(True), step_size=jnp.array(s0, y.dtype), aux=aux,
-            terminate=jnp.array(False), blocks=blocks, finish=jnp.array(False),
-            trials=jnp.array(0, jnp.int32))
+            terminate=jnp.array(False), blocks=blocks, trials=jnp.array(0, jnp.int32))
 
     def _fused(self, options):
         jac = (options or {}).get("jacobian")
@@ -219,16 +225,9 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                              "options['jacobian'] (see fitting._fit.least_squares)")
         return jac
 
-    def request_finish(self, state, flag):
-        """``state`` asked (where ``flag``) to stop as soon as its Jacobian is fresh."""
-        if not self.keep_jacobian:
-            return state
-        return eqx.tree_at(lambda s: s.finish, state, state.finish | flag)
-
-    def ready(self, state):
-        """Whether the solve may stop here: with ``keep_jacobian``, only where the
-        Jacobian at the current point has been evaluated."""
-        return ~state.stale if self.keep_jacobian else jnp.array(True)
+    def trials(self, state):
+        """Trial steps taken (with ``keep_jacobian`` one loop trip fewer)."""
+        return state.trials
 
     def _first_step_size(self, gram, step_size):
         """The trust-region size ``s`` (damping ``1 / s``) of this step: the current one,
@@ -265,53 +264,49 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         jac = (options or {}).get("jacobian")
         p = y.shape[0]
         res = jax.tree_util.tree_leaves(r)
-        if self.keep_jacobian:
-            # Natural-unit blocks (kept for the covariance), scaled row by row by
-            # d theta / d u of the (elementwise) reparameterisation for the step.
-            view = jac.residual.view
-            theta, dtheta = jax.jvp(lambda v: to_natural(view, v), (y,), (jnp.ones_like(y),))
-            _, blocks = _materialised(jac.gate, jac.residual.natural_value_and_jacobian,
-                                      theta, args)
-            rows = [None if part is None else (part[0], part[1] * dtheta[part[0]][:, None])
-                    for part in jac.residual.jacobian_rows(blocks)]
-            return (*_gram_grad(rows, res, p), blocks)
         if jac is not None:
             _, blocks = _materialised(jac.gate, jac.residual.value_and_jacobian, y, args)
-            return (*_gram_grad(jac.residual.jacobian_rows(blocks), res, p), None)
+            return _gram_grad(jac.residual.jacobian_rows(blocks), res, p)
         _, lin, _ = jax.linearize(lambda v: fn(v, args), y, has_aux=True)
         cols = jax.tree_util.tree_leaves(jax.vmap(lin)(jnp.eye(p, dtype=y.dtype)))
         every = np.arange(p)
-        return (*_gram_grad([(every, c.reshape(p, -1)) for c in cols], res, p), None)
+        return _gram_grad([(every, c.reshape(p, -1)) for c in cols], res, p)
 
-    def step(self, fn, y, args, options, state, tags):
-        # J^T J and J^T r at y, formed only when y has moved (after an accepted step).
-        gram, grad, blocks = jax.lax.cond(
-            state.stale,
-            lambda: self._normal_equations(fn, y, args, options, state.residual),
-            lambda: (state.gram, state.grad, state.blocks))
-        # keep_jacobian: after convergence (or a wrapper's request) this trip only
-        # evaluates the Jacobian above; no trial point, no move.
-        hold = (state.terminate | state.finish) if self.keep_jacobian else jnp.array(False)
-        size = self._first_step_size(gram, state.step_size)
+    def _evaluate(self, y, args, options):
+        """keep_jacobian: residuals, ``J^T J``, ``J^T r`` and the natural-unit Jacobian
+        blocks at ``y``, from one fused evaluation. The step's ``J`` is the natural one
+        times ``D = diag(d theta / d u)`` (the reparameterisation is elementwise), so its
+        normal equations are ``D (J^T J) D`` and ``D J^T r``: scaled at p x p, not row by
+        row."""
+        jac = self._fused(options)
+        view = jac.residual.view
+        theta, dtheta = jax.jvp(lambda v: to_natural(view, v), (y,), (jnp.ones_like(y),))
+        r, blocks = _materialised(jac.gate, jac.residual.natural_value_and_jacobian, theta,
+                                  args)
+        gram, grad = _gram_grad(jac.residual.jacobian_rows(blocks),
+                                jax.tree_util.tree_leaves(r), y.shape[0])
+        return r, dtheta[:, None] * gram * dtheta[None, :], dtheta * grad, blocks
+
+    def _trial_step(self, gram, grad, step_size):
+        """The damped Gauss-Newton step ``dy`` and the trust-region size it used."""
+        size = self._first_step_size(gram, step_size)
         ok = size > jnp.finfo(size.dtype).eps
         lam = jnp.where(ok, 1.0 / jnp.where(ok, size, 1.0), jnp.finfo(size.dtype).max)
         factor = jax.scipy.linalg.cho_factor(gram + lam * self._damping_matrix(gram))
         # A (near-)singular damped system (an unidentifiable free set with little damping)
         # gives a non-finite step: its trial residuals are non-finite, the step is
         # rejected and the damping grows, as in optimistix's LM.
-        dy = -jax.scipy.linalg.cho_solve(factor, grad)
-        y_eval = y + dy
-        if self.keep_jacobian:
-            r_eval, aux_eval = jax.lax.cond(hold, lambda: (state.residual, state.aux),
-                                            lambda: fn(y_eval, args))
-        else:
-            r_eval, aux_eval = fn(y_eval, args)
+        return -jax.scipy.linalg.cho_solve(factor, grad), size
+
+    def _judge(self, options, state, y_eval, dy, size, gram, grad, r_eval, hold):
+        """Accept the trial step (never where ``hold``)? Returns ``(accept, converged,
+        new trust-region size)``."""
         predicted = grad @ dy + 0.5 * dy @ (gram @ dy)  # < 0 for descent
         actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
         accept = (actual <= self.low_cutoff * predicted) & ~hold
         good = (actual < self.high_cutoff * predicted) & (predicted < 0)
         mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
-        step_size = jnp.where(hold, size, mul * size).astype(size.dtype)
+        step_size = jnp.where(hold, state.step_size, mul * size).astype(size.dtype)
         f_diff = jax.tree_util.tree_map(lambda a, b: a - b, r_eval, state.residual)
         done = accept & _cauchy_converged(self.rtol, self.atol, self.norm, y_eval, dy,
                                           r_eval, f_diff)
@@ -320,16 +315,51 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             # The step just taken was predicted to gain less than the loss can resolve
             # (its rounding level): the next, smaller one cannot gain anything either.
             done = done | (accept & (-predicted < floor))
+        return accept, done, step_size
+
+    def step(self, fn, y, args, options, state, tags):
+        if self.keep_jacobian:
+            return self._step_evaluating_jacobians(y, args, options, state)
+        # J^T J and J^T r at y, formed only when y has moved (after an accepted step).
+        gram, grad = jax.lax.cond(
+            state.stale,
+            lambda: self._normal_equations(fn, y, args, options, state.residual),
+            lambda: (state.gram, state.grad))
+        dy, size = self._trial_step(gram, grad, state.step_size)
+        y_eval = y + dy
+        r_eval, aux_eval = fn(y_eval, args)
+        accept, done, step_size = self._judge(options, state, y_eval, dy, size, gram, grad,
+                                              r_eval, jnp.array(False))
         pick = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
             lambda x, z: jnp.where(accept, x, z), a, b)
         new = _LMState(residual=pick(r_eval, state.residual), gram=gram, grad=grad,
                        stale=accept, step_size=step_size, aux=pick(aux_eval, state.aux),
-                       terminate=state.terminate | done, blocks=blocks,
-                       finish=state.finish, trials=state.trials + (~hold).astype(jnp.int32))
+                       terminate=state.terminate | done, blocks=None,
+                       trials=state.trials + 1)
         return jnp.where(accept, y_eval, y), new, new.aux
 
+    def _step_evaluating_jacobians(self, y, args, options, state):
+        """keep_jacobian: the trial point is evaluated with its Jacobian; the first trip
+        evaluates the start (``state.stale``) and takes no step."""
+        first = state.stale
+        dy, size = self._trial_step(state.gram, state.grad, state.step_size)
+        dy = jnp.where(first, jnp.zeros_like(dy), dy)
+        y_eval = y + dy
+        r_eval, gram, grad, blocks = self._evaluate(y_eval, args, options)
+        accept, done, step_size = self._judge(options, state, y_eval, dy, size, state.gram,
+                                              state.grad, r_eval, first)
+        take = accept | first
+        pick = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
+            lambda x, z: jnp.where(take, x, z), a, b)
+        new = _LMState(residual=pick(r_eval, state.residual), gram=pick(gram, state.gram),
+                       grad=pick(grad, state.grad), stale=jnp.array(False),
+                       step_size=step_size, aux=state.aux,
+                       terminate=state.terminate | done, blocks=pick(blocks, state.blocks),
+                       trials=state.trials + (~first).astype(jnp.int32))
+        return jnp.where(take, y_eval, y), new, new.aux
+
     def terminate(self, fn, y, args, options, state, tags):
-        return state.terminate & self.ready(state), optx.RESULTS.successful
+        return state.terminate, optx.RESULTS.successful
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
@@ -349,16 +379,11 @@ def _gram_grad(rows, res, p):
     return gram, grad
 
 
-def _request_finish(solver, state, flag):
-    """Ask ``solver`` (and what it wraps) to stop where ``flag`` once its final Jacobian
-    is fresh (:class:`LevenbergMarquardt` with ``keep_jacobian``; others stop at once)."""
-    method = getattr(solver, "request_finish", None)
-    return state if method is None else method(state, flag)
-
-
-def _ready(solver, state):
-    method = getattr(solver, "ready", None)
-    return jnp.array(True) if method is None else method(state)
+def _trials(solver, state):
+    """The trial steps ``solver`` (or what it wraps) has taken, where it counts them
+    (:class:`LevenbergMarquardt`), else ``None`` (one per loop trip)."""
+    method = getattr(solver, "trials", None)
+    return None if method is None else method(state)
 
 
 def keeps_jacobian(solver) -> bool:
@@ -384,15 +409,11 @@ def _lm_state(state):
 
 
 class _Wrapping:
-    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers),
-    and the stop protocol of :class:`LevenbergMarquardt` with ``keep_jacobian``: a wrapper
-    that wants to stop asks the inner solver to finish, and stops once it is ready."""
+    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers), and
+    its count of trial steps."""
 
-    def request_finish(self, state, flag):
-        return (_request_finish(self.inner, state[0], flag), *state[1:])
-
-    def ready(self, state):
-        return _ready(self.inner, state[0])
+    def trials(self, state):
+        return _trials(self.inner, state[0])
 
     @property
     def rtol(self):
@@ -432,9 +453,10 @@ class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
         dt = jnp.result_type(*jax.tree_util.tree_leaves(f_struct))
-        if isinstance(state, _LMState):
-            # LevenbergMarquardt evaluates the start in init; optimistix's solvers do so
-            # in their first step, which then counts as the first "improvement" (from inf).
+        if isinstance(state, _LMState) and not self.inner.keep_jacobian:
+            # This LevenbergMarquardt evaluates the start in init; optimistix's solvers
+            # (and LM with keep_jacobian) do so in their first step, which then counts as
+            # the first "improvement" (from inf).
             return (state, _tree_sum_squares(state.residual).astype(dt), jnp.array(1),
                     jnp.array(0))
         return state, jnp.asarray(jnp.inf, dt), jnp.array(0), jnp.array(0)
@@ -444,7 +466,6 @@ class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
 
     def step(self, fn, y, args, options, state, tags):
         inner, best, improvements, since = state
-        inner = _request_finish(self.inner, inner, self._stalled(improvements, since))
         y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
         # The residuals at the current iterate (optimistix's GN family keeps them in
         # f_info, LevenbergMarquardt above in residual).
@@ -457,7 +478,7 @@ class Patient(_Wrapping, optx.AbstractLeastSquaresSolver):
     def terminate(self, fn, y, args, options, state, tags):
         inner, _, improvements, since = state
         done, result = self.inner.terminate(fn, y, args, options, inner, tags)
-        return done | (self._stalled(improvements, since) & _ready(self.inner, inner)), result
+        return done | self._stalled(improvements, since), result
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
@@ -477,13 +498,16 @@ def _step_capped(base):
 
         def step(self, fn, y, args, options, state, tags):
             inner, k = state
-            inner = _request_finish(self.inner, inner, k >= self.cap)
             y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
             return y, (inner, k + 1), aux
 
         def terminate(self, fn, y, args, options, state, tags):
             done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
-            capped = (state[1] >= self.cap) & ~done & _ready(self.inner, state[0])
+            # LevenbergMarquardt counts its trial steps (with keep_jacobian the first loop
+            # trip only evaluates the start); other solvers take one per trip.
+            taken = _trials(self.inner, state[0])
+            taken = state[1] if taken is None else taken
+            capped = (taken >= self.cap) & ~done
             result = optx.RESULTS.where(capped & (result == optx.RESULTS.successful),
                                         optx.RESULTS.nonlinear_max_steps_reached, result)
             return done | capped, result
@@ -613,11 +637,12 @@ class Residual(eqx.Module):
             blocks.append(tuple(b if comps else None for b, comps in zip(jt, layout[k])))
         return r, tuple(blocks)
 
-    def jacobian_rows(self, blocks):
+    def jacobian_rows(self, blocks, dtype=None):
         """Per residual part ``j``: ``(index, rows)``, the ``(m_j, n_j)`` rows of ``J^T``
         that are not identically zero and their indices into the free vector, or ``None``
         for a part no parameter reaches; from :meth:`value_and_jacobian`'s blocks (host
-        or traced arrays)."""
+        or traced arrays). ``dtype`` (host arrays): the rows' type, converted as they are
+        copied together."""
         layout = self.jacobian_layout()
         offsets = self.view.offsets
         out = []
@@ -628,8 +653,11 @@ class Residual(eqx.Module):
                 continue
             index = np.asarray([int(offsets[k]) + i for k in ks for i in layout[k][j]])
             mats = [blocks[k][j] for k in ks]
-            cat = np.concatenate if isinstance(mats[0], np.ndarray) else jnp.concatenate
-            out.append((index, mats[0] if len(mats) == 1 else cat(mats, axis=0)))
+            if isinstance(mats[0], np.ndarray):
+                rows = np.concatenate(mats, axis=0, dtype=dtype)
+            else:
+                rows = mats[0] if len(mats) == 1 else jnp.concatenate(mats, axis=0)
+            out.append((index, rows))
         return out
 
     def value_and_jacobian(self, u, args):
@@ -710,7 +738,7 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
                                   throw=False)
     fn = _FusedJacobian(residual, gate)
     if keeps_jacobian(solver):
-        max_steps += 1  # room for LM's final Jacobian-only trip
+        max_steps += 1  # room for LM's first trip, which only evaluates the start
     return optx.least_squares(fn, solver, u0, args,
                               options={"jacobian": fn, "loss_floor": loss_floor(args)},
                               max_steps=max_steps, throw=False)
@@ -730,10 +758,9 @@ def gram_and_rss(residual: Residual, r, blocks, k: int) -> tuple[np.ndarray, flo
     p = residual.view.size
     gram = np.zeros((p, p))
     item = jax.tree_util.tree_map(lambda x: x[k], blocks)
-    for part in residual.jacobian_rows(item):
+    for part in residual.jacobian_rows(item, np.float64):
         if part is not None:
             index, a = part
-            a = np.asarray(a, np.float64)
             gram[np.ix_(index, index)] += a @ a.T
     x = np.concatenate([np.asarray(part[k], np.float64).ravel() for part in r])
     return gram, float(x @ x)
@@ -911,12 +938,15 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     boxes = dict(boxes or {})
     specs: list[ParamSpec] = []
     per_scene: list[list[ParamSpec]] = []
-    available = [[p.name for p in available_params(sc)] for sc in scenes]
-    for sc, avail in zip(scenes, available):
+    params = [available_params(sc) for sc in scenes]
+    available = [[p.name for p in ps] for ps in params]
+    for sc, ps, avail in zip(scenes, params, available):
         here = [n for n in names if _has(avail, n)]
-        found = resolve(sc, here) if here else []
-        mine = {k: v for k, v in boxes.items() if k in {s.name for s in found}}
-        found = resolve(sc, here, boxes=mine) if here else []
+        # The boxes of this scene's free parameters (a box names one parameter, free
+        # where a free name is it or a prefix of it).
+        mine = {k: v for k, v in boxes.items()
+                if k in avail and any(k == n or k.startswith(n + ".") for n in here)}
+        found = resolve(sc, here, boxes=mine, available=ps) if here else []
         per_scene.append(found)
         for s in found:
             if s.name not in [t.name for t in specs]:

@@ -144,10 +144,12 @@ def available_params(scene: Scene) -> list[ParamSpec]:
 
 
 def resolve(scene: Scene, names: Sequence[str] | str,
-            boxes: dict[str, tuple[float, float]] | None = None) -> list[ParamSpec]:
+            boxes: dict[str, tuple[float, float]] | None = None,
+            available: list[ParamSpec] | None = None) -> list[ParamSpec]:
     """The specs named by ``names`` (exact names or prefixes), in file order, no duplicates.
 
     ``boxes`` maps parameter names to an optional ``(lo, hi)`` box for unbounded values.
+    ``available``: ``available_params(scene)``, if the caller has it already.
     """
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
@@ -155,7 +157,7 @@ def resolve(scene: Scene, names: Sequence[str] | str,
     if not names:
         raise FitError("the free set is empty: name at least one parameter (e.g. --free "
                        "materials.<name>.kd)")
-    avail = available_params(scene)
+    avail = available_params(scene) if available is None else available
     chosen: list[ParamSpec] = []
     for n in names:
         hits = [s for s in avail if s.name == n or s.name.startswith(n + ".")]

@@ -371,11 +371,11 @@ def test_marquardt_scaled_lm_iterates_do_not_depend_on_parameter_units():
 
 
 def test_lm_keeps_the_natural_jacobian_of_its_final_point(scene_a, target_a):
-    # With keep_jacobian (fitting's LM), the solve ends only once the Jacobian at the final
-    # point has been evaluated (one Jacobian-only loop trip after an accepted last step),
-    # and its natural-unit blocks must equal a fresh natural_value_and_jacobian there.
-    # Capped before convergence, the iterates and counted steps are the plain solver's
-    # (which differentiates through the reparameterisation instead: equal up to
+    # With keep_jacobian (fitting's LM) every trial point is evaluated with its Jacobian
+    # (the first loop trip evaluates the start), so the final state holds the Jacobian at
+    # the final point; its natural-unit blocks must equal a fresh natural_value_and_jacobian
+    # there. Capped before convergence, the iterates and counted steps are the plain
+    # solver's (which differentiates through the reparameterisation instead: equal up to
     # rounding); run to convergence both end successful at the same optimum (their last,
     # rounding-level steps may differ: accept decisions there compare ~1e-13 quantities).
     import jax
@@ -417,7 +417,7 @@ def test_lm_keeps_the_natural_jacobian_of_its_final_point(scene_a, target_a):
                         jax.tree_util.tree_leaves((r, blocks))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
         trips = int(sol.stats["num_steps"])
-        assert trips in (int(lm.trials), int(lm.trials) + 1)  # + the Jacobian-only trip
+        assert trips == int(lm.trials) + 1  # + the first trip, at the start
         return int(lm.trials)
 
     max_steps = int(optx.RESULTS.nonlinear_max_steps_reached._value)

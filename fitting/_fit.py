@@ -121,7 +121,8 @@ def _cauchy_converged(rtol, atol, norm, y, y_diff, f, f_diff):
 
 class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     """Levenberg-Marquardt with optimistix's classical trust region, evaluating the
-    Jacobian only at accepted points, and only when a step is taken from them.
+    Jacobian only at accepted points, and only when a step is taken from them (or, with
+    ``keep_jacobian``, as :func:`fit` uses it, at every trial point with its residuals).
 
     The iteration is that of ``optx.LevenbergMarquardt`` (damped Gauss-Newton steps
     ``(J^T J + I / s) dy = -J^T r`` with the trust-region size ``s`` updated by the rule
@@ -129,13 +130,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     one; the same Cauchy termination test on accepted steps), run by ``optx.least_squares``.
     What differs is the cost of a step: optimistix linearises the residual at every trial
     point, so a rejected trial costs a full Jacobian, and re-materialises ``J^T J``
-    through lineax's composed operators at every step. Here a trial point costs one
-    residual evaluation; the Jacobian, ``J^T J`` and ``J^T r`` are formed once per
-    accepted point (inside a ``lax.cond``) at the start of the step that leaves it, so a
-    solve that ends on an accepted step (converged, or at ``max_steps``) never pays for a
-    Jacobian it would not use. The predicted reduction ``g.dy + dy^T (J^T J) dy / 2``
-    uses them. optimistix's first step only evaluates the start point; here ``init``
-    does, so step ``k`` here is optimistix's step ``k + 1``. For a flat (1-D) ``y``.
+    through lineax's composed operators at every step. Here (without ``keep_jacobian``,
+    see below) a trial point costs one residual evaluation; the Jacobian, ``J^T J`` and
+    ``J^T r`` are formed once per accepted point (inside a ``lax.cond``) at the start of
+    the step that leaves it, so a solve that ends on an accepted step (converged, or at
+    ``max_steps``) never pays for a Jacobian it would not use. The predicted reduction
+    ``g.dy + dy^T (J^T J) dy / 2`` uses them. optimistix's first step only evaluates the
+    start point; here ``init`` does (with ``keep_jacobian`` the first step, as
+    optimistix), so step ``k`` here is optimistix's step ``k + 1``. For a flat (1-D)
+    ``y``.
 
     The initial damping: optimistix starts at ``1 / s = 1`` in absolute units, so the
     first steps depend on the scale of the residuals (noise sigma, weights, number of

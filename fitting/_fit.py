@@ -181,9 +181,9 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     (as optimistix's solvers do): the loop needs room for one trip more than
     ``max_steps``, and ``state.trials`` counts the trial steps. Cost per trial point: one
     Jacobian (at 128^2 ~2.9 forward renders), against one forward render plus a Jacobian
-    at each accepted point without it: cheaper unless more than about half the trial
-    steps are rejected (the fits of the benchmarks reject few), and no ``lax.cond``, which
-    vmap would turn into evaluating both branches.
+    at each accepted point without it: cheaper while fewer than ``forward / Jacobian``
+    (~1/3) of the trial steps are rejected (the fit benchmark's first 6 steps are all
+    accepted), and no ``lax.cond``, which vmap would turn into evaluating both branches.
     """
 
     rtol: float

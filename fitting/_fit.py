@@ -228,10 +228,6 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                              "options['jacobian'] (see fitting._fit.least_squares)")
         return jac
 
-    def trials(self, state):
-        """Trial steps taken (with ``keep_jacobian`` one loop trip fewer)."""
-        return state.trials
-
     def _first_step_size(self, gram, step_size):
         """The trust-region size ``s`` (damping ``1 / s``) of this step: the current one,
         or, at the first step with relative damping, ``1 / tau`` (Marquardt scaling) or
@@ -382,13 +378,6 @@ def _gram_grad(rows, res, p):
     return gram, grad
 
 
-def _trials(solver, state):
-    """The trial steps ``solver`` (or what it wraps) has taken, where it counts them
-    (:class:`LevenbergMarquardt`), else ``None`` (one per loop trip)."""
-    method = getattr(solver, "trials", None)
-    return None if method is None else method(state)
-
-
 def keeps_jacobian(solver) -> bool:
     """Whether ``solver`` (or the solver it wraps) is a :class:`LevenbergMarquardt` with
     ``keep_jacobian``: its final state holds the natural-unit Jacobian at the solution."""
@@ -412,11 +401,7 @@ def _lm_state(state):
 
 
 class _Wrapping:
-    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers), and
-    its count of trial steps."""
-
-    def trials(self, state):
-        return _trials(self.inner, state[0])
+    """Tolerances and norm of the wrapped solver ``self.inner`` (for solver wrappers)."""
 
     @property
     def rtol(self):
@@ -508,8 +493,8 @@ def _step_capped(base):
             done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
             # LevenbergMarquardt counts its trial steps (with keep_jacobian the first loop
             # trip only evaluates the start); other solvers take one per trip.
-            taken = _trials(self.inner, state[0])
-            taken = state[1] if taken is None else taken
+            lm = _lm_state(state[0])
+            taken = state[1] if lm is None else lm.trials
             capped = (taken >= self.cap) & ~done
             result = optx.RESULTS.where(capped & (result == optx.RESULTS.successful),
                                         optx.RESULTS.nonlinear_max_steps_reached, result)
@@ -948,7 +933,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
         # The boxes of this scene's free parameters (a box names one parameter, free
         # where a free name is it or a prefix of it).
         mine = {k: v for k, v in boxes.items()
-                if k in avail and any(k == n or k.startswith(n + ".") for n in here)}
+                if k in avail and any(_has([k], n) for n in here)}
         found = resolve(sc, here, boxes=mine, available=ps) if here else []
         per_scene.append(found)
         for s in found:

@@ -85,8 +85,10 @@ LEVELS = {
         sizes=(16, 32), shadows=(False,), vg_sizes=(16,), vg_shadows=(False,), grid_size=32,
         combos=((1, 1, False), (2, 4, False), (1, 1, True)), grid_vg=False,
         grad_size=12, grad_ps=(1, 13), grad_vg_ps=(13,),
-        fit_size=12, n_problems=3, solvers=("lm", "gn", "bfgs", "adam"),
-        max_steps=(("lm", 64), ("gn", 16), ("bfgs", 64), ("adam", 64)),
+        # Two solvers, one least-squares and one minimiser (the section's code is the same
+        # for every solver; each one more costs the test suite ~10 s of compilation).
+        fit_size=12, n_problems=3, solvers=("lm", "adam"),
+        max_steps=(("lm", 64), ("adam", 64)),
         eff_size=12, draws=4, batches=(4,), eff_max_steps=32,
     ),
     "quick": Level(

@@ -54,7 +54,7 @@ def test_tiny_level_writes_every_section_with_finite_numbers(tiny):
     assert {"fwd_vs_pixels_no_shadows", "fwd_vs_lights_x_objects_no_shadows"} <= set(
         results["render_speed"]["exponents"])
     rec = results["recovery"]
-    assert set(rec["solvers"]) == {"lm", "gn", "bfgs", "adam"}
+    assert set(rec["solvers"]) == set(suite.LEVELS["tiny"].solvers) >= {"lm", "adam"}
     for s in rec["solvers"].values():
         assert [lv["noise"] for lv in s["levels"]] == [0.0, 0.01, 0.02, 0.05]
         assert set(s["levels"][0]["groups"]) == set(_problem.GROUPS)

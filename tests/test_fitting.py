@@ -315,22 +315,25 @@ def test_lm_iterates_do_not_depend_on_the_scale_of_the_residuals(scene_a, target
     # With the initial damping relative to J^T J (the default), residuals scaled by c
     # (sigma 1 -> 1/c) scale J^T J, J^T r and the damping by c^2: the same steps. With
     # optimistix's absolute initial damping they differ (checked, so the test has teeth).
-    import jax
+    # The step cap is traced: one compiled solve per LM configuration.
     import optimistix as optx
 
     from fitting._bounds import to_unconstrained
-    from fitting._fit import LevenbergMarquardt, _setup
+    from fitting._fit import LevenbergMarquardt, _setup, step_capped
 
     start = perturbed(scene_a, MATERIAL)
+
+    @eqx.filter_jit
+    def solve(residual, lm, u, args):
+        return optx.least_squares(residual, lm, u, args, max_steps=8, throw=False).value
 
     def after(k, sigma, **kw):
         st = _setup([target_a], [start], MATERIAL, mask=None, weights=None,
                     noise="gaussian", sigma=sigma, saturation_aware=False, clip=1.0,
                     space="linear", nan_policy="error", poisson_floor=1e-3)
         u0 = jnp.asarray(to_unconstrained(st.view, st.theta0))
-        lm = LevenbergMarquardt(rtol=1e-10, atol=1e-12, **kw)
-        return np.asarray(jax.jit(lambda u: optx.least_squares(
-            st.residual, lm, u, st.args, max_steps=k, throw=False).value)(u0)), np.asarray(u0)
+        lm = step_capped(LevenbergMarquardt(rtol=1e-10, atol=1e-12, **kw), k)
+        return np.asarray(solve(st.residual, lm, u0, st.args)), np.asarray(u0)
 
     for k in (1, 3):
         a, u0 = after(k, 1.0)
@@ -453,7 +456,8 @@ def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_
     res = st.residual
     u = jnp.asarray(to_unconstrained(st.view, st.theta0))
     r, blocks = jax.jit(lambda v, a: res.value_and_jacobian(v, a))(u, st.args)
-    dense = np.asarray(jax.jacfwd(lambda v: jnp.concatenate(res(v, st.args)))(u))
+    dense = np.asarray(jax.jit(jax.jacfwd(lambda v, a: jnp.concatenate(res(v, a))))(
+        u, st.args))
     rows = res.jacobian_rows(jax.device_get(blocks))
     widths = [x.size for x in r]
     ends = np.cumsum(widths)
@@ -479,8 +483,7 @@ def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
     # With options["loss_floor"] (as fitting passes it) LM also stops after an accepted
     # step predicted to gain less than the loss's rounding level: a noise-free float32
     # fit ends sooner at the same accuracy; a noisy one, whose loss is far above that
-    # level, takes exactly the same steps.
-    import jax
+    # level, takes exactly the same steps. One compiled solve with and one without.
     import optimistix as optx
 
     from fitting._bounds import to_natural, to_unconstrained
@@ -490,24 +493,24 @@ def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
     start = perturbed(s32, MATERIAL)
     truth = theta_of(s32, MATERIAL)
     noisy = target_a + np.random.default_rng(5).normal(0.0, SIGMA, target_a.shape)
+    lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+
+    @eqx.filter_jit
+    def run(residual, u, a, gate, with_floor):
+        fn = _FusedJacobian(residual, gate)
+        opts = {"jacobian": fn}
+        if with_floor:
+            opts["loss_floor"] = loss_floor(a)
+        sol = optx.least_squares(fn, lm, u, a, options=opts, max_steps=60, throw=False)
+        return sol.value, sol.stats["num_steps"]
 
     def solve(target, sigma, with_floor):
         st = _setup([np.asarray(target, np.float32)], [start], MATERIAL, mask=None,
                     weights=None, noise="gaussian", sigma=sigma, saturation_aware=False,
                     clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3)
         u0 = jnp.asarray(to_unconstrained(st.view, st.theta0), jnp.float32)
-        lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
-
-        def run(u, a, gate):
-            fn = _FusedJacobian(st.residual, gate)
-            opts = {"jacobian": fn}
-            if with_floor:
-                opts["loss_floor"] = loss_floor(a)
-            sol = optx.least_squares(fn, lm, u, a, options=opts, max_steps=60, throw=False)
-            return to_natural(st.view, sol.value), sol.stats["num_steps"]
-
-        theta, steps = jax.jit(run)(u0, st.args, jnp.asarray(True))
-        return np.asarray(theta, np.float64), int(steps)
+        u, steps = run(st.residual, u0, st.args, jnp.asarray(True), with_floor)
+        return np.asarray(to_natural(st.view, u), np.float64), int(steps)
 
     theta_f, steps_f = solve(target_a, None, True)
     theta_n, steps_n = solve(target_a, None, False)
@@ -523,21 +526,25 @@ def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
     # fitting.least_squares hands LM the fused Jacobian through options; optimistix's own
     # path linearises the plain residual (JAX's forward mode). Same iterates (float64).
-    import jax
+    # The step cap is traced: one compiled program per path.
     import optimistix as optx
 
     from fitting._bounds import to_unconstrained
-    from fitting._fit import LevenbergMarquardt, _setup, least_squares
+    from fitting._fit import LevenbergMarquardt, _setup, least_squares, step_capped
 
     st = _setup([target_a], [perturbed(scene_a, MATERIAL)], MATERIAL, mask=None,
                 weights=None, noise="gaussian", sigma=None, saturation_aware=False, clip=1.0,
                 space="linear", nan_policy="error", poisson_floor=1e-3)
     u0 = jnp.asarray(to_unconstrained(st.view, st.theta0), scene_a.camera.eye.dtype)
     lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+    fused_solve = eqx.filter_jit(lambda solver, u, a: least_squares(
+        st.residual, solver, u, a, 8, jnp.asarray(True)).value)
     for k in (2, 5):
-        fused = jax.jit(lambda u, a, k=k: least_squares(st.residual, lm, u, a, k,
-                                                        jnp.asarray(True)).value)(u0, st.args)
-        plain = optx.least_squares(st.residual, lm, u0, st.args, max_steps=k, throw=False)
+        capped = step_capped(lm, k)
+        fused = fused_solve(capped, u0, st.args)
+        plain = optx.least_squares(st.residual, capped, u0, st.args, max_steps=8,
+                                   throw=False)
+        assert int(plain.stats["num_steps"]) == k
         assert np.allclose(np.asarray(fused), np.asarray(plain.value), rtol=1e-9, atol=1e-10)
         assert not np.allclose(np.asarray(fused), np.asarray(u0), rtol=1e-3)  # it moved
 

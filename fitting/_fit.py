@@ -740,6 +740,42 @@ def loss_floor(args):
     return 0.5 * sum(jnp.sum(jnp.square(eps * w * y)) for y, w in zip(targets, weights))
 
 
+#: ``cond * eps * sqrt(n)`` up to which the solve's own float32 ``J^T J`` serves the
+#: covariance (see :func:`solver_gram`).
+GRAM32_TOLERANCE = 1e-3
+
+
+def solver_gram(gram, dtype, n: int) -> np.ndarray | None:
+    """The solver's own ``J^T J`` ``(p, p)`` (natural units, accumulated in ``dtype``) as
+    float64, where its rounding cannot matter; ``None`` where the float64 Gram of the
+    Jacobian rows is needed (:func:`gram_and_rss`).
+
+    A float32 dot over ``n`` residuals has entry errors of ~``eps sqrt(n)`` relative to
+    the diagonal scale (rounding in a blocked sum), which the covariance amplifies by the
+    condition number of the equilibrated Gram ``C = D^-1 J^T J D^-1``
+    (``D = sqrt(diag)``). It is used when ``cond(C) eps sqrt(n) <= GRAM32_TOLERANCE``
+    (float32, n = 16384: cond <= ~66; the fit benchmark's is ~23), so the covariance is
+    within ~1e-3 relative of the float64 one. Near-degenerate free sets, whose
+    identifiability test needs eigenvalue ratios near 1e-10, always take the float64
+    Gram, as do float64 fits (for those the host costs little against the solve).
+    """
+    if np.dtype(dtype) != np.float32:
+        return None
+    g = np.asarray(gram, np.float64)
+    if not np.all(np.isfinite(g)):
+        return None
+    d = np.sqrt(np.diag(g))
+    if not np.all(d > 0):
+        return None
+    ev = np.linalg.eigvalsh(g / np.outer(d, d))
+    if not ev[0] > 0:
+        return None
+    cond = ev[-1] / ev[0]
+    if cond * np.finfo(np.float32).eps * np.sqrt(max(n, 1)) > GRAM32_TOLERANCE:
+        return None
+    return 0.5 * (g + g.T)
+
+
 def gram_and_rss(residual: Residual, r, blocks, k: int) -> tuple[np.ndarray, float]:
     """``J^T J`` ``(p, p)`` and ``r^T r`` in float64 for batch item ``k`` of host arrays
     from :meth:`Residual.value_and_jacobian` with a leading batch axis."""
@@ -761,7 +797,8 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
 
     Returns ``(numbers, scenes)``. ``numbers``, with leading axis B: natural values
     ``(B, N, p)``, result codes, step counts and losses ``(B, N)``; then at the best start:
-    residuals and Jacobian blocks w.r.t. the natural values (as
+    the solver's own natural-unit ``J^T J`` ``(B, p, p)`` (LM with ``keep_jacobian``; NaN
+    for other solvers), residuals and Jacobian blocks w.r.t. the natural values (as
     :meth:`Residual.value_and_jacobian`). ``scenes``: the B fitted scenes.
     ``gate``: a ``True`` array (numpy or JAX), passed in so that it is traced (see
     _FusedJacobian).
@@ -775,11 +812,19 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
         out = (to_natural(residual.view, sol.value), sol.result._value)
         if keep:  # the residuals and Jacobian at the solution come with the final state
             st = _lm_state(sol.state)
-            return (*out, st.trials, _tree_sum_squares(st.residual), st.residual, st.blocks)
+            # Its J^T J is D (J^T J)_natural D with D = diag(d theta / d u) (see
+            # LevenbergMarquardt._evaluate): back to natural units (D = 0: not finite).
+            _, d = jax.jvp(lambda v: to_natural(residual.view, v), (sol.value,),
+                           (jnp.ones_like(sol.value),))
+            gram = st.gram / (d[:, None] * d[None, :])
+            return (*out, st.trials, _tree_sum_squares(st.residual), st.residual, st.blocks,
+                    gram)
         # With one start there is no best to choose: its loss comes with the Jacobian.
         loss = (jnp.zeros((), u0_.dtype) if starts == 1 else
                 sum(jnp.sum(r * r) for r in residual(sol.value, args_)))
         return (*out, sol.stats["num_steps"], loss)
+
+    p = u0.shape[-1]
 
     def item(u0_b, args_):
         if starts == 1:  # no loop (a one-trip lax.map still copies its operands)
@@ -792,12 +837,14 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
         best = jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf))
         theta = thetas[best]
         if keep:
-            r, blocks = jax.tree_util.tree_map(lambda x: x[best], outs[4:])
+            r, blocks, gram = jax.tree_util.tree_map(lambda x: x[best], outs[4:])
         else:
             r, blocks = residual.natural_value_and_jacobian(theta, args_)
+            gram = jnp.full((p, p), jnp.nan, u0_b.dtype)  # none: the host forms it
             if starts == 1:
                 losses = sum(jnp.sum(x * x) for x in r)[None]
-        return thetas, codes, steps, losses, r, blocks, residual.scenes(theta, args_[0])
+        return (thetas, codes, steps, losses, gram, r, blocks,
+                residual.scenes(theta, args_[0]))
 
     if u0.shape[0] == 1:
         out = _unsqueezed(item(u0[0], jax.tree_util.tree_map(lambda x: x[0], args)))
@@ -1076,12 +1123,20 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     t0 = time.perf_counter()
     numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
                                  batch_mode)
-    thetas, codes, steps, losses, res, blocks = jax.device_get(numbers)
+    thetas, codes, steps, losses, grams = jax.device_get(numbers[:5])
     elapsed = (time.perf_counter() - t0) / b
     losses_np = np.asarray(losses, dtype=np.float64)
+    rows = max(y.size // 3 for y in s0.args[1])  # residuals per channel plane
+    fetched = None  # the residuals and Jacobian blocks, fetched when needed
     out = []
     for k, st in enumerate(setups):
-        gram, rss = gram_and_rss(s0.residual, res, blocks, k)
+        gram = solver_gram(grams[k], dtype, rows)
+        if gram is None:
+            if fetched is None:
+                fetched = jax.device_get(numbers[5:])
+            gram, rss = gram_and_rss(s0.residual, *fetched, k)
+        else:  # the loss at the best start is the solver's r^T r
+            rss = float(np.nanmin(np.where(np.isfinite(losses_np[k]), losses_np[k], np.inf)))
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            steps[k], losses_np[k], gram, rss, elapsed, solver, int(starts),
                            scale_covariance, rcond))

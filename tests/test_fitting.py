@@ -605,6 +605,44 @@ def test_diffuse_reflectance_and_light_diffuse_are_degenerate(scene_a):
     assert np.allclose(prod, [14.0, 4.0, 4.0], rtol=1e-4)
 
 
+def test_float32_fit_uses_the_solvers_gram_only_where_rounding_cannot_matter(scene_a,
+                                                                             monkeypatch):
+    # A float32 LM fit takes J^T J from its own final state when the equilibrated Gram is
+    # well conditioned (solver_gram); its covariance must then agree with the float64
+    # Gram of the Jacobian rows (the path forced here) to the documented 1e-3. A
+    # degenerate free set must not take it: float32 rounding (~1e-7 relative) would hide
+    # the near-zero eigenvalue that the identifiability report needs.
+    from fitting import _fit as F
+
+    s32 = scene_a.astype(jnp.float32)
+    noisy = np.asarray(render(s32)) + np.random.default_rng(8).normal(0, SIGMA, (H, W, 3))
+    start = perturbed(s32, MATERIAL + POSITION, seed=2)
+    used = []
+    real = F.solver_gram
+
+    def spy(*a):
+        used.append(real(*a) is not None)
+        return real(*a)
+
+    monkeypatch.setattr(F, "solver_gram", spy)
+    own = fitting.fit(noisy, start, MATERIAL + POSITION)
+    monkeypatch.setattr(F, "solver_gram", lambda *a: None)
+    rows = fitting.fit(noisy, start, MATERIAL + POSITION)
+    assert used == [True]
+    for n in MATERIAL + POSITION:
+        np.testing.assert_allclose(own.stderr[n], rows.stderr[n], rtol=1e-3)
+    np.testing.assert_allclose(own.loss, rows.loss, rtol=1e-5)
+
+    monkeypatch.setattr(F, "solver_gram", spy)
+    s = with_leaves(s32, **{"materials.ka": [[0.1] * 3, [0.0] * 3],
+                            "options.global_ambient": [0.0] * 3}).astype(jnp.float32)
+    names = ["materials.red.ka", "lights.0.ambient"]
+    res = fitting.fit(np.asarray(render(s)), perturbed(s, names, seed=4), names)
+    assert used == [True, False]
+    assert not res.identifiable
+    assert any("materials.red.ka" in w and "lights.0.ambient" in w for w in res.warnings)
+
+
 def test_identifiable_fit_reports_no_warnings(material_fit):
     assert material_fit.identifiable and material_fit.warnings == []
     assert np.all(np.isfinite(material_fit.covariance))

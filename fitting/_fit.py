@@ -1024,10 +1024,12 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
             solver, starts, scale_cov, rcond) -> FitResult:
     """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
-    natural values of every start, ``gram`` (J^T J) and ``rss`` at the best one."""
+    natural values of every start, ``gram`` (J^T J) and ``rss`` at the best one (``None``:
+    that start's loss)."""
     view = setup.view
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
     theta = thetas[best]
+    rss = float(losses[best]) if rss is None else rss
     comp = view.component_names()
     bases = [s.name for s in view.specs for _ in range(s.size)]
     unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
@@ -1135,8 +1137,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
             if fetched is None:
                 fetched = jax.device_get(numbers[5:])
             gram, rss = gram_and_rss(s0.residual, *fetched, k)
-        else:  # the loss at the best start is the solver's r^T r
-            rss = float(np.nanmin(np.where(np.isfinite(losses_np[k]), losses_np[k], np.inf)))
+        else:
+            rss = None  # the solver's r^T r: the loss at the best start
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            steps[k], losses_np[k], gram, rss, elapsed, solver, int(starts),
                            scale_covariance, rcond))

@@ -900,8 +900,9 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                        f"{y.shape[1] if y.ndim > 1 else '?'} and height = {y.shape[0]}, or "
                        f"resize the target")
     m = _load_mask(mask, y.shape)
-    bad = ~np.isfinite(y).all(axis=-1)
-    if bad.any():
+    # (the per-pixel test over the last axis costs ~0.7 ms at 128^2: only on bad images)
+    bad = None if np.isfinite(y).all() else ~np.isfinite(y).all(axis=-1)
+    if bad is not None:
         if nan_policy == "error":
             raise FitError(f"target image has {int(bad.sum())} pixels with NaN or inf "
                            f"values: mask them (nan_policy='mask', --nan mask) or fix the "
@@ -932,12 +933,18 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                            f"{y.shape}") from None
         if not np.all(np.isfinite(wu) & (wu >= 0)):
             raise FitError("weights must be finite and >= 0")
-    w = w * m[..., None]
+    everywhere = bool(m.all())
+    if not everywhere:
+        w = w * m[..., None]
     sat = y >= clip - 1e-6 if saturation_aware else np.zeros(y.shape, bool)
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
     dt = np.dtype(scene.camera.eye.dtype)  # host arrays: one transfer per batch, in _run
-    return y.astype(dt), w.astype(dt), np.asarray(sat), int((w > 0).sum())
+    # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
+    # residual counts
+    plain = everywhere and weights is None and noise != "poisson"
+    n_used = y.size if plain else int((w > 0).sum())
+    return y.astype(dt), w.astype(dt), np.asarray(sat), n_used
 
 
 def _has(available: list[str], name: str) -> bool:
@@ -1119,9 +1126,12 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     b = len(setups)
     # Stacked on the host and handed to the compiled solve as numpy arrays (transferred in
     # its dispatch: eager jnp.stack costs a dispatch per leaf, device_put ~1 ms of Python).
-    args = jax.tree_util.tree_map(
-        lambda *xs: np.stack([np.asarray(x) for x in xs]) if eqx.is_array(xs[0]) else xs[0],
-        *[st.args for st in setups])
+    def stack(*xs):
+        if not eqx.is_array(xs[0]):
+            return xs[0]
+        return np.asarray(xs[0])[None] if len(xs) == 1 else np.stack([np.asarray(x) for x in xs])
+
+    args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
     t0 = time.perf_counter()
     numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
                                  batch_mode)

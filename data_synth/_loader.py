@@ -20,6 +20,7 @@ from ._batch import stack_scenes
 from ._config import SynthConfig
 from ._dataset import FORMAT, HEADER, MANIFEST, PROGRESS_DIR, sha256_file
 from ._errors import ConfigError, DatasetError
+from ._noise import SensorModel
 
 
 class Sample(NamedTuple):
@@ -122,6 +123,11 @@ class Dataset:
     def noise(self, i: int) -> dict:
         """The noise record of sample ``i`` (sensor parameters, steps applied, PRNG keys)."""
         return json.loads(self.files(i)["noise"].read_text(encoding="utf-8"))
+
+    def sensor(self, i: int) -> SensorModel:
+        """The :class:`SensorModel` that made sample ``i``'s observed image (for its
+        :meth:`SensorModel.weights` in a fit)."""
+        return SensorModel.from_record(self.noise(i))
 
     def load_batch(self, indices: Sequence[int] | None = None) -> Batch:
         """Samples ``indices`` (default: all) stacked: images ``(n, H, W, 3)`` float32 and

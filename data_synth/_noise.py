@@ -86,6 +86,42 @@ class SensorModel:
         return dataclasses.asdict(self)
 
     @classmethod
+    def from_record(cls, record: dict) -> SensorModel:
+        """The sensor of a sample's noise record (``Dataset.noise(i)``, :func:`apply_noise`):
+        its sensor keys; the rest (steps, keys, clipped fractions) is ignored."""
+        return cls.from_dict({k: record[k] for k in NOISE_KEYS if k in record})
+
+    def variance(self, mean) -> np.ndarray:
+        """The noise variance of an observed linear value whose noise-free value (after
+        exposure) is ``mean``: ``mean / photons`` (shot) ``+ read_sigma^2`` (read) ``+``
+        the quantisation error, uniform over one ``bits``-bit sRGB code, ``step^2 / 12``,
+        taken to linear units through the sRGB decode's slope at ``mean``.
+
+        For values away from the clip limits (clipping only removes variance) and noise
+        spanning at least a few code values (the quantisation term is a linearisation).
+        """
+        m = np.maximum(np.asarray(mean, dtype=np.float64), 0.0)
+        var = np.full(m.shape, self.read_sigma**2)
+        if self.photons > 0:
+            var = var + m / self.photons
+        if self.bits:
+            step = 1.0 / ((1 << self.bits) - 1)
+            var = var + (srgb_decode_slope(srgb_encode(np.minimum(m, 1.0))) * step) ** 2 / 12
+        return var
+
+    def weights(self, observed) -> np.ndarray:
+        """Least-squares weights ``1 / sigma`` per value of an ``observed`` image, from
+        :meth:`variance` at the observed value (a plug-in estimate of the mean): with
+        ``fitting.fit(..., weights=w, scale_covariance=False)`` the standard errors are
+        those of this sensor's noise, not of one pooled residual variance (shot noise
+        makes highlights noisier than shadows)."""
+        var = self.variance(observed)
+        if not np.all(var > 0):
+            raise ValueError("this sensor model adds no noise (photons = read_sigma = bits = "
+                             "0): there are no noise weights")
+        return 1.0 / np.sqrt(var)
+
+    @classmethod
     def from_dict(cls, data: dict) -> SensorModel:
         unknown = sorted(set(data) - set(NOISE_KEYS))
         if unknown:
@@ -94,6 +130,14 @@ class SensorModel:
                 f"noise.{bad} = {data[bad]!r}: unknown key (valid: {', '.join(NOISE_KEYS)})"
             )
         return cls(**data)
+
+
+def srgb_decode_slope(encoded) -> np.ndarray:
+    """``d linear / d encoded`` of the sRGB decode (IEC 61966-2-1): ``1 / 12.92`` up to
+    ``0.04045``, else ``2.4 / 1.055 ((s + 0.055) / 1.055)^1.4``."""
+    s = np.asarray(encoded, dtype=np.float64)
+    return np.where(s <= 0.04045, 1.0 / 12.92,
+                    2.4 / 1.055 * ((np.maximum(s, 0.04045) + 0.055) / 1.055) ** 1.4)
 
 
 def host_rng(key) -> np.random.Generator:

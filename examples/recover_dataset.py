@@ -5,8 +5,12 @@
 The dataset (default: in a temporary directory) has two spheres over a floor, a point and
 a directional light, shot and read noise and 16-bit PNG observations. For each sample the
 true scene, with sphere 0's material reset to a neutral guess (kd = 0.5, ks = 0.3,
-alpha = 20), is fitted to the observed image with ``fitting.fit``; the script prints the
-truth, the fit and its standard error, and a summary of the errors over the dataset.
+alpha = 20), is fitted to the observed image with ``fitting.fit``, weighted by the
+sample's recorded sensor model (``Dataset.sensor(i).weights``: shot noise makes highlights
+noisier than shadows, so one pooled residual variance would understate the errors of ks
+and alpha by up to ~2x); the script prints the truth, the fit and its standard error, and
+a summary of the errors over the dataset, with the median of |error| / standard error
+(0.67 for correct standard errors: the median of |N(0, 1)|).
 """
 
 from __future__ import annotations
@@ -70,7 +74,9 @@ def recover(out: Path, n: int, size: int, seed: int) -> list[dict]:
     data = ds.Dataset(out)
     rows = []
     for i, (observed, _clean, scene) in enumerate(data):
-        fit = fitting.fit(observed, neutral_guess(scene), free=FREE)
+        weights = data.sensor(i).weights(observed)
+        fit = fitting.fit(observed, neutral_guess(scene), free=FREE, weights=weights,
+                          scale_covariance=False)
         truth, value, stderr = truth_of(scene), fitted_values(fit), fit.stderr
         print(f"sample {i}: status {fit.status}, {fit.iterations} iterations")
         for name in FREE:
@@ -82,7 +88,8 @@ def recover(out: Path, n: int, size: int, seed: int) -> list[dict]:
                 for name in FREE
             }
         )
-    print(f"recovered {len(rows)} samples in {time.perf_counter() - t0:.1f} s")
+    print(f"recovered {len(rows)} samples in {time.perf_counter() - t0:.1f} s "
+          "(median |error|/stderr is 0.67 for correct standard errors)")
     for name in FREE:
         err = np.concatenate([np.abs(r[name][1] - r[name][0]) for r in rows])
         z = np.concatenate([np.abs(r[name][1] - r[name][0]) / r[name][2] for r in rows])

@@ -20,7 +20,7 @@ import pytest
 
 import data_synth as ds
 import diffphong as dp
-from data_synth import _cli
+from data_synth import _cli, _noise
 from diffphong._colour import rgb_to_hsv, srgb_encode
 from diffphong._image_io import load_image, save_image
 
@@ -296,6 +296,80 @@ def test_poisson_shot_noise_statistics():
     assert abs(v.var(ddof=1) - x / k) < 5 * se_var
     # Counts are integers: every value is a multiple of 1 / k.
     np.testing.assert_allclose(v * k, np.rint(v * k), atol=1e-3)
+
+
+def test_srgb_decode_slope_matches_colour_science():
+    s = np.linspace(0.0, 1.0, 41)[1:-1]
+    s = s[np.abs(s - 0.04045) > 1e-3]  # the kink
+    h = 1e-6
+    from diffphong._colour import srgb_decode
+
+    numeric = (srgb_decode(s + h) - srgb_decode(s - h)) / (2 * h)
+    np.testing.assert_allclose(_noise.srgb_decode_slope(s), numeric, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "sensor, x",
+    [
+        (ds.SensorModel(photons=4000.0, read_sigma=0.002, bits=16), 0.4),
+        (ds.SensorModel(photons=500.0, read_sigma=0.01, bits=8), 0.5),
+        (ds.SensorModel(photons=1000.0, read_sigma=0.002, bits=0), 0.05),
+        # quantisation-dominated: without its step^2/12 term the variance is 27 % low
+        (ds.SensorModel(photons=0.0, read_sigma=0.004, bits=8), 0.7),
+    ],
+)
+def test_sensor_variance_matches_the_simulated_noise(sensor, x):
+    obs, _ = ds.apply_noise(np.full((300, 300, 3), x), sensor, jax.random.key(4))
+    v = obs.astype(np.float64).ravel()
+    n = v.size
+    want = float(sensor.variance(x))
+    # The sample variance of near-Gaussian values has standard error var sqrt(2 / (n - 1));
+    # the quantisation term is a linearisation (allowance: 1 % of the variance).
+    assert abs(v.var(ddof=1) - want) < 5 * want * math.sqrt(2 / (n - 1)) + 0.01 * want
+    np.testing.assert_allclose(sensor.weights(np.full(3, x)), 1 / math.sqrt(want))
+
+
+def test_sensor_weights_need_noise_and_come_from_the_record(tmp_path):
+    with pytest.raises(ValueError, match="adds no noise"):
+        ds.SensorModel(photons=0, read_sigma=0, bits=0).weights(np.ones(3))
+    generate(tmp_path / "d", n=1)
+    data = ds.Dataset(tmp_path / "d")
+    assert data.sensor(0) == TINY.noise
+
+
+def test_sensor_weighted_fits_have_calibrated_standard_errors():
+    """Shot noise makes highlights noisier than shadows: fits weighted by the sensor's
+    variance report standard errors that match the spread over repeated noise draws."""
+    import fitting
+    from tests import helpers
+
+    free = ["materials.red.kd", "materials.red.ks", "materials.red.alpha"]
+    truth = helpers.example_scene(width=32, height=32).astype(jnp.float64)
+    clean = np.asarray(dp.render(truth))
+    sensor = ds.SensorModel(photons=300.0, read_sigma=0.002, clip=False, bits=0)
+    start = eqx_replace_material(truth, kd=0.5, ks=0.3, alpha=20.0)
+    draws = 40
+    values, stderrs = [], []
+    for k in range(draws):
+        obs, _ = ds.apply_noise(clean, sensor, jax.random.key(100 + k))
+        res = fitting.fit(obs, start, free, weights=sensor.weights(obs),
+                          scale_covariance=False)
+        assert res.success
+        values.append(np.concatenate([np.ravel(res.value[n]) for n in free]))
+        stderrs.append(np.concatenate([np.ravel(res.stderr[n]) for n in free]))
+    values, stderrs = np.array(values), np.array(stderrs)
+    # The sample std of n draws has relative standard deviation ~ 1 / sqrt(2 (n - 1)).
+    ratio = values.std(axis=0, ddof=1) / stderrs.mean(axis=0)
+    assert np.all(np.abs(ratio - 1.0) < 3.0 / np.sqrt(2 * (draws - 1))), ratio
+
+
+def eqx_replace_material(scene, *, kd, ks, alpha):
+    """``scene`` with material 0's kd, ks (grey) and alpha replaced."""
+    import equinox as eqx
+
+    m = scene.materials
+    return eqx.tree_at(lambda s: (s.materials.kd, s.materials.ks, s.materials.alpha), scene,
+                       (m.kd.at[0].set(kd), m.ks.at[0].set(ks), m.alpha.at[0].set(alpha)))
 
 
 def test_noise_is_seeded_exposure_clips_and_quantises(tmp_path):

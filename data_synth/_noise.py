@@ -88,8 +88,13 @@ class SensorModel:
     @classmethod
     def from_record(cls, record: dict) -> SensorModel:
         """The sensor of a sample's noise record (``Dataset.noise(i)``, :func:`apply_noise`):
-        its sensor keys; the rest (steps, keys, clipped fractions) is ignored."""
-        return cls.from_dict({k: record[k] for k in NOISE_KEYS if k in record})
+        its sensor keys, all required; the rest (steps, keys, clipped fractions) is
+        ignored."""
+        missing = [k for k in NOISE_KEYS if k not in record]
+        if missing:
+            raise ConfigError(f"noise record has no {', '.join(missing)} (a diffphong synth "
+                              f"sample's *_noise.json has {', '.join(NOISE_KEYS)})")
+        return cls.from_dict({k: record[k] for k in NOISE_KEYS})
 
     def variance(self, mean) -> np.ndarray:
         """The noise variance of an observed linear value whose noise-free value (after
@@ -120,6 +125,16 @@ class SensorModel:
             raise ValueError("this sensor model adds no noise (photons = read_sigma = bits = "
                              "0): there are no noise weights")
         return 1.0 / np.sqrt(var)
+
+    def fit_inputs(self, observed) -> tuple[np.ndarray, np.ndarray]:
+        """``(target, weights)`` for fitting a render to ``observed``: the observed image
+        divided by the exposure (it is ``exposure`` times the render) and the
+        :meth:`weights` rescaled to match (``exposure / sigma``)."""
+        if not self.exposure > 0:
+            raise ValueError(f"exposure = {self.exposure}: an image taken at zero exposure "
+                             "holds no signal to fit")
+        obs = np.asarray(observed, dtype=np.float64)
+        return obs / self.exposure, self.weights(obs) * self.exposure
 
     @classmethod
     def from_dict(cls, data: dict) -> SensorModel:

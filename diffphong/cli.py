@@ -126,6 +126,11 @@ def _add_fit(sub):
     p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"))
     p.add_argument("--sigma", type=_positive_float("--sigma"),
                    help="known Gaussian noise standard deviation")
+    p.add_argument("--sensor", dest="sensors", action="append", default=[],
+                   metavar="NOISE.json",
+                   help="weight by the sensor model of a diffphong synth sample's noise "
+                   "record (per-pixel 1/sigma, no rescaling; the target is divided by its "
+                   "exposure); one for every target or one per target, in order")
     p.add_argument("--saturation-aware", action="store_true",
                    help="treat pixels at the clip value as censored (render unclamped)")
     p.add_argument("--space", default="linear", choices=("linear", "srgb"),
@@ -160,6 +165,9 @@ def _cmd_fit(args) -> int:
                 space=args.space, nan_policy=args.nan, max_steps=args.max_steps)
     if args.sigma is not None:
         opts["scale_covariance"] = False
+    if args.sensors:
+        images, opts["weights"] = _sensor_inputs(args, images)
+        opts["scale_covariance"] = False
     print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
           file=sys.stderr)
     if len(images) == 1:
@@ -185,6 +193,36 @@ def _cmd_fit(args) -> int:
         written.append(args.plot)
     print(f"wrote {', '.join(written)}")
     return 0 if result.success else 1
+
+
+def _sensor_inputs(args, images):
+    """Targets divided by their exposure and their 1/sigma weights, from --sensor files."""
+    import json
+
+    from data_synth import ConfigError, SensorModel
+
+    if args.sigma is not None or args.noise != "gaussian":
+        raise CLIError("--sensor sets the noise model: drop --noise and --sigma")
+    if len(args.sensors) not in (1, len(images)):
+        raise CLIError(f"{len(args.sensors)} --sensor files for {len(images)} target(s): "
+                       f"give one for all or one per target")
+    files = args.sensors * len(images) if len(args.sensors) == 1 else args.sensors
+    targets, weights = [], []
+    for path, image in zip(files, images):
+        try:
+            with open(path, encoding="utf-8") as f:
+                record = json.load(f)
+            if not isinstance(record, dict):
+                raise ValueError("not a JSON object")
+            sensor = SensorModel.from_record(record)
+            target, w = sensor.fit_inputs(image)
+        except FileNotFoundError:
+            raise CLIError(f"--sensor {path}: no such file") from None
+        except (ValueError, ConfigError) as exc:  # JSONDecodeError is a ValueError
+            raise CLIError(f"--sensor {path}: {exc}") from None
+        targets.append(target)
+        weights.append(w)
+    return targets, (weights[0] if len(weights) == 1 else weights)
 
 
 # ---------------------------------------------------------------------------- synth

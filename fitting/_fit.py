@@ -1013,8 +1013,17 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                 filled.add(s.name)
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
-    for t, sc in zip(targets, scenes):
-        y, w, sat, n = _prepare(t, sc, **prep)
+    weights = prep.get("weights")
+    if isinstance(weights, list | tuple) and weights and all(
+            hasattr(x, "shape") for x in weights):  # one weight array per target
+        if len(weights) != len(targets):
+            raise FitError(f"{len(weights)} weight arrays for {len(targets)} targets: give "
+                           f"one per target, or one array for all")
+        per_target = list(weights)
+    else:
+        per_target = [weights] * len(targets)
+    for t, sc, wt in zip(targets, scenes, per_target):
+        y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt})
         ys.append(y)
         ws.append(w)
         sats.append(sat)
@@ -1173,7 +1182,8 @@ def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult
 
 def fit_multi(targets: Sequence, scenes: Sequence[Scene], free, **options) -> FitResult:
     """One fit over several images, each with its own scene; a free parameter name that
-    appears in several scenes is one shared parameter."""
+    appears in several scenes is one shared parameter. ``weights`` may be one array for
+    every image or a list of arrays, one per image."""
     return _run([list(targets)], [list(scenes)], free, **options)[0]
 
 

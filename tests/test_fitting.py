@@ -717,6 +717,21 @@ def test_fit_multi_shares_the_material_across_two_lightings(scene_a):
         assert np.allclose(render(fitted), want, atol=1e-6)
 
 
+def test_fit_multi_takes_one_weight_array_per_target(scene_a):
+    truths = [scene_a, light0(scene_a, "position", [-3.0, 3.0, 2.0])]
+    targets = [render(s) for s in truths]
+    starts = [perturbed(s, MATERIAL, seed=7) for s in truths]
+    # Image 2 replaced by garbage and weighted 0: the fit is that of image 1 alone.
+    junk = np.full_like(targets[1], 0.9)
+    ones = np.ones_like(targets[0])
+    res = fitting.fit_multi([targets[0], junk], starts, MATERIAL,
+                            weights=[ones, np.zeros_like(ones)])
+    assert res.success, res.status
+    assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+    with pytest.raises(FitError, match="3 weight arrays for 2 targets"):
+        fitting.fit_multi(targets, starts, MATERIAL, weights=[ones] * 3)
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

@@ -337,6 +337,52 @@ def test_sensor_weights_need_noise_and_come_from_the_record(tmp_path):
     assert data.sensor(0) == TINY.noise
 
 
+def test_sensor_fit_inputs_undo_the_exposure():
+    sensor = ds.SensorModel(exposure=2.0, photons=1000.0, read_sigma=0.01, bits=0)
+    obs = np.array([0.0, 0.2, 0.8])
+    target, w = sensor.fit_inputs(obs)
+    # observed = 2 x render + noise: the render-scale target is obs / 2, whose noise
+    # sigma is half the observed one, sqrt(obs / 1000 + 0.01^2) / 2.
+    np.testing.assert_allclose(target, obs / 2)
+    np.testing.assert_allclose(w, 2 / np.sqrt(obs / 1000 + 1e-4))
+    with pytest.raises(ValueError, match="exposure = 0"):
+        ds.SensorModel(exposure=0.0).fit_inputs(obs)
+    with pytest.raises(ds.ConfigError, match="noise record has no photons, read_sigma"):
+        ds.SensorModel.from_record({"exposure": 1.0, "clip": True, "bits": 8})
+
+
+def test_cli_fit_weights_by_a_sample_sensor(tmp_path, capsys):
+    import fitting
+    from diffphong.cli import main
+
+    generate(tmp_path / "d", n=1)
+    data = ds.Dataset(tmp_path / "d")
+    files = data.files(0)
+    observed, _, scene = data[0]
+    report = tmp_path / "r.json"
+    free = "materials.m0.kd"
+    argv = ["fit", str(files["observed"]), "--scene", str(files["scene"]), "--free", free,
+            "-o", str(tmp_path / "fit.toml"), "--report", str(report)]
+    assert main(argv + ["--sensor", str(files["noise"])]) == 0
+    got = json.loads(report.read_text())
+    want = fitting.fit(observed, scene, free, weights=data.sensor(0).weights(observed),
+                       scale_covariance=False)
+    np.testing.assert_allclose(got["parameters"][free]["stderr"], want.stderr[free], rtol=1e-4)
+    plain = fitting.fit(observed, scene, free)  # pooled variance: different errors
+    assert not np.allclose(plain.stderr[free], want.stderr[free], rtol=0.05)
+    capsys.readouterr()
+
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    for extra, message in [(["--sensor", str(files["noise"]), "--sigma", "0.1"],
+                            "--sensor sets the noise model"),
+                           (["--sensor", str(bad)], f"--sensor {bad}: "),
+                           (["--sensor", str(tmp_path / "none.json")], "no such file")]:
+        assert main(argv + ["--force"] + extra) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+
+
 def test_sensor_weighted_fits_have_calibrated_standard_errors():
     """Shot noise makes highlights noisier than shadows: fits weighted by the sensor's
     variance report standard errors that match the spread over repeated noise draws."""

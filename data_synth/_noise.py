@@ -119,12 +119,19 @@ class SensorModel:
         :meth:`variance` at the observed value (a plug-in estimate of the mean): with
         ``fitting.fit(..., weights=w, scale_covariance=False)`` the standard errors are
         those of this sensor's noise, not of one pooled residual variance (shot noise
-        makes highlights noisier than shadows)."""
-        var = self.variance(observed)
-        if not np.all(var > 0):
+        makes highlights noisier than shadows). The plug-in mean is at least one photon
+        (``1 / photons``), so that a value observed as 0 keeps a finite weight without read
+        noise; non-finite observed values get weight 0 (a fit rejects or masks them by its
+        ``nan_policy``)."""
+        if self.photons == 0 and self.read_sigma == 0 and not self.bits:
             raise ValueError("this sensor model adds no noise (photons = read_sigma = bits = "
                              "0): there are no noise weights")
-        return 1.0 / np.sqrt(var)
+        obs = np.asarray(observed, dtype=np.float64)
+        finite = np.isfinite(obs)
+        mean = np.where(finite, obs, 1.0)
+        if self.photons > 0:
+            mean = np.maximum(mean, 1.0 / self.photons)
+        return np.where(finite, 1.0 / np.sqrt(self.variance(mean)), 0.0)
 
     def fit_inputs(self, observed) -> tuple[np.ndarray, np.ndarray]:
         """``(target, weights)`` for fitting a render to ``observed``: the observed image

@@ -8,7 +8,7 @@ true scene, with sphere 0's material reset to a neutral guess (kd = 0.5, ks = 0.
 alpha = 20), is fitted to the observed image with ``fitting.fit``, weighted by the
 sample's recorded sensor model (``Dataset.sensor(i).weights``: shot noise makes highlights
 noisier than shadows, so one pooled residual variance would understate the errors of ks
-and alpha by up to ~2x); the script prints the truth, the fit and its standard error, and
+and alpha by up to 2-3x); the script prints the truth, the fit and its standard error, and
 a summary of the errors over the dataset, with the median of |error| / standard error
 (0.67 for correct standard errors: the median of |N(0, 1)|).
 """

@@ -332,6 +332,10 @@ def test_sensor_variance_matches_the_simulated_noise(sensor, x):
 def test_sensor_weights_need_noise_and_come_from_the_record(tmp_path):
     with pytest.raises(ValueError, match="adds no noise"):
         ds.SensorModel(photons=0, read_sigma=0, bits=0).weights(np.ones(3))
+    # Non-finite values (masked or rejected by the fit's nan_policy) get weight 0; a value
+    # observed as 0 is weighted as one photon's worth, 1 / 100.
+    w = ds.SensorModel(photons=100.0, read_sigma=0.0, bits=0).weights([np.nan, 0.25, 0.0])
+    np.testing.assert_allclose(w, [0.0, 1 / math.sqrt(0.25 / 100), 100.0])
     generate(tmp_path / "d", n=1)
     data = ds.Dataset(tmp_path / "d")
     assert data.sensor(0) == TINY.noise
@@ -342,9 +346,10 @@ def test_sensor_fit_inputs_undo_the_exposure():
     obs = np.array([0.0, 0.2, 0.8])
     target, w = sensor.fit_inputs(obs)
     # observed = 2 x render + noise: the render-scale target is obs / 2, whose noise
-    # sigma is half the observed one, sqrt(obs / 1000 + 0.01^2) / 2.
+    # sigma is half the observed one, sqrt(obs / 1000 + 0.01^2) / 2 (obs at least one
+    # photon, 1 / 1000).
     np.testing.assert_allclose(target, obs / 2)
-    np.testing.assert_allclose(w, 2 / np.sqrt(obs / 1000 + 1e-4))
+    np.testing.assert_allclose(w, 2 / np.sqrt(np.array([1e-3, 0.2, 0.8]) / 1000 + 1e-4))
     with pytest.raises(ValueError, match="exposure = 0"):
         ds.SensorModel(exposure=0.0).fit_inputs(obs)
     with pytest.raises(ds.ConfigError, match="noise record has no photons, read_sigma"):

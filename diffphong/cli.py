@@ -175,8 +175,10 @@ def _cmd_fit(args) -> int:
     else:
         result = fitting.fit_multi(images, scenes, args.free, **opts)
     print(result.table())
+    absolute = " (in noise sigmas: ~1 when the noise model fits)" \
+        if opts.get("scale_covariance") is False else ""
     print(f"status: {result.status} ({result.message}); iterations {result.iterations}; "
-          f"final loss {result.loss:.6g}; RMS residual {result.rms:.4g}; "
+          f"final loss {result.loss:.6g}; RMS residual {result.rms:.4g}{absolute}; "
           f"{result.time_s:.2f} s")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -967,6 +967,13 @@ class _Setup:
     n_used: int
 
 
+def _array_list(weights) -> bool:
+    """Whether ``weights`` is a list (or tuple) of arrays, one per target or batch item
+    (a nested list of numbers is one weight map)."""
+    return isinstance(weights, list | tuple) and bool(weights) and all(
+        hasattr(x, "shape") for x in weights)
+
+
 def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     if len(targets) != len(scenes):
         raise FitError(f"{len(targets)} targets but {len(scenes)} scenes: give one scene "
@@ -1014,8 +1021,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
     weights = prep.get("weights")
-    if isinstance(weights, list | tuple) and weights and all(
-            hasattr(x, "shape") for x in weights):  # one weight array per target
+    if _array_list(weights):  # one weight array per target
         if len(weights) != len(targets):
             raise FitError(f"{len(weights)} weight arrays for {len(targets)} targets: give "
                            f"one per target, or one array for all")
@@ -1101,10 +1107,18 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
     if int(starts) < 1:
         raise FitError(f"starts = {starts}: must be >= 1")
-    prep = dict(mask=mask, weights=weights, noise=noise, sigma=sigma,
+    prep = dict(mask=mask, noise=noise, sigma=sigma,
                 saturation_aware=saturation_aware, clip=clip, space=space,
                 nan_policy=nan_policy, poisson_floor=poisson_floor)
-    setups = [_setup(t, s, free, boxes=boxes, **prep) for t, s in zip(targets_b, scenes_b)]
+    if len(targets_b) > 1 and _array_list(weights):  # fit_batch: one weight array per item
+        if len(weights) != len(targets_b):
+            raise FitError(f"{len(weights)} weight arrays for a batch of {len(targets_b)}: "
+                           f"give one per item, or one array for all")
+        item_weights = list(weights)
+    else:
+        item_weights = [weights] * len(targets_b)
+    setups = [_setup(t, s, free, boxes=boxes, weights=w, **prep)
+              for t, s, w in zip(targets_b, scenes_b, item_weights)]
     s0 = setups[0]
     for st in setups[1:]:
         if st.residual != s0.residual:
@@ -1191,7 +1205,9 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     """Independent fits of a batch of targets ``(B, H, W, 3)`` in one compiled solve
     (vmapped on accelerators, lax.mapped on CPU; option ``batch``).
 
-    ``scene`` is the initial scene of every item, or one scene per item (same structure).
+    ``scene`` is the initial scene of every item, or one scene per item (same structure);
+    ``weights`` likewise one array for every item or a list of arrays, one per item (for
+    example each sample's ``data_synth`` sensor weights).
     """
     targets = list(targets)
     scenes = list(scene) if isinstance(scene, list | tuple) else [scene] * len(targets)

@@ -266,6 +266,20 @@ def test_batch_fit_equals_individual_fits(noise_study):
         assert np.allclose(sa, sb, rtol=1e-5)
 
 
+def test_batch_fit_takes_one_weight_array_per_item(noise_study):
+    noisy, start, batch = noise_study
+    # Item 1 weighted 3 / sigma: the same values, standard errors a third of item 0's.
+    w = [np.full(noisy[0].shape, 1 / SIGMA), np.full(noisy[0].shape, 3 / SIGMA)]
+    res = fitting.fit_batch(noisy[:2], start, MATERIAL, weights=w, scale_covariance=False)
+    for k in (0, 1):
+        assert np.allclose(flat(res[k].value, MATERIAL), flat(batch[k].value, MATERIAL),
+                           rtol=1e-5, atol=1e-8)
+        assert np.allclose(flat(res[k].stderr, MATERIAL) * (1 + 2 * k),
+                           flat(batch[k].stderr, MATERIAL), rtol=1e-4)
+    with pytest.raises(FitError, match="3 weight arrays for a batch of 2"):
+        fitting.fit_batch(noisy[:2], start, MATERIAL, weights=w + w[:1])
+
+
 def test_vmapped_batch_equals_mapped_batch(noise_study):
     # "map" (lax.map, the CPU default) and "vmap" (lock step) solve the same problems.
     noisy, start, mapped = noise_study

@@ -967,11 +967,18 @@ class _Setup:
     n_used: int
 
 
-def _array_list(weights) -> bool:
-    """Whether ``weights`` is a list (or tuple) of arrays, one per target or batch item
-    (a nested list of numbers is one weight map)."""
-    return isinstance(weights, list | tuple) and bool(weights) and all(
-        hasattr(x, "shape") for x in weights)
+def _weights_each(weights, n: int, of: str, per: str) -> list:
+    """``weights`` for each of ``n`` targets or batch items: a list (or tuple) of arrays
+    gives one each and must have ``n`` of them (a nested list of numbers is one weight
+    map); anything else is shared. ``of``, ``per``: the error's words ("2 targets",
+    "target")."""
+    if not (isinstance(weights, list | tuple) and weights
+            and all(hasattr(x, "shape") for x in weights)):
+        return [weights] * n
+    if len(weights) != n:
+        raise FitError(f"{len(weights)} weight arrays for {of}: give one per {per}, or "
+                       f"one array for all")
+    return list(weights)
 
 
 def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
@@ -1020,14 +1027,8 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                 filled.add(s.name)
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
-    weights = prep.get("weights")
-    if _array_list(weights):  # one weight array per target
-        if len(weights) != len(targets):
-            raise FitError(f"{len(weights)} weight arrays for {len(targets)} targets: give "
-                           f"one per target, or one array for all")
-        per_target = list(weights)
-    else:
-        per_target = [weights] * len(targets)
+    per_target = _weights_each(prep.get("weights"), len(targets), f"{len(targets)} targets",
+                               "target")
     for t, sc, wt in zip(targets, scenes, per_target):
         y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt})
         ys.append(y)
@@ -1110,13 +1111,10 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     prep = dict(mask=mask, noise=noise, sigma=sigma,
                 saturation_aware=saturation_aware, clip=clip, space=space,
                 nan_policy=nan_policy, poisson_floor=poisson_floor)
-    if len(targets_b) > 1 and _array_list(weights):  # fit_batch: one weight array per item
-        if len(weights) != len(targets_b):
-            raise FitError(f"{len(weights)} weight arrays for a batch of {len(targets_b)}: "
-                           f"give one per item, or one array for all")
-        item_weights = list(weights)
-    else:
-        item_weights = [weights] * len(targets_b)
+    b = len(targets_b)
+    # fit_batch: one weight array per item; a single item passes a list on to its targets
+    item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1
+                    else [weights])
     setups = [_setup(t, s, free, boxes=boxes, weights=w, **prep)
               for t, s, w in zip(targets_b, scenes_b, item_weights)]
     s0 = setups[0]
@@ -1146,7 +1144,6 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                  for _ in range(int(starts) - 1)]
         u0.append(np.stack(rows))
     u0 = np.stack(u0).astype(np.dtype(dtype))
-    b = len(setups)
     # Stacked on the host and handed to the compiled solve as numpy arrays (transferred in
     # its dispatch: eager jnp.stack costs a dispatch per leaf, device_put ~1 ms of Python).
     def stack(*xs):

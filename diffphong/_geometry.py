@@ -139,21 +139,25 @@ def _sphere_blocks(o: V3, d: V3, t_max, center, radius):
     """Whether the sphere has a hit with ``T_EPSILON < t < t_max`` on ``o + t d``, ``d``
     unit (or zero: never blocked).
 
-    The same hits as :func:`sphere_t`, tested without divisions: with ``|d| = 1`` the
-    roots are ``-b -+ sqrt(disc)``, ``disc = r^2 - |oc - b d|^2``. Shadow rays only need
-    the yes/no answer, and XLA:CPU materialises the result of every division that has
-    several users and recomputes its inputs in each consumer, so the division-free form
-    is ~2x cheaper per shadow ray.
+    The same hits as :func:`sphere_t`, tested without a division or a square root: with
+    ``|d| = 1`` the roots are ``m -+ sqrt(disc)``, ``m = -b``, ``disc = r^2 - |oc - b
+    d|^2``, the zeros of ``g(t) = (t - m)^2 - disc``. One root lies in the interval when
+    ``g`` changes sign between its ends, both when ``g`` is positive at both ends and
+    the vertex ``m`` lies between them. Shadow rays only need the yes/no answer, and
+    XLA:CPU materialises the result of every division or square root that has several
+    users and recomputes its inputs in each consumer: the division-free form was ~2x
+    cheaper per shadow ray than the quadratic's roots, and without the square root the
+    whole test is one loop (512^2 forward with shadows 1.1x faster, 2026-12-18).
     """
     oc = o - V3.of(center)
-    b = dot(d, oc)
-    perp = oc - d * b
+    m = -dot(d, oc)
+    perp = oc + d * m
     disc = radius * radius - dot(perp, perp)
-    ok = (disc > DISC_EPSILON) & (dot(d, d) > 0.25)
-    root = jnp.sqrt(jnp.where(ok, disc, 1.0))
-    lo, hi = -b - root, -b + root
-    inside = lambda t: (t > T_EPSILON) & (t < t_max)  # noqa: E731
-    return ok & (inside(lo) | inside(hi))
+    ok = (disc > DISC_EPSILON) & (dot(d, d) > 0.25) & (t_max > T_EPSILON)
+    near = jnp.square(T_EPSILON - m) > disc  # g(T_EPSILON) > 0: outside the roots
+    far = jnp.square(t_max - m) > disc  # g(t_max) > 0 (inf for a directional light)
+    between = (m > T_EPSILON) & (m < t_max)
+    return ok & ((near != far) | (near & far & between))
 
 
 def _plane_blocks(o: V3, d: V3, t_max, equation):

@@ -335,8 +335,8 @@ def test_shadow_ray_test_agrees_with_segment_geometry():
     # The shadow test (division-free) against an independent geometric criterion: a unit
     # ray o + t d, T_EPSILON < t < t_max, meets the sphere iff a root of |o + t d - c| = r
     # lies in that interval, the plane iff its crossing t = -(n.o + d0) / (n.d) does.
-    # Random rays, including origins inside the sphere, parallel and backward rays, and
-    # t_max = inf (a directional light).
+    # Random rays, including origins inside the sphere, parallel and backward rays,
+    # t_max = inf (a directional light) and t_max <= T_EPSILON (nothing can block).
     from diffphong._geometry import T_EPSILON, occluded_v3
     from diffphong._safe import V3
 
@@ -351,6 +351,13 @@ def test_shadow_ray_test_agrees_with_segment_geometry():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     t_max = rng.uniform(0.0, 4.0, m)
     t_max[400:600] = np.inf
+    t_max[600:700] = rng.uniform(0.0, T_EPSILON, 100)  # an empty interval: never blocked
+    t_max[600:650] = 0.0
+    # ... also where a root lies between t_max and T_EPSILON: just outside the surface,
+    # heading in (roots at 3e-5 and ~2r)
+    out = rng.normal(size=(50, 3))
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    o[650:700], d[650:700], t_max[650:700] = c + (r + 3e-5) * out, -out, 1e-5
     oc = o - c
     b = np.sum(d * oc, 1)
     disc = b * b - (np.sum(oc * oc, 1) - r * r)

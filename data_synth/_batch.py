@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -10,12 +11,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from diffphong._compile import jit
-from diffphong._render import render
+from diffphong._render import _render
 from diffphong._scene import Scene
 
 #: ``render`` over a leading batch axis of every leaf of a stacked scene (jit-compiled;
-#: every leaf of a scene is an array).
-render_stacked = jit(jax.vmap(render), arrays_only=True)
+#: every leaf of a scene is an array). The hits are not stored (``diffphong._safe.
+#: materialise``): under ``vmap`` its conditional becomes a select, which costs a
+#: batch 1-5 % instead of saving a one-image render's ~10 %.
+render_stacked = jit(jax.vmap(functools.partial(_render, aux=False, stored=False)),
+                     arrays_only=True)
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> Scene:

@@ -42,10 +42,11 @@ def _material_index(scene: Scene, object_id):
     return idx
 
 
-def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False):
+def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = False):
     """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``
-    (``unit``: the directions are unit vectors, as primary rays are)."""
-    hit = nearest_hit(o, d, scene.spheres, scene.planes, unit)
+    (``unit``: the directions are unit vectors, as primary rays are; ``stored``: see
+    :func:`nearest_hit`)."""
+    hit = nearest_hit(o, d, scene.spheres, scene.planes, unit, stored)
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
     else:
@@ -83,17 +84,18 @@ def row_tiles(camera, samples: int) -> tuple[int, int]:
     return -(-camera.height // n), n  # balanced: the last block is not nearly empty
 
 
-def _planes(scene: Scene, row0=0, rows=None):
+def _planes(scene: Scene, row0=0, rows=None, stored: bool = True):
     """The box-filtered colour as three ``(H, W)`` planes (with ``rows``: of the rows
-    ``row0 ..`` only, ``(rows, W)``), and the hits of every sample."""
+    ``row0 ..`` only, ``(rows, W)``), and the hits of every sample (``stored``: see
+    :func:`nearest_hit`)."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s, row0, rows)  # components (k, rows, W)
-    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True)
+    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True, stored=stored)
     shape = jnp.shape(d.x)
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
 
 
-def _in_blocks(scene: Scene):
+def _in_blocks(scene: Scene, stored: bool = True):
     """The image ``(H, W, 3)`` rendered in :func:`row_tiles` blocks (``lax.map``), each
     rematerialised in reverse mode (``jax.checkpoint``): reverse mode keeps one block's
     intermediate values, not the whole image's. Same values as the one-piece render."""
@@ -101,26 +103,26 @@ def _in_blocks(scene: Scene):
 
     @functools.partial(jax.checkpoint, prevent_cse=False)  # in a loop: no barrier needed
     def block(row0):
-        return _planes(scene, row0, rows)[0].stack()  # (rows, W, 3)
+        return _planes(scene, row0, rows, stored)[0].stack()  # (rows, W, 3)
 
     blocks = jax.lax.map(block, jnp.arange(n, dtype=jnp.int32) * rows)  # (n, rows, W, 3)
     cam = scene.camera
     return blocks.reshape(n * rows, cam.width, 3)[:cam.height]
 
 
-@jax.custom_jvp
-def _blocked_derivatives(scene: Scene):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _blocked_derivatives(scene: Scene, stored: bool = True):
     """The one-piece image, whose derivatives (forward and reverse mode) are those of
     :func:`_in_blocks`."""
-    return _planes(scene)[0].stack()
+    return _planes(scene, stored=stored)[0].stack()
 
 
 @_blocked_derivatives.defjvp
-def _blocked_derivatives_jvp(primals, tangents):
-    return jax.jvp(_in_blocks, primals, tangents)
+def _blocked_derivatives_jvp(stored, primals, tangents):
+    return jax.jvp(lambda s: _in_blocks(s, stored), primals, tangents)
 
 
-def _image(scene: Scene):
+def _image(scene: Scene, stored: bool = True):
     """The image ``(H, W, 3)``, or ``None`` for one of at most :data:`TILE_RAYS` rays.
 
     Derivatives of larger images go through blocks of rows: at 512^2 and more, XLA's
@@ -133,7 +135,8 @@ def _image(scene: Scene):
     rays = cam.height * cam.width * s * s
     if row_tiles(cam, s)[1] == 1:
         return None
-    return _in_blocks(scene) if rays > FORWARD_TILE_RAYS else _blocked_derivatives(scene)
+    return (_in_blocks(scene, stored) if rays > FORWARD_TILE_RAYS
+            else _blocked_derivatives(scene, stored))
 
 
 def render_planes(scene: Scene) -> tuple[Array, Array, Array]:
@@ -142,19 +145,21 @@ def render_planes(scene: Scene) -> tuple[Array, Array, Array]:
     For losses inside a larger jitted program (the fitting residual): the planes are the
     same values as ``render(scene)[..., c]``, but never interleaved into one ``(H, W, 3)``
     array, whose one-hot construction XLA fuses into every consumer (in forward-mode
-    Jacobians that costs ~1.7x).
+    Jacobians that costs ~1.7x). The hits are not stored (see :func:`materialise`): the
+    fitting Jacobian is one JVP per free parameter, and stored hits would keep them
+    from sharing their primal values (value and Jacobian 1.2x slower at 128^2).
     """
-    image = _image(scene)
+    image = _image(scene, stored=False)
     if image is not None:
         return image[..., 0], image[..., 1], image[..., 2]
-    c, _ = _planes(scene)
+    c, _ = _planes(scene, stored=False)
     return c.x, c.y, c.z
 
 
-def _render(scene: Scene, aux: bool):
+def _render(scene: Scene, aux: bool, stored: bool = True):
     if not aux:
-        image = _image(scene)
-        return _planes(scene)[0].stack() if image is None else image
+        image = _image(scene, stored)
+        return _planes(scene, stored=stored)[0].stack() if image is None else image
     colour, hit = _planes(scene)
     image = colour.stack()
     s = scene.options.samples

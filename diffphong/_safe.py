@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 TINY = 1e-12
@@ -138,3 +139,34 @@ def safe_div(num, den, eps=TINY):
     """``num / den`` where ``|den| > eps``, else 0, with finite gradients."""
     ok = jnp.abs(den) > eps
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+@jax.custom_jvp
+def materialise(xs):
+    """``xs`` (a tuple of arrays) unchanged, computed once into memory.
+
+    XLA:CPU fuses cheap elementwise chains into every loop that consumes them, so a
+    value read by several loops is recomputed in each (the nearest-hit selection: ~50
+    operations per point in each of the shading loops). A conditional is a boundary
+    XLA cannot fuse across, so its operands are stored once; its predicate is always
+    true but depends on the data (the low bit of the first value, set), so it cannot be
+    folded away. Tangents pass through unchanged (the primal only is stored).
+
+    Where not to use it: under ``vmap`` the predicate is batched and the conditional
+    becomes a select, no boundary and 1-5 % slower (batched renders leave it out); XLA
+    does not merge identical conditionals, so in a program of several JVPs (the fitting
+    Jacobian, one JVP per free parameter) each would get its own copy, and the primal
+    values downstream would no longer be shared between them.
+    """
+    first = jnp.ravel(jax.tree_util.tree_leaves(xs)[0])[0]
+    if jnp.issubdtype(first.dtype, jnp.floating):
+        ints = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[first.dtype.itemsize]
+        first = jax.lax.bitcast_convert_type(first, ints)
+    gate = (first | 1) != 0
+    return jax.lax.cond(gate, lambda t: t,
+                        lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), xs)
+
+
+@materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    return materialise(primals[0]), tangents[0]

@@ -722,3 +722,27 @@ def test_image_and_gradient_finite(args):
     assert np.all((img >= 0) & (img <= 1))
     for leaf in jax.tree_util.tree_leaves(grads):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("first", [0.0, -0.0, 1.0, -2.5, np.inf, np.nan])
+def test_materialise_is_the_identity(dtype, first):
+    # The stored-hits boundary must pass every value through, whatever the first value
+    # (its predicate is computed from that value's bits), jitted, differentiated and
+    # vmapped, for float and integer leaves.
+    from diffphong._safe import materialise
+
+    x = jnp.asarray([first, 3.0, -1.0], dtype)
+    i = jnp.asarray([-1, 0, 2], jnp.int32)
+    got_x, got_i = jax.jit(materialise)((x, i))
+    np.testing.assert_array_equal(np.asarray(got_x), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(got_i), np.asarray(i))
+    assert got_x.dtype == x.dtype
+    dx = jnp.asarray([0.5, -2.0, 7.0], dtype)
+    _, tan = jax.jvp(lambda v: materialise((v, i))[0], (x,), (dx,))
+    np.testing.assert_array_equal(np.asarray(tan), np.asarray(dx))
+    grad = jax.grad(lambda v: jnp.sum(materialise((v, i))[0] * dx))(jnp.ones(3, dtype))
+    np.testing.assert_array_equal(np.asarray(grad), np.asarray(dx))
+    batch = jnp.stack([x, -x])
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda v: materialise((v, i))[0])(batch)),
+                                  np.asarray(batch))

@@ -92,13 +92,8 @@ class Hit(eqx.Module):
     normal: object
 
 
-def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False,
-                stored: bool = False) -> Hit:
-    """Nearest hit of rays from ``o`` along directions ``d`` (``t`` in units of ``|d|``);
-    ``unit``: the directions are known to be unit vectors (see :func:`sphere_t`);
-    ``stored``: the distance and object index go through :func:`materialise`, so that the
-    loops that shade the hits read them instead of each re-evaluating the selection
-    (512^2 forward render ~1.15x faster, value-and-grad ~1.1x, 2026-12-18)."""
+def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False):
+    """``(t, object index)`` of the nearest hit (``inf``, ``-1`` where none)."""
     shape = jnp.shape(d.x)
     ts = object_distances(o, d, spheres, planes, unit)
     t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
@@ -107,8 +102,23 @@ def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = Fal
         closer = t < t_best
         t_best = jnp.where(closer, t, t_best)
         idx = jnp.where(closer, i, idx)
-    if stored:
-        t_best, idx = materialise((t_best, idx))
+    return t_best, idx
+
+
+def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False,
+                stored: bool = False, given=None) -> Hit:
+    """Nearest hit of rays from ``o`` along directions ``d`` (``t`` in units of ``|d|``);
+    ``unit``: the directions are known to be unit vectors (see :func:`sphere_t`);
+    ``stored``: the distance and object index go through :func:`materialise`, so that the
+    loops that shade the hits read them instead of each re-evaluating the selection
+    (512^2 forward render ~1.15x faster, value-and-grad ~1.1x, 2026-12-18); ``given``:
+    that ``(t, object index)`` pair, computed by the caller for these rays."""
+    if given is not None:
+        t_best, idx = given
+    else:
+        t_best, idx = nearest_distance(o, d, spheres, planes, unit)
+        if stored:
+            t_best, idx = materialise((t_best, idx))
     hit = idx >= 0
     t = jnp.where(hit, t_best, 0.0)
     p = o + d * t

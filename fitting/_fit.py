@@ -26,6 +26,7 @@ import diffphong as dp
 from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
+from diffphong._render import primary_hits
 
 from ._bounds import _forward as bound_forward
 from ._bounds import check_initial, random_natural, to_natural, to_unconstrained
@@ -34,6 +35,8 @@ from ._result import FitResult
 from ._uncertainty import analyse_gram
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
+#: Parameter groups (first name component) whose values move the primary rays' hits.
+GEOMETRY_GROUPS = ("camera", "spheres", "planes")
 NOISE_MODELS = ("gaussian", "poisson", "none")
 SPACES = ("linear", "srgb")
 # How a batch of items (and the starts of one item) are solved inside the one compiled
@@ -556,17 +559,19 @@ class Residual(eqx.Module):
             out.append(scene)
         return out
 
-    def _residual_of_scenes(self, scenes, args):
+    def _residual_of_scenes(self, scenes, args, hits=None):
         """The weighted residuals as a tuple of ``(H * W,)`` arrays, one per image and
         colour channel (image-major, then R, G, B): the least-squares problem does not
         care about the order, and keeping the channel planes apart lets XLA compute each
-        without the per-element channel select of an interleaved ``(H, W, 3)`` image."""
+        without the per-element channel select of an interleaved ``(H, W, 3)`` image.
+        ``hits``: per scene, its stored primary hits (:meth:`_hits`) or ``None``."""
         _, targets, weights, saturated = args
         parts = []
-        for scene, y, w, sat in zip(scenes, targets, weights, saturated):
+        hits = hits or [None] * len(scenes)
+        for scene, y, w, sat, h in zip(scenes, targets, weights, saturated, hits):
             if self.saturation_aware:
                 scene = scene.replace_options(clamp=False)
-            for c, pred in enumerate(dp.render_planes(scene)):
+            for c, pred in enumerate(dp.render_planes(scene, hits=h)):
                 if self.space == "srgb":
                     pred = srgb_encode_jax(jnp.clip(pred, 0.0, 1.0))
                 r = pred - y[..., c]
@@ -575,9 +580,9 @@ class Residual(eqx.Module):
                 parts.append((w[..., c] * r).ravel())
         return tuple(parts)
 
-    def _from_unconstrained_parts(self, parts_u, args):
+    def _from_unconstrained_parts(self, parts_u, args, hits=None):
         parts = [bound_forward(s.bound, p) for s, p in zip(self.specs, parts_u)]
-        return self._residual_of_scenes(self._scenes_from_parts(parts, args[0]), args)
+        return self._residual_of_scenes(self._scenes_from_parts(parts, args[0]), args, hits)
 
     def __call__(self, u, args):
         return self._from_unconstrained_parts(self._split(u), args)
@@ -660,16 +665,30 @@ class Residual(eqx.Module):
         geometry), and XLA shares the identical primals. The blocks are not concatenated
         inside the program: on CPU, XLA fuses such a concatenate (or transpose) with the
         renders into a per-element branch that recomputes them (3x the cost of the blocks
-        themselves at 128^2).
+        themselves at 128^2). When the free set leaves the camera and the geometry fixed,
+        the primary rays' hits are computed once, outside the JVPs, and shared by them
+        (:meth:`_hits`).
         """
+        hits = self._hits(args[0])
         return self._jvp_blocks(self._split(u),
-                                lambda ps: self._from_unconstrained_parts(ps, args))
+                                lambda ps: self._from_unconstrained_parts(ps, args, hits))
 
     def natural_value_and_jacobian(self, theta, args):
         """:meth:`value_and_jacobian` with respect to the natural-unit values."""
+        hits = self._hits(args[0])
         return self._jvp_blocks(
             self._split(theta),
-            lambda ps: self._residual_of_scenes(self._scenes_from_parts(ps, args[0]), args))
+            lambda ps: self._residual_of_scenes(self._scenes_from_parts(ps, args[0]), args,
+                                                hits))
+
+    def _hits(self, scenes):
+        """Per base scene, its primary rays' stored hits (``primary_hits``) when no free
+        parameter moves the camera or the geometry, else ``None``: the JVPs of the
+        Jacobian (one per free parameter) then shade the same stored hits instead of
+        each re-selecting the nearest object in all of its loops."""
+        if any(s.name.split(".")[0] in GEOMETRY_GROUPS for s in self.specs):
+            return None
+        return [primary_hits(s) for s in scenes]
 
 
 class _FusedJacobian(eqx.Module):

@@ -452,6 +452,39 @@ def test_lm_keeps_the_natural_jacobian_of_its_final_point(scene_a, target_a):
                                atol=1e-8)
 
 
+def test_jacobian_with_free_geometry_reaches_the_hits(scene_a):
+    # With the camera and the geometry fixed the Jacobian shades stored primary hits
+    # (shared by its JVPs); a free sphere centre moves the hits, so there it must not:
+    # its columns include the change of each ray's hit (the silhouette aside), which
+    # the dense jacfwd of the plain residual has.
+    import jax
+
+    from fitting._bounds import to_unconstrained
+    from fitting._fit import _setup
+
+    def setup(free):
+        return _setup([render(scene_a)], [scene_a], free, mask=None, weights=None,
+                      noise="gaussian", sigma=None, saturation_aware=False, clip=1.0,
+                      space="linear", nan_policy="error", poisson_floor=1e-3)
+
+    assert setup(["materials.red.kd"]).residual._hits([scene_a]) is not None
+    st = setup(["spheres.0.center", "materials.red.kd"])
+    res = st.residual
+    assert res._hits([scene_a]) is None
+    u = jnp.asarray(to_unconstrained(st.view, st.theta0))
+    r, blocks = jax.jit(lambda v, a: res.value_and_jacobian(v, a))(u, st.args)
+    dense = np.asarray(jax.jit(jax.jacfwd(lambda v, a: jnp.concatenate(res(v, a))))(
+        u, st.args))
+    rebuilt = np.zeros_like(dense)
+    end = 0
+    for part, x in zip(res.jacobian_rows(jax.device_get(blocks)), r):
+        if part is not None:
+            rebuilt[end:end + x.size, part[0]] = np.asarray(part[1]).T
+        end += x.size
+    assert np.abs(dense[:, :3]).max() > 1e-3  # the centre's columns are not zero
+    np.testing.assert_allclose(rebuilt, dense, rtol=1e-10, atol=1e-13)
+
+
 def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_scene):
     # The fit's Jacobian keeps only the rows of J^T that can be non-zero: a colour
     # component reaches its own channel alone, and a parameter no part of an image whose

@@ -163,7 +163,7 @@ def _sphere_blocks(o: V3, d: V3, t_max, center, radius):
     XLA:CPU materialises the result of every division or square root that has several
     users and recomputes its inputs in each consumer: the division-free form was ~2x
     cheaper per shadow ray than the quadratic's roots, and without the square root the
-    whole test is one loop (512^2 forward with shadows 1.1x faster, 2026-12-18).
+    whole test is one loop (forward with shadows 1.19-1.26x faster, 2026-12-18).
     """
     oc = o - V3.of(center)
     m = -dot(d, oc)

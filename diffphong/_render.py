@@ -182,7 +182,11 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
 def _render(scene: Scene, aux: bool, stored: bool = True):
     if not aux:
         image = _image(scene, stored)
-        return _planes(scene, stored=stored)[0].stack() if image is None else image
+        image = _planes(scene, stored=stored)[0].stack() if image is None else image
+        # Stored too (``stored``): a loss over the image (a reduction) would otherwise
+        # fuse the whole render into its loop, which XLA:CPU runs far slower than the
+        # render itself (mean(render) took 1.7-2x the render at 128^2 and 512^2).
+        return materialise((image,))[0] if stored else image
     colour, hit = _planes(scene)
     image = colour.stack()
     s = scene.options.samples

@@ -122,12 +122,10 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index) -> V3:
                                   scene.planes)
             lit = jnp.where(jax.lax.stop_gradient(blocked), 0.0, 1.0)
             diffuse, spec = diffuse * lit, spec * lit
-        if den is not None:
+        if den is not None:  # a directional light is not attenuated (spot = 1)
             diffuse, spec = diffuse / den, spec / den
             if opts.ambient_attenuation:
                 ambient_term = ambient_term * (spot / den)
-        elif opts.ambient_attenuation:
-            ambient_term = ambient_term * spot
         out = (out + ambient_term + kd * V3.of(L.diffuse[i]) * diffuse
                + ks * V3.of(L.specular[i]) * spec)
     return out

@@ -177,10 +177,19 @@ def _best_ms(fns, repeats: int, inner=(1, 5, 5)) -> list[float]:
     return [1e3 * b for b in best]
 
 
-@jit
-@eqx.filter_value_and_grad
-def _mean_image(scene):
+def _mean(scene):
     return jnp.mean(dp.render(scene))
+
+
+@jit(arrays_only=True)
+def _mean_image(scene):
+    """``mean(render(scene))`` and its gradient with respect to every float leaf.
+
+    Compiled with plain ``jax.jit``, as ``dp.render`` is, so that the forward and the
+    value-and-grad are called alike: ``eqx.filter_jit``'s Python dispatch adds ~0.1 ms
+    per call, a tenth of the 128^2 value-and-grad.
+    """
+    return eqx.filter_value_and_grad(_mean)(scene)
 
 
 def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:

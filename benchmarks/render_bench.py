@@ -8,10 +8,17 @@ ray. Both sides work in float32. Each timing is the best of ``repeats`` interlea
 (numpy once per round, the JAX programs best of 5 per round) after a warm-up (which also
 compiles the JAX programs), with ``block_until_ready``.
 
-    python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N]
+    python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N] [--by-group]
 
 ``run(sizes, repeats)`` returns the table's rows as dicts for other benchmark runners.
 Targets: forward >= 50x numpy at 512^2; value-and-grad <= 3x forward.
+
+``--by-group`` (``run_groups``) also times the value-and-grad with respect to subsets of
+the scene's values (:data:`GROUPS`: the shading values, then the light position, the
+geometry and the camera added in turn, every value, and the camera and the geometry
+alone), each
+against the forward render in the same rounds, without shadows: what each kind of value
+adds to the backward pass.
 """
 
 from __future__ import annotations
@@ -192,6 +199,74 @@ def _mean_image(scene):
     return eqx.filter_value_and_grad(_mean)(scene)
 
 
+def _shading(s):
+    return [s.materials, s.lights.ambient, s.lights.diffuse, s.lights.specular,
+            s.lights.attenuation, s.options.background, s.options.global_ambient]
+
+
+def _geometry(s):
+    return [s.spheres.center, s.spheres.radius, s.planes.equation]
+
+
+def _camera(s):
+    return [s.camera.eye, s.camera.target, s.camera.up, s.camera.fov_y]
+
+
+GROUPS = {
+    "shading": _shading,
+    "+ light position": lambda s: _shading(s) + [s.lights.position],
+    "+ geometry": lambda s: _shading(s) + [s.lights.position] + _geometry(s),
+    "+ camera": lambda s: _shading(s) + [s.lights.position] + _geometry(s) + _camera(s),
+    "every value": lambda s: s,
+    "camera only": _camera,
+    "geometry only": _geometry,
+}
+"""Subsets of the scene's values (functions scene -> its sub-trees) for :func:`run_groups`;
+"shading" is the materials, the light colours and attenuation, the background and the
+global ambient; "+ camera" leaves out only the point light's spot values (direction,
+cutoff, exponent, smooth), which do not act on its image; "every value" is the
+benchmark's value-and-grad."""
+
+
+def group_value_and_grad(select):
+    """``(loss, grads)`` of ``mean(render(scene))`` with respect to ``select(scene)`` only
+    (the other values are constants), compiled with plain ``jax.jit``."""
+
+    def loss(values, scene):
+        return jnp.mean(dp.render(eqx.tree_at(select, scene, values)))
+
+    return jit(arrays_only=True)(
+        lambda scene: eqx.filter_value_and_grad(loss)(select(scene), scene))
+
+
+def run_groups(sizes=(128, 512), repeats: int = 5) -> list[dict]:
+    """value-and-grad / forward for each of :data:`GROUPS` (no shadows); one dict per
+    (size, group), each group timed in the same rounds as the forward render."""
+    rows = []
+    for size in sizes:
+        scene = make_scene(size, False)
+        names = list(GROUPS)
+        fns = [group_value_and_grad(GROUPS[n]) for n in names]
+        ms = _best_ms([lambda: dp.render(scene)] + [lambda f=f: f(scene) for f in fns],
+                      repeats, inner=(5,) * (len(fns) + 1))
+        n_values = [sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(
+            eqx.filter(GROUPS[n](scene), eqx.is_inexact_array))) for n in names]
+        for name, k, t in zip(names, n_values, ms[1:]):
+            rows.append(dict(size=size, group=name, values=k, jax_fwd_ms=ms[0],
+                             jax_vg_ms=t, vg_over_fwd=t / ms[0]))
+    return rows
+
+
+def format_groups(rows: list[dict]) -> str:
+    head = (f"{'size':>6} {'differentiated values':<22} {'n':>3} {'fwd ms':>8} "
+            f"{'v&g ms':>8} {'v&g/fwd':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{str(r['size']) + '^2':>6} {r['group']:<22} {r['values']:>3} "
+                     f"{r['jax_fwd_ms']:8.3f} {r['jax_vg_ms']:8.3f} {r['vg_over_fwd']:7.2f}")
+    return "\n".join(lines)
+
+
 def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
     """Time numpy, JAX forward and JAX value-and-grad; one dict per (size, shadows)."""
     device = str(jax.devices()[0])
@@ -244,6 +319,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="128,512,1024", help="comma-separated square sizes")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats per measurement")
+    ap.add_argument("--by-group", action="store_true",
+                    help="also time value-and-grad with respect to subsets of the scene")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     print(f"device: {jax.devices()[0]} ({jax.default_backend()}), jax {jax.__version__}")
@@ -264,6 +341,8 @@ def main(argv=None) -> int:
             f"({'met' if fwd >= 50 else 'NOT met'}); "
             f"v&g <= 3x forward: {vg:.2f}x ({'met' if vg <= 3 else 'NOT met'})"
         )
+    if args.by_group:
+        print(format_groups(run_groups(sizes, args.repeats)))
     return 0 if all(r["images_agree"] for r in rows) else 1
 
 

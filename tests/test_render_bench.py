@@ -1,0 +1,49 @@
+"""The render benchmark's value-and-grad by groups of values (``--by-group``): what it
+differentiates, checked against the gradient of the whole scene, and its table."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+from benchmarks import render_bench as rb
+
+
+def _float_leaves(tree):
+    return jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_inexact_array))
+
+
+def test_group_gradients_are_the_whole_gradient_restricted_to_the_group():
+    # The gradient with respect to a subset of the values, the others held constant, is
+    # the whole gradient's entries for that subset.
+    scene = rb.make_scene(32, False)
+    full = eqx.filter_grad(lambda s: jnp.mean(dp.render(s)))(scene)
+    mean = float(np.mean(np.asarray(dp.render(scene), np.float64)))
+    for name, select in rb.GROUPS.items():
+        loss, grads = rb.group_value_and_grad(select)(scene)
+        np.testing.assert_allclose(float(loss), mean, rtol=1e-5, err_msg=name)
+        got, want = _float_leaves(grads), _float_leaves(select(full))
+        assert len(got) == len(want) > 0, name
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6,
+                                       err_msg=name)
+
+
+def test_group_table_counts_the_values_of_each_group():
+    # Counted by hand from the benchmark scene: two materials of ka, kd, ks, ke (RGB) and
+    # alpha = 26, one point light's ambient, diffuse, specular and attenuation = 12, the
+    # background and the global ambient = 6: 44 shading values; the light position 3, the
+    # sphere 4 and the plane 4, the camera's eye, target and up 9 and its fov 1; a light's
+    # direction, cutoff, exponent and smooth 6 more make the scene's 71.
+    rows = rb.run_groups(sizes=(32,), repeats=1)
+    counts = {r["group"]: r["values"] for r in rows}
+    assert counts == {"shading": 44, "+ light position": 47, "+ geometry": 55,
+                      "+ camera": 65, "every value": 71, "camera only": 10,
+                      "geometry only": 8}
+    assert all(r["size"] == 32 and r["jax_vg_ms"] > 0 and r["jax_fwd_ms"] > 0 for r in rows)
+    assert all(np.isclose(r["vg_over_fwd"], r["jax_vg_ms"] / r["jax_fwd_ms"]) for r in rows)
+    table = rb.format_groups(rows)
+    assert len(table.splitlines()) == 2 + len(rows) and "geometry only" in table

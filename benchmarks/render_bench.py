@@ -18,7 +18,7 @@ the scene's values (:data:`GROUPS`: the shading values, then the light position,
 geometry and the camera added in turn, every value, and the camera and the geometry
 alone), each
 against the forward render in the same rounds, without shadows: what each kind of value
-adds to the backward pass.
+adds to the backward pass; and one forward-mode JVP with a tangent on every value.
 """
 
 from __future__ import annotations
@@ -239,18 +239,32 @@ def group_value_and_grad(select):
         lambda scene: eqx.filter_value_and_grad(loss)(select(scene), scene))
 
 
+JVP_ALL = "one JVP, every value"
+"""The row of :func:`run_groups` that times one forward-mode JVP of ``mean(render)`` with
+a tangent on every value: the derivative arithmetic without any reduction."""
+
+
+@jit(arrays_only=True)
+def _jvp_all(scene, tangent):
+    return eqx.filter_jvp(_mean, (scene,), (tangent,))
+
+
 def run_groups(sizes=(128, 512), repeats: int = 5) -> list[dict]:
-    """value-and-grad / forward for each of :data:`GROUPS` (no shadows); one dict per
-    (size, group), each group timed in the same rounds as the forward render."""
+    """value-and-grad / forward for each of :data:`GROUPS`, and :data:`JVP_ALL`'s JVP /
+    forward (no shadows); one dict per (size, group), each timed in the same rounds as
+    the forward render."""
     rows = []
     for size in sizes:
         scene = make_scene(size, False)
-        names = list(GROUPS)
-        fns = [group_value_and_grad(GROUPS[n]) for n in names]
-        ms = _best_ms([lambda: dp.render(scene)] + [lambda f=f: f(scene) for f in fns],
-                      repeats, inner=(5,) * (len(fns) + 1))
+        ones = jax.tree_util.tree_map(
+            lambda x: jnp.ones_like(x) if eqx.is_inexact_array(x) else None, scene)
+        names = list(GROUPS) + [JVP_ALL]
+        fns = [lambda f=group_value_and_grad(GROUPS[n]): f(scene) for n in GROUPS]
+        fns.append(lambda: _jvp_all(scene, ones))
+        ms = _best_ms([lambda: dp.render(scene)] + fns, repeats, inner=(5,) * (len(fns) + 1))
         n_values = [sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(
-            eqx.filter(GROUPS[n](scene), eqx.is_inexact_array))) for n in names]
+            eqx.filter(GROUPS.get(n, lambda s: s)(scene), eqx.is_inexact_array)))
+            for n in names]
         for name, k, t in zip(names, n_values, ms[1:]):
             rows.append(dict(size=size, group=name, values=k, jax_fwd_ms=ms[0],
                              jax_vg_ms=t, vg_over_fwd=t / ms[0]))

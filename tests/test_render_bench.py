@@ -42,7 +42,7 @@ def test_group_table_counts_the_values_of_each_group():
     counts = {r["group"]: r["values"] for r in rows}
     assert counts == {"shading": 44, "+ light position": 47, "+ geometry": 55,
                       "+ camera": 65, "every value": 71, "camera only": 10,
-                      "geometry only": 8}
+                      "geometry only": 8, rb.JVP_ALL: 71}
     assert all(r["size"] == 32 and r["jax_vg_ms"] > 0 and r["jax_fwd_ms"] > 0 for r in rows)
     assert all(np.isclose(r["vg_over_fwd"], r["jax_vg_ms"] / r["jax_fwd_ms"]) for r in rows)
     table = rb.format_groups(rows)

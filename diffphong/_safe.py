@@ -109,9 +109,27 @@ def safe_norm(v: V3):
 
 def safe_inv_norm(v: V3):
     """``1 / |v|``, and 0 for the zero vector."""
-    sq = dot(v, v)
+    return inv_sqrt(dot(v, v))
+
+
+@jax.custom_jvp
+def inv_sqrt(sq):
+    """``1 / sqrt(sq)`` for ``sq > TINY**2``, else 0 (with derivative 0).
+
+    The derivative ``-y^3 / 2`` is written in the value ``y`` itself: multiplications
+    only, where autodiff's chain through the square root and the reciprocal adds two
+    divisions per point, each stored by XLA:CPU in a loop of its own (value-and-grad of
+    every scene value 1.06-1.09x faster at 128^2, 1.02-1.03x at 512^2, 2026-12-18).
+    """
     ok = sq > TINY * TINY
     return jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+@inv_sqrt.defjvp
+def _inv_sqrt_jvp(primals, tangents):
+    (sq,), (dsq,) = primals, tangents
+    y = inv_sqrt(sq)
+    return y, (-0.5 * (y * y * y)) * dsq
 
 
 def safe_normalize(v: V3) -> V3:

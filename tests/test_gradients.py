@@ -518,3 +518,18 @@ def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatc
     for a, b in zip(jax.tree_util.tree_leaves(grad_b), jax.tree_util.tree_leaves(one_grad)):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
     assert any(np.any(np.asarray(g) != 0) for g in jax.tree_util.tree_leaves(grad_b))
+
+
+def test_inv_sqrt_value_and_derivative_against_the_closed_form():
+    # d/dx x^(-1/2) = -x^(-3/2) / 2 above the floor; 0 and derivative 0 at or below it.
+    from diffphong._safe import TINY, inv_sqrt
+
+    xs = np.array([1e-6, 0.04, 0.5, 4.0, 1e6])
+    values, grads = jax.vmap(jax.value_and_grad(inv_sqrt))(jnp.asarray(xs))
+    np.testing.assert_allclose(values, xs ** -0.5, rtol=1e-14)
+    np.testing.assert_allclose(grads, -0.5 * xs ** -1.5, rtol=1e-14)
+    _, tangents = jax.jvp(inv_sqrt, (jnp.asarray(xs),), (jnp.full(5, 2.0),))
+    np.testing.assert_allclose(tangents, -xs ** -1.5, rtol=1e-14)
+    for x in (0.0, TINY * TINY, -1.0):
+        value, grad = jax.value_and_grad(inv_sqrt)(x)
+        assert float(value) == 0.0 and float(grad) == 0.0

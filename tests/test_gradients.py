@@ -533,3 +533,32 @@ def test_inv_sqrt_value_and_derivative_against_the_closed_form():
     for x in (0.0, TINY * TINY, -1.0):
         value, grad = jax.value_and_grad(inv_sqrt)(x)
         assert float(value) == 0.0 and float(grad) == 0.0
+
+
+def test_hit_distance_derivative_matches_finite_differences_for_arbitrary_rays():
+    # dp.intersect with non-unit directions (the general quadratic), rays hitting the
+    # sphere from outside and from inside, the plane, and missing everything (t = 0 there,
+    # derivative 0); every input moved at once: origin, direction, centre, radius, plane.
+    spheres = dp.Spheres([[0.0, 0.0, 0.0]], [1.0], [0])
+    planes = dp.Planes([[0.0, 1.0, 0.0, 2.0]], [0])
+    origin = jnp.array([[0.2, 0.1, 5.0], [0.1, -0.2, 0.3], [0.0, 0.0, 5.0], [0.0, 0.0, 5.0]])
+    direction = jnp.array([[0.0, 0.0, -2.5], [0.3, 0.1, -0.7], [0.0, -1.5, -0.4],
+                           [0.0, 3.0, 0.1]])
+    rng = np.random.default_rng(3)
+    dirs = [jnp.asarray(rng.normal(size=np.shape(x))) for x in
+            (origin, direction, spheres.center, spheres.radius, planes.equation)]
+
+    def t_of(h):
+        o, d, c, r, e = (x + h * dx for x, dx in zip(
+            (origin, direction, spheres.center, spheres.radius, planes.equation), dirs))
+        return dp.intersect(o, d, dp.Spheres(c, r, [0]), dp.Planes(e, [0])).t
+
+    hit = dp.intersect(origin, direction, spheres, planes)
+    np.testing.assert_array_equal(np.asarray(hit.object_id), [0, 0, 1, -1])
+    _, tangent = jax.jvp(t_of, (0.0,), (1.0,))
+    eps = 1e-6
+    fd = (t_of(eps) - t_of(-eps)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-7, atol=1e-9)
+    assert float(tangent[3]) == 0.0
+    grad = jax.grad(lambda h: jnp.sum(t_of(h)))(0.0)
+    np.testing.assert_allclose(float(grad), float(jnp.sum(fd)), rtol=1e-7)

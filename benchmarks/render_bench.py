@@ -16,9 +16,9 @@ Targets: forward >= 50x numpy at 512^2; value-and-grad <= 3x forward.
 ``--by-group`` (``run_groups``) also times the value-and-grad with respect to subsets of
 the scene's values (:data:`GROUPS`: the shading values, then the light position, the
 geometry and the camera added in turn, every value, and the camera and the geometry
-alone), each
-against the forward render in the same rounds, without shadows: what each kind of value
-adds to the backward pass; and one forward-mode JVP with a tangent on every value.
+alone), and one forward-mode JVP with a tangent on every value, each against the forward
+render in the same rounds, without shadows: what each kind of value adds to the backward
+pass.
 """
 
 from __future__ import annotations

@@ -129,17 +129,23 @@ def _zero(x) -> bool:
     return isinstance(x, SymbolicZero)
 
 
+def _tangent_v3(v) -> V3 | None:
+    """A V3 of tangents with symbolic zeros as 0.0; ``None`` if all three are zero."""
+    if all(map(_zero, v)):
+        return None
+    return V3(*(0.0 if _zero(c) else c for c in v))
+
+
 def _nearest_distance_jvp(unit, primals, tangents):
     o, d, spheres, planes = primals
     do, dd, dsph, dpl = tangents  # a value not differentiated is a SymbolicZero
     t, idx = _nearest(o, d, spheres, planes, unit)
     ts = jnp.where(idx >= 0, t, 0.0)
     p = o + d * ts
-    # do + t dd: the change of the point at distance t along the moved ray
-    parts = [V3(*(0.0 if _zero(c) else c for c in do))] if not all(map(_zero, do)) else []
-    if not all(map(_zero, dd)):
-        parts.append(V3(*(0.0 if _zero(c) else c for c in dd)) * ts)
-    move = parts[0] + parts[1] if len(parts) == 2 else (parts[0] if parts else None)
+    # do + t dd: the change of the point at distance t along the moved ray (None: 0)
+    move, step = _tangent_v3(do), _tangent_v3(dd)
+    if step is not None:
+        move = step * ts if move is None else move + step * ts
     dt = jnp.zeros(jnp.shape(ts), ts.dtype)
     for i in range(len(spheres)):
         pc = p - V3.of(spheres.center[i])  # grad F / 2

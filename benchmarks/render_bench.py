@@ -16,9 +16,9 @@ Targets: forward >= 50x numpy at 512^2; value-and-grad <= 3x forward.
 ``--by-group`` (``run_groups``) also times the value-and-grad with respect to subsets of
 the scene's values (:data:`GROUPS`: the shading values, then the light position, the
 geometry and the camera added in turn, every value, and the camera and the geometry
-alone), and one forward-mode JVP with a tangent on every value, each against the forward
-render in the same rounds, without shadows: what each kind of value adds to the backward
-pass.
+alone), one forward-mode JVP with a tangent on every value, and the forward and backward
+halves of the value-and-grad as separate programs, each against the forward render in the
+same rounds, without shadows: what each kind of value adds to the backward pass.
 """
 
 from __future__ import annotations
@@ -249,18 +249,43 @@ def _jvp_all(scene, tangent):
     return eqx.filter_jvp(_mean, (scene,), (tangent,))
 
 
+VJP_FORWARD = "vjp: forward half"
+VJP_BACKWARD = "vjp: backward half"
+"""The rows of :func:`run_groups` that time the two halves of the value-and-grad with
+respect to every value as separate programs: ``jax.vjp``'s forward pass (the loss and
+the residuals the backward pass reads) and its backward pass (the gradient from them).
+Compiled apart, neither can fuse into the other: their sum exceeds the one-program
+value-and-grad, and each alone bounds what the backward costs below."""
+
+
+@jit(arrays_only=True)
+def _vjp_forward(scene):
+    """``(loss, backward)``: ``backward(ct)`` is the gradient times ``ct`` (its leaves
+    are the residuals, stored between the two programs)."""
+    return eqx.filter_vjp(_mean, scene)
+
+
+@jit(arrays_only=True)
+def _vjp_backward(backward, ct):
+    return backward(ct)[0]
+
+
 def run_groups(sizes=(128, 512), repeats: int = 5) -> list[dict]:
-    """value-and-grad / forward for each of :data:`GROUPS`, and :data:`JVP_ALL`'s JVP /
-    forward (no shadows); one dict per (size, group), each timed in the same rounds as
+    """value-and-grad / forward for each of :data:`GROUPS`, :data:`JVP_ALL`'s JVP /
+    forward and the value-and-grad's halves (:data:`VJP_FORWARD`, :data:`VJP_BACKWARD`)
+    / forward (no shadows); one dict per (size, row), each timed in the same rounds as
     the forward render."""
     rows = []
     for size in sizes:
         scene = make_scene(size, False)
         ones = jax.tree_util.tree_map(
             lambda x: jnp.ones_like(x) if eqx.is_inexact_array(x) else None, scene)
-        names = list(GROUPS) + [JVP_ALL]
+        names = list(GROUPS) + [JVP_ALL, VJP_FORWARD, VJP_BACKWARD]
         fns = [lambda f=group_value_and_grad(GROUPS[n]): f(scene) for n in GROUPS]
         fns.append(lambda: _jvp_all(scene, ones))
+        loss, backward = _vjp_forward(scene)
+        ct = jnp.ones_like(loss)
+        fns += [lambda: _vjp_forward(scene), lambda: _vjp_backward(backward, ct)]
         ms = _best_ms([lambda: dp.render(scene)] + fns, repeats, inner=(5,) * (len(fns) + 1))
         n_values = [sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(
             eqx.filter(GROUPS.get(n, lambda s: s)(scene), eqx.is_inexact_array)))

@@ -100,14 +100,29 @@ def _planes(scene: Scene, row0=0, rows=None, stored: bool = True, given=None):
 def _in_blocks(scene: Scene, stored: bool = True):
     """The image ``(H, W, 3)`` rendered in :func:`row_tiles` blocks (``lax.map``), each
     rematerialised in reverse mode (``jax.checkpoint``): reverse mode keeps one block's
-    intermediate values, not the whole image's. Same values as the one-piece render."""
+    intermediate values, not the whole image's. Same values as the one-piece render.
+
+    The scene's arrays enter the loop as one copy per block (``xs``), not as constants
+    of its body: when JAX splits a differentiated loop into its primal and derivative
+    loops, it moves every value computed from the body's constants alone out of the
+    loop, and the block-sized broadcasts of scene values (a material's ``kd`` selected
+    per point by ``where``, ~30 of them) then become arrays that every block reads from
+    memory instead of values computed in registers. Per block, nothing depends on the
+    constants alone: the primal loop of a value-and-grad takes 1.0-1.2x the forward
+    render instead of 2.0-2.4x, the value-and-grad is 1.13-1.16x faster (512^2 and
+    1024^2, shadows off and on, 2026-12-18).
+    """
     rows, n = row_tiles(scene.camera, scene.options.samples)
+    arrays, static = eqx.partition(scene, eqx.is_array)
+    per_block = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), arrays)
 
     @functools.partial(jax.checkpoint, prevent_cse=False)  # in a loop: no barrier needed
-    def block(row0):
-        return _planes(scene, row0, rows, stored)[0].stack()  # (rows, W, 3)
+    def block(args):
+        row0, values = args
+        return _planes(eqx.combine(values, static), row0, rows, stored)[0].stack()
 
-    blocks = jax.lax.map(block, jnp.arange(n, dtype=jnp.int32) * rows)  # (n, rows, W, 3)
+    starts = jnp.arange(n, dtype=jnp.int32) * rows
+    blocks = jax.lax.map(block, (starts, per_block))  # (n, rows, W, 3)
     cam = scene.camera
     return blocks.reshape(n * rows, cam.width, 3)[:cam.height]
 

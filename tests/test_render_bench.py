@@ -32,6 +32,26 @@ def test_group_gradients_are_the_whole_gradient_restricted_to_the_group():
                                        err_msg=name)
 
 
+def test_vjp_halves_give_the_loss_and_the_whole_gradient():
+    # The two separately compiled halves compute the value-and-grad: the forward half the
+    # loss (the image's mean in float64), the backward half, from its residuals, the
+    # gradient of every value (eqx.filter_grad of the same loss, one program).
+    scene = rb.make_scene(32, True)
+    full = eqx.filter_grad(lambda s: jnp.mean(dp.render(s)))(scene)
+    loss, backward = rb._vjp_forward(scene)
+    np.testing.assert_allclose(float(loss), np.mean(np.asarray(dp.render(scene), np.float64)),
+                               rtol=1e-5)
+    grads = rb._vjp_backward(backward, jnp.ones_like(loss))
+    got, want = _float_leaves(grads), _float_leaves(full)
+    assert len(got) == len(want) > 10
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    # The backward is linear in the loss's cotangent.
+    twice = _float_leaves(rb._vjp_backward(backward, 2 * jnp.ones_like(loss)))
+    for a, b in zip(twice, want):
+        np.testing.assert_allclose(np.asarray(a), 2 * np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
 def test_group_table_counts_the_values_of_each_group():
     # Counted by hand from the benchmark scene: two materials of ka, kd, ks, ke (RGB) and
     # alpha = 26, one point light's ambient, diffuse, specular and attenuation = 12, the
@@ -42,7 +62,8 @@ def test_group_table_counts_the_values_of_each_group():
     counts = {r["group"]: r["values"] for r in rows}
     assert counts == {"shading": 44, "+ light position": 47, "+ geometry": 55,
                       "+ camera": 65, "every value": 71, "camera only": 10,
-                      "geometry only": 8, rb.JVP_ALL: 71}
+                      "geometry only": 8, rb.JVP_ALL: 71, rb.VJP_FORWARD: 71,
+                      rb.VJP_BACKWARD: 71}
     assert all(r["size"] == 32 and r["jax_vg_ms"] > 0 and r["jax_fwd_ms"] > 0 for r in rows)
     assert all(np.isclose(r["vg_over_fwd"], r["jax_vg_ms"] / r["jax_fwd_ms"]) for r in rows)
     table = rb.format_groups(rows)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -518,6 +519,46 @@ def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatc
     for a, b in zip(jax.tree_util.tree_leaves(grad_b), jax.tree_util.tree_leaves(one_grad)):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
     assert any(np.any(np.asarray(g) != 0) for g in jax.tree_util.tree_leaves(grad_b))
+
+
+def _loop_constants_from(jaxpr, depends):
+    """Constants of every ``scan`` in ``jaxpr`` (recursing into nested ``jit`` calls), as
+    ``(aval, depends on the inputs)`` pairs; ``depends``: one flag per input of ``jaxpr``."""
+    dep = {v for v, d in zip(jaxpr.invars, depends) if d}
+    found = []
+    for e in jaxpr.eqns:
+        flags = [isinstance(v, jex.core.Var) and v in dep for v in e.invars]
+        if e.primitive.name == "scan":
+            found += [(v.aval, f) for v, f in zip(e.invars[:e.params["num_consts"]], flags)]
+        elif e.primitive.name in ("jit", "pjit"):
+            found += _loop_constants_from(e.params["jaxpr"].jaxpr, flags)
+        if any(flags):
+            dep.update(e.outvars)
+    return found
+
+
+def test_no_scene_value_enters_the_blocks_loop_as_a_block_sized_constant(example_scene,
+                                                                         monkeypatch):
+    # When JAX splits a differentiated lax.map into its primal and derivative loops, it
+    # computes everything that depends on the loop body's constants alone outside the
+    # loop; block-sized broadcasts of scene values (a material's kd selected per point)
+    # then become arrays each block reads from memory (the primal loop ran at 2.4x the
+    # forward render). The scene enters the loop as per-block data instead, so no
+    # constant of any loop in the value-and-grad is block-sized and computed from it.
+    from diffphong import _render as R
+
+    monkeypatch.setattr(R, "TILE_RAYS", 240)
+    scene = example_scene.replace_options(samples=1)
+    rows, n = R.row_tiles(scene.camera, 1)
+    assert n > 1
+    params, static = eqx.partition(scene, eqx.is_inexact_array)
+    loss = lambda p: jnp.mean(R.render_nojit(eqx.combine(p, static)))  # noqa: E731
+    closed = jax.make_jaxpr(jax.value_and_grad(loss))(params)
+    consts = _loop_constants_from(closed.jaxpr, [True] * len(closed.jaxpr.invars))
+    block = rows * scene.camera.width
+    assert any(np.prod(a.shape) >= block for a, _ in consts)  # the literals' broadcasts
+    from_scene = [a for a, d in consts if d and np.prod(a.shape) >= block]
+    assert from_scene == []
 
 
 def test_inv_sqrt_value_and_derivative_against_the_closed_form():

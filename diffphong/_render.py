@@ -97,46 +97,54 @@ def _planes(scene: Scene, row0=0, rows=None, stored: bool = True, given=None):
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
 
 
-def _in_blocks(scene: Scene, stored: bool = True):
+def _in_blocks(scene: Scene, stored: bool = True, per_block: bool = False):
     """The image ``(H, W, 3)`` rendered in :func:`row_tiles` blocks (``lax.map``), each
     rematerialised in reverse mode (``jax.checkpoint``): reverse mode keeps one block's
     intermediate values, not the whole image's. Same values as the one-piece render.
 
-    The scene's arrays enter the loop as one copy per block (``xs``), not as constants
-    of its body: when JAX splits a differentiated loop into its primal and derivative
-    loops, it moves every value computed from the body's constants alone out of the
-    loop, and the block-sized broadcasts of scene values (a material's ``kd`` selected
-    per point by ``where``, ~30 of them) then become arrays that every block reads from
-    memory instead of values computed in registers. Per block, nothing depends on the
-    constants alone: the primal loop of a value-and-grad takes 1.0-1.2x the forward
-    render instead of 2.0-2.4x, the value-and-grad is 1.13-1.16x faster (512^2 and
-    1024^2, shadows off and on, 2026-12-18).
+    ``per_block``: the scene's arrays enter the loop as one copy per block (``xs``), not
+    as constants of its body, for loops that are differentiated. When JAX splits a
+    differentiated loop into its primal and derivative loops, it moves every value
+    computed from the body's constants alone out of the loop, and the block-sized
+    broadcasts of scene values (a material's ``kd`` selected per point by ``where``, ~30
+    of them) then become arrays that every block reads from memory instead of values
+    computed in registers. Per block, nothing depends on the constants alone: the primal
+    loop of a value-and-grad takes 1.0-1.2x the forward render instead of 2.0-2.4x, the
+    value-and-grad is 1.12-1.34x faster (512^2 and 1024^2, shadows off and on,
+    2026-12-18). A loop that is not differentiated is 1.02-1.10x faster with constants
+    (the plain forward render from 2^19 rays).
     """
     rows, n = row_tiles(scene.camera, scene.options.samples)
     arrays, static = eqx.partition(scene, eqx.is_array)
-    per_block = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), arrays)
+    if per_block:
+        arrays = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), arrays)
 
     @functools.partial(jax.checkpoint, prevent_cse=False)  # in a loop: no barrier needed
     def block(args):
         row0, values = args
-        return _planes(eqx.combine(values, static), row0, rows, stored)[0].stack()
+        s = eqx.combine(values, static) if per_block else scene
+        return _planes(s, row0, rows, stored)[0].stack()  # (rows, W, 3)
 
     starts = jnp.arange(n, dtype=jnp.int32) * rows
-    blocks = jax.lax.map(block, (starts, per_block))  # (n, rows, W, 3)
+    blocks = jax.lax.map(block, (starts, arrays if per_block else None))  # (n, rows, W, 3)
     cam = scene.camera
     return blocks.reshape(n * rows, cam.width, 3)[:cam.height]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def _blocked_derivatives(scene: Scene, stored: bool = True):
-    """The one-piece image, whose derivatives (forward and reverse mode) are those of
-    :func:`_in_blocks`."""
+    """The image, in one piece up to :data:`FORWARD_TILE_RAYS` rays and in blocks above;
+    its derivatives (forward and reverse mode) are those of :func:`_in_blocks` with the
+    scene as per-block data."""
+    cam, s = scene.camera, scene.options.samples
+    if cam.height * cam.width * s * s > FORWARD_TILE_RAYS:
+        return _in_blocks(scene, stored)
     return _planes(scene, stored=stored)[0].stack()
 
 
 @_blocked_derivatives.defjvp
 def _blocked_derivatives_jvp(stored, primals, tangents):
-    return jax.jvp(lambda s: _in_blocks(s, stored), primals, tangents)
+    return jax.jvp(lambda s: _in_blocks(s, stored, per_block=True), primals, tangents)
 
 
 def _image(scene: Scene, stored: bool = True):
@@ -148,12 +156,9 @@ def _image(scene: Scene, stored: bool = True):
     ~1.7x at 1024^2, and a fraction of the memory). The plain forward render stays in one
     piece up to :data:`FORWARD_TILE_RAYS` rays, where that is faster.
     """
-    cam, s = scene.camera, scene.options.samples
-    rays = cam.height * cam.width * s * s
-    if row_tiles(cam, s)[1] == 1:
+    if row_tiles(scene.camera, scene.options.samples)[1] == 1:
         return None
-    return (_in_blocks(scene, stored) if rays > FORWARD_TILE_RAYS
-            else _blocked_derivatives(scene, stored))
+    return _blocked_derivatives(scene, stored)
 
 
 def primary_hits(scene: Scene):

@@ -254,8 +254,9 @@ VJP_BACKWARD = "vjp: backward half"
 """The rows of :func:`run_groups` that time the two halves of the value-and-grad with
 respect to every value as separate programs: ``jax.vjp``'s forward pass (the loss and
 the residuals the backward pass reads) and its backward pass (the gradient from them).
-Compiled apart, neither can fuse into the other: their sum exceeds the one-program
-value-and-grad, and each alone bounds what the backward costs below."""
+Compiled apart, neither can fuse into the other (their sum exceeds the one-program
+value-and-grad): what each pass costs on its own, the forward half with every residual
+written to memory."""
 
 
 @jit(arrays_only=True)

@@ -522,14 +522,16 @@ def test_render_in_blocks_matches_the_one_piece_render(example_scene, monkeypatc
 
 
 def _loop_constants_from(jaxpr, depends):
-    """Constants of every ``scan`` in ``jaxpr`` (recursing into nested ``jit`` calls), as
-    ``(aval, depends on the inputs)`` pairs; ``depends``: one flag per input of ``jaxpr``."""
+    """The constants of each ``scan`` in ``jaxpr`` (recursing into nested ``jit`` calls),
+    one list per loop of ``(aval, depends on the inputs)`` pairs; ``depends``: one flag
+    per input of ``jaxpr``."""
     dep = {v for v, d in zip(jaxpr.invars, depends) if d}
     found = []
     for e in jaxpr.eqns:
         flags = [isinstance(v, jex.core.Var) and v in dep for v in e.invars]
         if e.primitive.name == "scan":
-            found += [(v.aval, f) for v, f in zip(e.invars[:e.params["num_consts"]], flags)]
+            found.append([(v.aval, f) for v, f in
+                          zip(e.invars[:e.params["num_consts"]], flags)])
         elif e.primitive.name in ("jit", "pjit"):
             found += _loop_constants_from(e.params["jaxpr"].jaxpr, flags)
         if any(flags):
@@ -554,10 +556,10 @@ def test_no_scene_value_enters_the_blocks_loop_as_a_block_sized_constant(example
     params, static = eqx.partition(scene, eqx.is_inexact_array)
     loss = lambda p: jnp.mean(R.render_nojit(eqx.combine(p, static)))  # noqa: E731
     closed = jax.make_jaxpr(jax.value_and_grad(loss))(params)
-    consts = _loop_constants_from(closed.jaxpr, [True] * len(closed.jaxpr.invars))
+    loops = _loop_constants_from(closed.jaxpr, [True] * len(closed.jaxpr.invars))
+    assert len(loops) >= 2  # the primal loop and the derivative loop
     block = rows * scene.camera.width
-    assert any(np.prod(a.shape) >= block for a, _ in consts)  # the literals' broadcasts
-    from_scene = [a for a, d in consts if d and np.prod(a.shape) >= block]
+    from_scene = [a for consts in loops for a, d in consts if d and np.prod(a.shape) >= block]
     assert from_scene == []
 
 

@@ -51,7 +51,7 @@ def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = F
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
     else:
-        colour = shade_v3(scene, hit, d, _material_index(scene, hit.object_id))
+        colour = shade_v3(scene, hit, d, _material_index(scene, hit.object_id), stored)
     colour = where3(hit.hit, colour, V3.of(scene.options.background))
     if scene.options.clamp:
         colour = colour.map(lambda c: jnp.clip(c, 0.0, 1.0))

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from ._geometry import T_EPSILON, Hit, occluded_v3
-from ._safe import V3, dot, safe_div, safe_inv_norm, safe_normalize, safe_pow, where3
+from ._safe import V3, dot, materialise, safe_div, safe_inv_norm, safe_normalize, safe_pow, where3
 from ._scene import Scene
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
@@ -60,6 +60,33 @@ def specular_lobe(model: str, l: V3, n: V3, v: V3, ln, alpha):
     return safe_pow(jnp.where(ln > 0, c, 0.0), alpha)
 
 
+def _lit(o: V3, d: V3, t_max, spheres, planes):
+    """1 where the shadow rays ``o + t d`` reach their light (``t < t_max``), 0 where a
+    surface blocks them; no derivative (a shadow's edge is a Dirac, see the README)."""
+    blocked = occluded_v3(o, d, t_max, spheres, planes)
+    return jnp.where(jax.lax.stop_gradient(blocked), 0.0, 1.0)
+
+
+@jax.custom_jvp
+def _lit_stored(o: V3, d: V3, t_max, spheres, planes):
+    """:func:`_lit`, stored once (:func:`materialise`) in a differentiated program.
+
+    When derivatives reach the shadow rays (light position, geometry, camera), XLA:CPU
+    fused the shadow test (~40 operations per point and object) into each of the many
+    loops of the derivative program that read the mask, and computed it in every one
+    of them. Stored, it is computed once: value-and-grad of every value with shadows
+    1.18-1.23x faster at 128^2 and 512^2 (2026-12-18). The plain render keeps the test
+    fused into its one loop (JAX calls this rule only where a tangent reaches it).
+    """
+    return _lit(o, d, t_max, spheres, planes)
+
+
+@_lit_stored.defjvp
+def _lit_stored_jvp(primals, tangents):
+    lit = materialise((_lit(*primals),))[0]
+    return lit, jnp.zeros_like(lit)
+
+
 def _select(values, index, n_rows):
     """Per-point rows of ``values`` ``(m, 3)`` (as V3) or ``(m,)`` chosen by ``index``."""
     if values.ndim == 2:
@@ -73,8 +100,11 @@ def _select(values, index, n_rows):
     return out
 
 
-def shade_v3(scene: Scene, hit: Hit, d: V3, material_index) -> V3:
-    """Radiance at the hits of rays with unit directions ``d``."""
+def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False) -> V3:
+    """Radiance at the hits of rays with unit directions ``d`` (``stored``: the shadow
+    masks are stored in differentiated programs, :func:`_lit_stored`; as ``stored`` of
+    :func:`diffphong._geometry.nearest_hit`, for programs that are not several JVPs or
+    vmapped)."""
     m = scene.materials
     opts = scene.options
     nm = len(m.names)
@@ -118,9 +148,8 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index) -> V3:
         spec = specular_lobe(opts.model, l, n, v, ln, alpha) * spot
         if opts.shadows:
             t_max = jnp.broadcast_to(dist - T_EPSILON, jnp.shape(ln))
-            blocked = occluded_v3(p + n * SHADOW_OFFSET, l, t_max, scene.spheres,
-                                  scene.planes)
-            lit = jnp.where(jax.lax.stop_gradient(blocked), 0.0, 1.0)
+            lit = (_lit_stored if stored else _lit)(p + n * SHADOW_OFFSET, l, t_max,
+                                                    scene.spheres, scene.planes)
             diffuse, spec = diffuse * lit, spec * lit
         if den is not None:  # a directional light is not attenuated (spot = 1)
             diffuse, spec = diffuse / den, spec / den

@@ -339,6 +339,48 @@ def test_gradient_blinn_phong(kw):
     np.testing.assert_allclose(analytic, fd, rtol=2e-6)
 
 
+# Shadows: the plane setup with a sphere and the point light moved behind the camera (out of
+# its sight, the sphere between the light and the plane), so that the sphere's shadow falls
+# on some of the plane's pixels, every pixel well inside or outside it.
+SHADOW_C, SHADOW_R, SHADOW_LIGHT = np.array([0.1, 0.1, 5.5]), 0.2, np.array([0.2, 0.0, 7.0])
+SHADOW_KW = dict(PLANE_KW, sphere=(SHADOW_C, SHADOW_R),
+                 lights=dict(PLANE_KW["lights"],
+                             point=dict(PLANE_KW["lights"]["point"], position=SHADOW_LIGHT)))
+
+
+def _segment_clearance(p, to, c, r, ray=False):
+    """Distance of the segments ``p -> to`` (or rays ``p + s to``, s >= 0) from ``c``,
+    less ``r``: < 0 where the sphere blocks them."""
+    s = np.einsum("...k,...k->...", c - p, to)
+    s = np.maximum(s, 0.0) if ray else np.clip(s / np.einsum("...k,...k->...", to, to), 0, 1)
+    return np.linalg.norm(p + s[..., None] * to - c, axis=-1) - r
+
+
+def test_gradient_with_shadows_matches_finite_difference():
+    # Which pixels are in the sphere's shadow, by segment geometry in numpy: four of the
+    # point light's (none of the directional light's; the spot lies below the sphere),
+    # and no pixel within 0.05 of the shadow's edge, so no finite difference crosses it.
+    kw = SHADOW_KW
+    d = pixel_dirs(kw["eye"], kw["target"], (0.0, 1.0, 0.0), kw["fov_y"])
+    t = -(np.dot(kw["eye"], PLANE_EQ[:3]) + PLANE_EQ[3]) / (d @ PLANE_EQ[:3])
+    p = np.asarray(kw["eye"]) + t[..., None] * d
+    point = _segment_clearance(p, SHADOW_LIGHT - p, SHADOW_C, SHADOW_R)
+    sun = _segment_clearance(p, -unit(kw["lights"]["directional"]["direction"]), SHADOW_C,
+                             SHADOW_R, ray=True)
+    assert (point < 0).sum() == 4 and (sun < 0).sum() == 0
+    assert min(np.abs(point).min(), np.abs(sun).min()) > 0.05
+    scene = build(shadows=True, **kw)
+    w = jnp.asarray(WEIGHTS)
+    value, grad = value_and_grad(scene, w)
+    # the shadow is where numpy puts it: only the shadowed pixels lose light
+    unshadowed = np.asarray(value_and_grad(build(**kw), w)[0][1])
+    darker = np.asarray(value[1]) < unshadowed - 1e-6
+    np.testing.assert_array_equal(darker.any(axis=-1), point < 0)
+    # the sphere changes the image only by its shadow's edge: no interior derivative
+    assert np.all(np.asarray(grad.spheres.center) == 0) and np.all(grad.spheres.radius == 0)
+    analytic, fd = whole_direction_check(scene, w, grad, seed=3)
+    np.testing.assert_allclose(analytic, fd, rtol=2e-6)
+
 # ----------------------------------------------------------------------------- degenerate
 
 
@@ -561,6 +603,44 @@ def test_no_scene_value_enters_the_blocks_loop_as_a_block_sized_constant(example
     block = rows * scene.camera.width
     from_scene = [a for consts in loops for a, d in consts if d and np.prod(a.shape) >= block]
     assert from_scene == []
+
+
+def _conds(jaxpr) -> int:
+    """The number of ``cond`` operations in ``jaxpr``, nested programs included."""
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name == "cond"
+        for param in e.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else [param]:
+                if isinstance(sub, jex.core.ClosedJaxpr):
+                    n += _conds(sub.jaxpr)
+                elif isinstance(sub, jex.core.Jaxpr):
+                    n += _conds(sub)
+    return n
+
+
+def test_shadow_masks_are_stored_in_derivatives_of_render_only():
+    # Differentiated through the shadow rays, each light's shadow mask is stored once
+    # (materialise: one conditional more per shadowed light, here the point, spot and
+    # directional lights) instead of XLA fusing the shadow test into every loop that reads
+    # it. The plain render keeps it fused, and the fitting residual's render_planes
+    # (several JVPs in one program, which would each get their own copy) does not store it.
+    from diffphong import _render as R
+
+    counts = {}
+    for shadows in (False, True):
+        params, static = eqx.partition(build(shadows=shadows, **PLANE_KW), eqx.is_inexact_array)
+        t = jax.tree_util.tree_map(jnp.ones_like, params)
+        render = lambda p: jnp.mean(R.render_nojit(eqx.combine(p, static)))  # noqa: E731
+        planes = lambda p: jnp.mean(jnp.stack(R.render_planes(eqx.combine(p, static))))  # noqa: E731
+        programs = {"render": render, "render v&g": jax.value_and_grad(render),
+                    "render jvp": lambda p, f=render: jax.jvp(f, (p,), (t,)),
+                    "planes v&g": jax.value_and_grad(planes),
+                    "planes jvp": lambda p, f=planes: jax.jvp(f, (p,), (t,))}
+        counts[shadows] = {k: _conds(jax.make_jaxpr(f)(params).jaxpr) for k, f in programs.items()}
+    added = {k: counts[True][k] - counts[False][k] for k in counts[True]}
+    assert added == {"render": 0, "render v&g": 3, "render jvp": 3, "planes v&g": 0,
+                     "planes jvp": 0}
 
 
 def test_inv_sqrt_value_and_derivative_against_the_closed_form():

@@ -75,8 +75,9 @@ def _lit_stored(o: V3, d: V3, t_max, spheres, planes):
     fused the shadow test (~40 operations per point and object) into each of the many
     loops of the derivative program that read the mask, and computed it in every one
     of them. Stored, it is computed once: value-and-grad of every value with shadows
-    1.18-1.23x faster at 128^2 and 512^2 (2026-12-18). The plain render keeps the test
-    fused into its one loop (JAX calls this rule only where a tangent reaches it).
+    1.10-1.25x faster from 128^2 to 1024^2, 1.24-1.31x with the geometry differentiated
+    (2026-12-18). The plain render keeps the test fused into its one loop (JAX calls
+    this rule only where a tangent reaches it).
     """
     return _lit(o, d, t_max, spheres, planes)
 

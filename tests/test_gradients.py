@@ -358,8 +358,9 @@ def _segment_clearance(p, to, c, r, ray=False):
 
 def test_gradient_with_shadows_matches_finite_difference():
     # Which pixels are in the sphere's shadow, by segment geometry in numpy: four of the
-    # point light's (none of the directional light's; the spot lies below the sphere),
-    # and no pixel within 0.05 of the shadow's edge, so no finite difference crosses it.
+    # point light's (none of the directional light's; the spot light is nearer the plane
+    # than the sphere), and no pixel within 0.05 of the shadow's edge, so no finite
+    # difference crosses it.
     kw = SHADOW_KW
     d = pixel_dirs(kw["eye"], kw["target"], (0.0, 1.0, 0.0), kw["fov_y"])
     t = -(np.dot(kw["eye"], PLANE_EQ[:3]) + PLANE_EQ[3]) / (d @ PLANE_EQ[:3])

@@ -382,6 +382,7 @@ def test_gradient_with_shadows_matches_finite_difference():
     analytic, fd = whole_direction_check(scene, w, grad, seed=3)
     np.testing.assert_allclose(analytic, fd, rtol=2e-6)
 
+
 # ----------------------------------------------------------------------------- degenerate
 
 

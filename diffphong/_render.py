@@ -45,8 +45,8 @@ def _material_index(scene: Scene, object_id):
 def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = False,
                 given=None):
     """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``
-    (``unit``: the directions are unit vectors, as primary rays are; ``stored``,
-    ``given``: see :func:`nearest_hit`)."""
+    (``unit``: the directions are unit vectors, as primary rays are; ``given``: see
+    :func:`nearest_hit`; ``stored``: see :func:`nearest_hit` and :func:`shade_v3`)."""
     hit = nearest_hit(o, d, scene.spheres, scene.planes, unit, stored, given)
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
@@ -88,7 +88,7 @@ def row_tiles(camera, samples: int) -> tuple[int, int]:
 def _planes(scene: Scene, row0=0, rows=None, stored: bool = True, given=None):
     """The box-filtered colour as three ``(H, W)`` planes (with ``rows``: of the rows
     ``row0 ..`` only, ``(rows, W)``), and the hits of every sample (``stored``,
-    ``given``: see :func:`nearest_hit`)."""
+    ``given``: see :func:`radiance_v3`)."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s, row0, rows)  # components (k, rows, W)
     colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True, stored=stored,

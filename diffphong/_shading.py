@@ -102,10 +102,13 @@ def _select(values, index, n_rows):
 
 
 def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False) -> V3:
-    """Radiance at the hits of rays with unit directions ``d`` (``stored``: the shadow
-    masks are stored in differentiated programs, :func:`_lit_stored`; as ``stored`` of
-    :func:`diffphong._geometry.nearest_hit`, for programs that are not several JVPs or
-    vmapped)."""
+    """Radiance at the hits of rays with unit directions ``d``.
+
+    ``stored``: store each light's shadow mask in differentiated programs
+    (:func:`_lit_stored`). Like ``stored`` of :func:`diffphong._geometry.nearest_hit`,
+    for programs that are neither several JVPs nor vmapped (the fitting residual and
+    batched renders leave it off).
+    """
     m = scene.materials
     opts = scene.options
     nm = len(m.names)

@@ -160,6 +160,10 @@ def _cmd_fit(args) -> int:
     _check_outputs([args.output, args.report, args.plot], args.force)
     images = [load_image(t) for t in targets]
     scenes = [load_scene(s) for s in args.scenes]
+    for target, scene, path in zip(targets, scenes, args.scenes):
+        note = _settings_mismatch(target, scene, path)
+        if note:
+            print(f"warning: {note}", file=sys.stderr)
     opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
                 noise=args.noise, sigma=args.sigma, saturation_aware=args.saturation_aware,
                 space=args.space, nan_policy=args.nan, max_steps=args.max_steps)
@@ -195,6 +199,42 @@ def _cmd_fit(args) -> int:
         written.append(args.plot)
     print(f"wrote {', '.join(written)}")
     return 0 if result.success else 1
+
+
+#: The render switches a fit cannot change (static options of the scene).
+RENDER_SWITCHES = ("model", "samples", "shadows", "clamp", "ambient_attenuation")
+
+
+def _settings_mismatch(target, scene, scene_path) -> str | None:
+    """A warning when ``target``'s header holds the scene it was rendered from (as
+    ``diffphong render`` writes it) and that scene's render switches differ from those of
+    the scene the fit renders; ``None`` otherwise (no header scene, or the same switches).
+
+    The fit always renders with its own scene's switches, and a target rendered with other
+    ones (Blinn-Phong, supersampling, shadows) is then fitted by a different model without
+    any error: the fitted values come out biased.
+    """
+    from ._image_io import load_metadata
+    from ._scene_io import loads_scene
+
+    text = load_metadata(target).get("scene")
+    if text is None:
+        return None
+    try:
+        recorded = loads_scene(text, source=f"{target} header").options
+    except ValueError:  # not a scene this version reads: nothing to compare
+        return None
+    keys = [k for k in RENDER_SWITCHES
+            if getattr(recorded, k) != getattr(scene.options, k)]
+    if not keys:
+        return None
+
+    def said(options):
+        return ", ".join(f"{k}={getattr(options, k)}" for k in keys)
+
+    return (f"{target} was rendered with {said(recorded)} (its header), but the fit renders "
+            f"{scene_path} with {said(scene.options)}; set [render] in {scene_path} to "
+            f"fit the same model")
 
 
 def _sensor_inputs(args, images):

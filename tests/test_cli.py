@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import diffphong as dp
-from diffphong.cli import main
+from diffphong.cli import _settings_mismatch, main
 
 SCENE = """
 [camera]
@@ -170,3 +170,28 @@ def test_demo_runs_in_float32_subprocess(tmp_path):
         capture_output=True, text=True, env=env, timeout=600,
     )
     assert again.returncode == 2 and "--force" in again.stderr
+
+
+def test_fit_warns_when_the_target_was_rendered_with_other_switches(tmp_path, scene_file,
+                                                                     capsys):
+    target = tmp_path / "t.exr"
+    assert main(["render", str(scene_file), "-o", str(target), "--model", "blinn-phong",
+                 "--samples", "2"]) == 0
+    capsys.readouterr()
+    # The warning comes before the fit (here stopped at once by an unknown name).
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free",
+                 "materials.blue.kd", "-o", str(tmp_path / "fit.toml")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    warning = [x for x in lines if x.startswith("warning:")]
+    assert len(warning) == 1
+    assert ("model=blinn-phong, samples=2 (its header)" in warning[0]
+            and f"{scene_file} with model=phong, samples=1;" in warning[0])
+    assert "shadows" not in warning[0]  # only the switches that differ are named
+    # The scene file set to the target's switches: nothing to warn about.
+    same = tmp_path / "same.toml"
+    same.write_text(SCENE + '\n[render]\nmodel = "blinn-phong"\nsamples = 2\n')
+    assert _settings_mismatch(target, dp.load_scene(same), same) is None
+    # A target without a header scene (written by save_image) is not compared.
+    plain = tmp_path / "plain.exr"
+    dp.save_image(plain, dp.load_image(target))
+    assert _settings_mismatch(plain, dp.load_scene(scene_file), scene_file) is None

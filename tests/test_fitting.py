@@ -787,6 +787,14 @@ def test_target_shape_must_match_the_camera(scene_a, target_a):
         fitting.fit(target_a[:16], scene_a, KD)
 
 
+def test_integer_targets_are_an_error(scene_a, target_a):
+    codes = np.round(np.clip(np.asarray(target_a), 0, 1) * 255).astype(np.uint8)
+    with pytest.raises(FitError, match=r"dtype uint8: fitting needs linear float values"):
+        fitting.fit(codes, scene_a, KD)
+    with pytest.raises(FitError, match=r"dtype uint16"):
+        fitting.fit_batch(np.stack([codes.astype(np.uint16)] * 2), scene_a, KD)
+
+
 def test_nan_pixels_are_an_error_by_default(scene_a, target_a):
     bad = target_a.copy()
     bad[3, 5, 1] = np.nan

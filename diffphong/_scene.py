@@ -29,6 +29,25 @@ def _f(x, shape=None) -> Array:
     return a
 
 
+def _size(name: str, v) -> int:
+    """``v`` as an image size (an integer >= 1, not a bool or a fractional number)."""
+    if isinstance(v, bool) or not float(v).is_integer() or int(v) < 1:
+        raise ValueError(f"{name} = {v!r}: must be an integer >= 1")
+    return int(v)
+
+
+def _indices(name: str, material) -> tuple[int, ...]:
+    """Material indices (integers >= 0); that they name a material is checked by
+    :class:`Scene`, which knows the materials."""
+    out = []
+    for k, i in enumerate(material):
+        if isinstance(i, bool) or not float(i).is_integer() or int(i) < 0:
+            raise ValueError(f"{name}.material[{k}] = {i!r}: must be a material index "
+                             f"(an integer >= 0)")
+        out.append(int(i))
+    return tuple(out)
+
+
 class Camera(eqx.Module):
     """Pinhole camera (SPEC section 1). ``width`` and ``height`` are static."""
 
@@ -44,8 +63,8 @@ class Camera(eqx.Module):
         self.target = _f(target, (3,))
         self.up = _f(up, (3,))
         self.fov_y = _f(fov_y, ())
-        self.width = int(width)
-        self.height = int(height)
+        self.width = _size("camera.width", width)
+        self.height = _size("camera.height", height)
 
 
 class Materials(eqx.Module):
@@ -66,6 +85,13 @@ class Materials(eqx.Module):
         self.alpha = _f(alpha, (m,))
         self.ke = _f(ke, (m, 3))
         self.names = tuple(names)
+        seen = set()
+        for k, name in enumerate(self.names):
+            if not isinstance(name, str):
+                raise ValueError(f"materials.names[{k}] = {name!r}: must be a string")
+            if name in seen:
+                raise ValueError(f"materials.names[{k}] = {name!r}: named twice")
+            seen.add(name)
 
     def index(self, name: str) -> int:
         return self.names.index(name)
@@ -82,7 +108,7 @@ class Spheres(eqx.Module):
         n = len(material)
         self.center = _f(center, (n, 3)) if n else jnp.zeros((0, 3), jnp.result_type(float))
         self.radius = _f(radius, (n,)) if n else jnp.zeros((0,), jnp.result_type(float))
-        self.material = tuple(int(i) for i in material)
+        self.material = _indices("spheres", material)
 
     def __len__(self) -> int:
         return len(self.material)
@@ -102,7 +128,7 @@ class Planes(eqx.Module):
     def __init__(self, equation, material):
         n = len(material)
         self.equation = _f(equation, (n, 4)) if n else jnp.zeros((0, 4), jnp.result_type(float))
-        self.material = tuple(int(i) for i in material)
+        self.material = _indices("planes", material)
 
     def __len__(self) -> int:
         return len(self.material)
@@ -150,6 +176,10 @@ class Lights(eqx.Module):
             return _f(x, shape)
 
         self.kind = tuple(kind)
+        for k, name in enumerate(self.kind):
+            if name not in LIGHT_KINDS:
+                raise ValueError(f"lights.kind[{k}] = {name!r}: must be one of "
+                                 f"{', '.join(LIGHT_KINDS)}")
         self.position = arr(position, (n, 3), 0.0)
         self.direction = arr(direction, (n, 3), 0.0)
         self.ambient = arr(ambient, (n, 3), 0.0)
@@ -189,14 +219,12 @@ class RenderOptions(eqx.Module):
     ):
         if model not in SHADING_MODELS:
             raise ValueError(f"render.model = {model!r}: must be one of {SHADING_MODELS}")
-        if int(samples) < 1:
-            raise ValueError(f"render.samples = {samples!r}: must be an integer >= 1")
         self.background = _f(background, (3,))
         self.global_ambient = _f(global_ambient, (3,))
         self.model = model
         self.clamp = bool(clamp)
         self.shadows = bool(shadows)
-        self.samples = int(samples)
+        self.samples = _size("render.samples", samples)
         self.ambient_attenuation = bool(ambient_attenuation)
 
 
@@ -209,6 +237,15 @@ class Scene(eqx.Module):
     planes: Planes
     lights: Lights
     options: RenderOptions
+
+    def __check_init__(self):
+        names = self.materials.names
+        for group in ("spheres", "planes"):
+            for k, i in enumerate(getattr(self, group).material):
+                if i >= len(names):
+                    raise ValueError(
+                        f"{group}.material[{k}] = {i}: no such material (the scene has "
+                        f"{len(names)}: {', '.join(map(repr, names)) or 'none'})")
 
     def replace_options(self, **changes) -> Scene:
         """A copy of the scene with some render switches changed (``samples=4``...)."""

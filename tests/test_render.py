@@ -123,6 +123,35 @@ def std_scene(
     return dp.Scene(cam, mats, spheres, planes, lights, ro)
 
 
+def test_scene_constructors_reject_bad_structure():
+    """The static fields decide the traced program, so nothing downstream would catch them:
+    an unknown light kind rendered as a point light, and an out-of-range material index
+    was clamped by the indexing to the last material."""
+    good = std_scene()
+    cases = [
+        (lambda: dp.Lights(("point", "laser")), r"lights.kind\[1\] = 'laser': must be one of "
+         r"ambient, point, directional, spot"),
+        (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, 0, H), r"camera.width = 0: "),
+        (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, W, 4.5), r"camera.height = 4.5: "
+         r"must be an integer >= 1"),
+        (lambda: dp.RenderOptions(samples=2.5), r"render.samples = 2.5: "),
+        (lambda: dp.Spheres([[0, 0, 0]], [1.0], [-1]), r"spheres.material\[0\] = -1: must "
+         r"be a material index"),
+        (lambda: dp.Materials(0.1, 0.5, 0.5, 10.0, 0.0, ("a", "b", "a")),
+         r"materials.names\[2\] = 'a': named twice"),
+        (lambda: dp.Scene(good.camera, good.materials, good.spheres, dp.Planes([[0, 0, 1, 0]],
+                          [2]), good.lights, good.options),
+         r"planes.material\[0\] = 2: no such material \(the scene has 2: 'sphere', 'plane'\)"),
+    ]
+    for make, message in cases:
+        with pytest.raises(ValueError, match=message):
+            make()
+    # Integral numbers of other types are sizes and indices all the same.
+    cam = dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, np.int64(W), float(H))
+    assert (cam.width, cam.height) == (W, H)
+    assert dp.Spheres([[0, 0, 0]], [1.0], [np.int32(1)]).material == (1,)
+
+
 def image(scene):
     return np.asarray(dp.render(scene))
 

@@ -29,23 +29,27 @@ def _f(x, shape=None) -> Array:
     return a
 
 
-def _size(name: str, v) -> int:
-    """``v`` as an image size (an integer >= 1, not a bool or a fractional number)."""
-    if isinstance(v, bool) or not float(v).is_integer() or int(v) < 1:
-        raise ValueError(f"{name} = {v!r}: must be an integer >= 1")
+def _whole(name: str, v, least: int, what: str) -> int:
+    """``v`` as an integer >= ``least`` (an integral number of any type, not a bool or a
+    string), else a ``ValueError`` naming ``name``, the value and ``what`` it must be."""
+    try:
+        ok = not isinstance(v, bool | str) and float(v).is_integer() and int(v) >= least
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} = {v!r}: must be {what}")
     return int(v)
 
 
+def _size(name: str, v) -> int:
+    return _whole(name, v, 1, "an integer >= 1")
+
+
 def _indices(name: str, material) -> tuple[int, ...]:
-    """Material indices (integers >= 0); that they name a material is checked by
-    :class:`Scene`, which knows the materials."""
-    out = []
-    for k, i in enumerate(material):
-        if isinstance(i, bool) or not float(i).is_integer() or int(i) < 0:
-            raise ValueError(f"{name}.material[{k}] = {i!r}: must be a material index "
-                             f"(an integer >= 0)")
-        out.append(int(i))
-    return tuple(out)
+    """Material indices; that they name a material is checked by :class:`Scene`, which
+    knows the materials."""
+    return tuple(_whole(f"{name}.material[{k}]", i, 0, "a material index (an integer >= 0)")
+                 for k, i in enumerate(material))
 
 
 class Camera(eqx.Module):

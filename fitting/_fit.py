@@ -910,13 +910,13 @@ def _load_mask(mask, shape) -> np.ndarray:
 def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aware, clip,
              space, nan_policy, poisson_floor):
     """Validate one target and build its (comparison-space target, weights, saturated)."""
-    kind = np.asarray(target).dtype
-    if not np.issubdtype(kind, np.floating):
+    y = np.asarray(target)
+    if not np.issubdtype(y.dtype, np.floating):
         # 8- or 16-bit codes (an image read by PIL or imageio) taken as linear values
         # would be fitted at 255x the render's scale without any error.
-        raise FitError(f"target image has dtype {kind}: fitting needs linear float values "
-                       f"(diffphong.load_image decodes 8- and 16-bit files to them)")
-    y = np.asarray(target, dtype=np.float64)
+        raise FitError(f"target image has dtype {y.dtype}: fitting needs linear float "
+                       f"values (diffphong.load_image decodes 8- and 16-bit files to them)")
+    y = np.asarray(y, dtype=np.float64)
     cam = scene.camera
     want = (cam.height, cam.width, 3)
     if y.shape != want:

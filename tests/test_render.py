@@ -134,6 +134,7 @@ def test_scene_constructors_reject_bad_structure():
         (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, 0, H), r"camera.width = 0: "),
         (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, W, 4.5), r"camera.height = 4.5: "
          r"must be an integer >= 1"),
+        (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, "7", H), r"camera.width = '7': "),
         (lambda: dp.RenderOptions(samples=2.5), r"render.samples = 2.5: "),
         (lambda: dp.Spheres([[0, 0, 0]], [1.0], [-1]), r"spheres.material\[0\] = -1: must "
          r"be a material index"),

@@ -175,7 +175,11 @@ def _render_md(rs: dict, plots: dict) -> list[str]:
     out = ["## 1. Render speed", "",
            "One sphere, one plane, one point light (`benchmarks/render_bench.py`'s scene); "
            "median of repeated runs after a compiling warm-up. *x numpy*: the vectorised "
-           "numpy renderer of the same equations over JAX's time.", ""]
+           "numpy renderer of the same equations over JAX's time. *v&g*: value and "
+           "gradient of `mean(render)` with respect to every float value of the scene (a "
+           "fitting loss such as `sum((render - target)^2)`, timed by "
+           "`python -m benchmarks.render_bench`, costs more: its per-pixel cotangent is "
+           "not one constant).", ""]
     rows = [[f"{r['size']}^2", _g(r["shadows"]), r["numpy_ms"], r["fwd_ms"], r["fwd_mpix_s"],
              r["fwd_over_numpy"], r.get("vg_ms", "-"), r.get("vg_mpix_s", "-"),
              r.get("vg_over_fwd", "-"), f"{r['max_abs_diff_vs_numpy']:.1e}"]

@@ -8,6 +8,12 @@ ray. Both sides work in float32. Each timing is the best of ``repeats`` interlea
 (numpy once per round, the JAX programs best of 5 per round) after a warm-up (which also
 compiles the JAX programs), with ``block_until_ready``.
 
+Two value-and-grads are timed, both with respect to every float value of the scene:
+``mean(render)`` (the ``v&g`` columns) and a fitting loss, ``sum((render - target)^2)``
+against the image of a perturbed scene (``l2``). The first has one constant cotangent per
+pixel, which XLA folds into the backward pass; the second is what a fit differentiates,
+and costs more.
+
     python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N] [--by-group]
 
 ``run(sizes, repeats)`` returns the table's rows as dicts for other benchmark runners.
@@ -199,6 +205,29 @@ def _mean_image(scene):
     return eqx.filter_value_and_grad(_mean)(scene)
 
 
+def _squared_error(scene, target):
+    return jnp.sum(jnp.square(dp.render(scene) - target))
+
+
+@jit(arrays_only=True)
+def _squared_error_image(scene, target):
+    """``sum((render(scene) - target)^2)`` and its gradient with respect to every float
+    leaf: a fitting loss, whose per-pixel cotangent ``2 (render - target)`` differs from
+    pixel to pixel (``mean(render)``'s is one constant, which XLA folds into the backward
+    pass)."""
+    return eqx.filter_value_and_grad(_squared_error)(scene, target)
+
+
+def loss_target(size: int, shadows: bool) -> jax.Array:
+    """The target image of :func:`_squared_error_image`: the benchmark scene with the
+    sphere's ``kd`` at 0.8x and the light moved by (0.3, -0.2, 0.1)."""
+    scene = make_scene(size, shadows)
+    scene = eqx.tree_at(lambda s: (s.materials.kd, s.lights.position), scene,
+                        (scene.materials.kd.at[0].multiply(0.8),
+                         scene.lights.position + jnp.array([0.3, -0.2, 0.1], jnp.float32)))
+    return dp.render(scene)
+
+
 def _shading(s):
     return [s.materials, s.lights.ambient, s.lights.diffuse, s.lights.specular,
             s.lights.attenuation, s.options.background, s.options.global_ambient]
@@ -318,9 +347,11 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
             img = np.asarray(dp.render(scene))
             diff = np.abs(img - ref)
             max_diff = float(diff.max())
-            np_ms, fwd_ms, vg_ms = _best_ms(
+            target = loss_target(size, shadows)
+            np_ms, fwd_ms, vg_ms, l2_ms = _best_ms(
                 [lambda: numpy_render(size, shadows), lambda: dp.render(scene),
-                 lambda: _mean_image(scene)], repeats)
+                 lambda: _mean_image(scene), lambda: _squared_error_image(scene, target)],
+                repeats, inner=(1, 5, 5, 5))
             rows.append(
                 dict(
                     size=size,
@@ -331,6 +362,8 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
                     mpix_per_s=size * size / 1e6 / (fwd_ms / 1e3),
                     fwd_speedup=np_ms / fwd_ms,
                     vg_over_fwd=vg_ms / fwd_ms,
+                    jax_vg_l2_ms=l2_ms,
+                    vg_l2_over_fwd=l2_ms / fwd_ms,
                     max_abs_diff=max_diff,
                     pixels_over_1e3=int(np.any(diff > 1e-3, axis=-1).sum()),
                     images_agree=max_diff < 1e-3,
@@ -343,14 +376,16 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
 def format_table(rows: list[dict]) -> str:
     head = (
         f"{'size':>6} {'shadows':>7} {'numpy ms':>10} {'jax fwd ms':>10} {'jax v&g ms':>10} "
-        f"{'Mpix/s':>8} {'fwd x':>7} {'v&g/fwd':>7} {'max|diff|':>10}"
+        f"{'Mpix/s':>8} {'fwd x':>7} {'v&g/fwd':>7} {'l2 v&g ms':>9} {'l2/fwd':>6} "
+        f"{'max|diff|':>10}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{str(r['size']) + '^2':>6} {str(r['shadows']).lower():>7} {r['numpy_ms']:10.2f} "
             f"{r['jax_fwd_ms']:10.2f} {r['jax_vg_ms']:10.2f} {r['mpix_per_s']:8.2f} "
-            f"{r['fwd_speedup']:7.1f} {r['vg_over_fwd']:7.2f} {r['max_abs_diff']:10.2e}"
+            f"{r['fwd_speedup']:7.1f} {r['vg_over_fwd']:7.2f} {r['jax_vg_l2_ms']:9.2f} "
+            f"{r['vg_l2_over_fwd']:6.2f} {r['max_abs_diff']:10.2e}"
         )
     return "\n".join(lines)
 
@@ -376,10 +411,13 @@ def main(argv=None) -> int:
     if at512:
         fwd = min(r["fwd_speedup"] for r in at512)
         vg = max(r["vg_over_fwd"] for r in rows)
+        l2 = max(r["vg_l2_over_fwd"] for r in rows)
         print(
             f"targets: forward >= 50x numpy at 512^2: {fwd:.1f}x "
             f"({'met' if fwd >= 50 else 'NOT met'}); "
-            f"v&g <= 3x forward: {vg:.2f}x ({'met' if vg <= 3 else 'NOT met'})"
+            f"v&g <= 3x forward: {vg:.2f}x for mean(render) "
+            f"({'met' if vg <= 3 else 'NOT met'}), {l2:.2f}x for the squared-error loss "
+            f"({'met' if l2 <= 3 else 'NOT met'})"
         )
     if args.by_group:
         print(format_groups(run_groups(sizes, args.repeats)))

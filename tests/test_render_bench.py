@@ -68,3 +68,26 @@ def test_group_table_counts_the_values_of_each_group():
     assert all(np.isclose(r["vg_over_fwd"], r["jax_vg_ms"] / r["jax_fwd_ms"]) for r in rows)
     table = rb.format_groups(rows)
     assert len(table.splitlines()) == 2 + len(rows) and "geometry only" in table
+
+
+def test_squared_error_loss_and_its_gradient():
+    # The benchmark's fitting loss is sum((render - target)^2) against a perturbed scene's
+    # image: its value against numpy in float64, its gradient in the sphere's blue kd
+    # against a central difference (the loss is quadratic in kd where no pixel clamps; the
+    # red channel's highlight reaches 1 within the step, the blue one stays far below).
+    scene = rb.make_scene(32, True)
+    target = np.asarray(rb.loss_target(32, True), np.float64)
+    img = np.asarray(dp.render(scene), np.float64)
+    want = float(np.sum((img - target) ** 2))
+    assert want > 1.0  # the target is another scene's image
+    loss, grads = rb._squared_error_image(scene, target.astype(np.float32))
+    np.testing.assert_allclose(float(loss), want, rtol=1e-4)
+
+    def at(kd02):
+        s = eqx.tree_at(lambda s: s.materials.kd, scene, scene.materials.kd.at[0, 2].set(kd02))
+        return float(np.sum((np.asarray(dp.render(s), np.float64) - target) ** 2))
+
+    h, kd = 0.02, float(scene.materials.kd[0, 2])
+    fd = (at(kd + h) - at(kd - h)) / (2 * h)
+    assert abs(fd) > 1.0
+    np.testing.assert_allclose(float(grads.materials.kd[0, 2]), fd, rtol=1e-3)

@@ -39,17 +39,8 @@ class V3(NamedTuple):
         return V3(a[..., 0], a[..., 1], a[..., 2])
 
     def stack(self):
-        """An array ``(..., 3)`` of the three components.
-
-        Built as ``x e0 + y e1 + z e2`` with one-hot ``e_i`` rather than ``jnp.stack``: XLA
-        on CPU fuses a trailing-axis concatenate with its producers into a per-element
-        branch that recomputes the whole shading for each channel and does not vectorise
-        (a two-light render took ~100x longer); the one-hot sum fuses into one
-        vectorised loop.
-        """
-        x, y, z = jnp.broadcast_arrays(self.x, self.y, self.z)
-        e = jnp.eye(3, dtype=jnp.result_type(x))
-        return x[..., None] * e[0] + y[..., None] * e[1] + z[..., None] * e[2]
+        """An array ``(..., 3)`` of the three components (see :func:`stack3`)."""
+        return stack3(self.x, self.y, self.z)
 
     def map(self, f) -> V3:
         return V3(f(self.x), f(self.y), f(self.z))
@@ -159,6 +150,59 @@ def safe_div(num, den, eps=TINY):
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
 
+def _one_hot_stack(x, y, z):
+    x, y, z = jnp.broadcast_arrays(x, y, z)
+    e = jnp.eye(3, dtype=jnp.result_type(x))
+    return x[..., None] * e[0] + y[..., None] * e[1] + z[..., None] * e[2]
+
+
+@jax.custom_jvp
+def stack3(x, y, z):
+    """``(..., 3)``: the three arrays (or scalars) along a new last axis.
+
+    The value is ``x e0 + y e1 + z e2`` with one-hot ``e_i`` rather than ``jnp.stack``:
+    XLA on CPU fuses a trailing-axis concatenate with its producers into a per-element
+    branch that recomputes the whole shading for each channel and does not vectorise (a
+    two-light render took ~100x longer); the one-hot sum fuses into one vectorised loop.
+
+    The derivative is a concatenate of the three tangents, stored first
+    (:func:`_stored_linear`), not the one-hot sum's own: reverse mode would transpose
+    that into a sum over the length-3 axis of the cotangent times ``e_i`` per channel,
+    which XLA:CPU hands to YNNPACK as reductions ~30x slower than slicing (1 ms for the
+    three channels of a 128^2 image). The concatenate's transpose is three slices of the
+    cotangent, stored once; its producers cannot fuse into it in forward mode, as they
+    are stored. Losses with a cotangent that differs from pixel to pixel (a squared error
+    against a target) paid this in every value-and-grad; ``mean(render)``'s constant
+    cotangent was folded away.
+    """
+    return _one_hot_stack(x, y, z)
+
+
+@stack3.defjvp
+def _stack3_jvp(primals, tangents):
+    out = _one_hot_stack(*primals)
+    shape = jnp.shape(out)[:-1]
+    ts = tuple(jnp.broadcast_to(t, shape) for t in tangents)
+    return out, jnp.stack(_stored_linear(out, ts), axis=-1)
+
+
+def _always(x):
+    """A ``True`` that XLA cannot fold: the low bit of ``x``'s first value, set."""
+    first = jnp.ravel(jax.lax.stop_gradient(x))[0]
+    if jnp.issubdtype(first.dtype, jnp.floating):
+        ints = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[first.dtype.itemsize]
+        first = jax.lax.bitcast_convert_type(first, ints)
+    return (first | 1) != 0
+
+
+def _stored_linear(primal, ts):
+    """Tangents ``ts`` unchanged, stored (a conditional, as :func:`materialise`), with the
+    predicate taken from ``primal``, so that the map stays linear in ``ts`` and reverse
+    mode transposes it into the same conditional on the cotangents."""
+    return jax.lax.cond(_always(primal), lambda t: t,
+                        lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), ts)
+
+
 @jax.custom_jvp
 def materialise(xs):
     """``xs`` (a tuple of arrays) unchanged, computed once into memory.
@@ -176,12 +220,7 @@ def materialise(xs):
     Jacobian, one JVP per free parameter) each would get its own copy, and the primal
     values downstream would no longer be shared between them.
     """
-    first = jnp.ravel(jax.tree_util.tree_leaves(xs)[0])[0]
-    if jnp.issubdtype(first.dtype, jnp.floating):
-        ints = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[first.dtype.itemsize]
-        first = jax.lax.bitcast_convert_type(first, ints)
-    gate = (first | 1) != 0
-    return jax.lax.cond(gate, lambda t: t,
+    return jax.lax.cond(_always(jax.tree_util.tree_leaves(xs)[0]), lambda t: t,
                         lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), xs)
 
 

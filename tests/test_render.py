@@ -776,3 +776,64 @@ def test_materialise_is_the_identity(dtype, first):
     batch = jnp.stack([x, -x])
     np.testing.assert_array_equal(np.asarray(jax.vmap(lambda v: materialise((v, i))[0])(batch)),
                                   np.asarray(batch))
+
+
+def _primitive_counts(jaxpr, counts=None):
+    """How often each primitive occurs in ``jaxpr``, nested programs included."""
+    import collections
+
+    import jax.extend as jex
+
+    counts = collections.Counter() if counts is None else counts
+    for e in jaxpr.eqns:
+        counts[e.primitive.name] += 1
+        for param in e.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else [param]:
+                if isinstance(sub, jex.core.ClosedJaxpr):
+                    _primitive_counts(sub.jaxpr, counts)
+                elif isinstance(sub, jex.core.Jaxpr):
+                    _primitive_counts(sub, counts)
+    return counts
+
+
+@pytest.mark.parametrize("first", [0.0, -0.0, -2.5])
+def test_stack3_values_and_derivatives(first):
+    # stack3 is np.stack along a new last axis (a scalar component broadcast), in value,
+    # forward mode, reverse mode and under vmap, whatever the first value (the stored
+    # tangents' predicate is computed from its bits).
+    from diffphong._safe import stack3
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(4, 5))).at[0, 0].set(first)
+    y = jnp.asarray(0.5, x.dtype)
+    z = jnp.asarray(rng.normal(size=(4, 5)))
+    want = np.stack([np.asarray(x), np.full((4, 5), 0.5), np.asarray(z)], axis=-1)
+    np.testing.assert_array_equal(np.asarray(jax.jit(stack3)(x, y, z)), want)
+    tx, tz = jnp.asarray(rng.normal(size=(4, 5))), jnp.asarray(rng.normal(size=(4, 5)))
+    _, tan = jax.jvp(stack3, (x, y, z), (tx, jnp.asarray(2.0, x.dtype), tz))
+    np.testing.assert_array_equal(
+        np.asarray(tan), np.stack([np.asarray(tx), np.full((4, 5), 2.0), np.asarray(tz)], -1))
+    w = jnp.asarray(rng.normal(size=(4, 5, 3)))
+    gx, gy, gz = jax.grad(lambda *v: jnp.sum(stack3(*v) * w), argnums=(0, 1, 2))(x, y, z)
+    np.testing.assert_allclose(np.asarray(gx), np.asarray(w[..., 0]), rtol=1e-6)
+    np.testing.assert_allclose(float(gy), float(np.sum(np.asarray(w[..., 1], np.float64))),
+                               rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(gz), np.asarray(w[..., 2]), rtol=1e-6)
+    gb = jax.vmap(jax.grad(lambda v: jnp.sum(stack3(v, y, z) * w)))(jnp.stack([x, -x]))
+    np.testing.assert_allclose(np.asarray(gb), np.stack([np.asarray(w[..., 0])] * 2), rtol=1e-6)
+
+
+def test_stack3_derivative_is_a_concatenate_and_its_transpose_slices():
+    # The value is the one-hot sum (no concatenate, which XLA:CPU would fuse into a
+    # per-element branch over the shading); its reverse-mode derivative takes the three
+    # channels of the cotangent by slicing, with no reduction over the length-3 axis
+    # (the one-hot sum's own transpose: three reductions, ~30x slower on XLA:CPU).
+    from diffphong._safe import stack3
+
+    x = jnp.ones((4, 5))
+    value = _primitive_counts(jax.make_jaxpr(stack3)(x, x, x).jaxpr)
+    assert value["concatenate"] == 0 and value["mul"] == 3
+    _, vjp = jax.vjp(stack3, x, x, x)
+    backward = _primitive_counts(jax.make_jaxpr(vjp)(jnp.ones((4, 5, 3))).jaxpr)
+    assert backward["reduce_sum"] == 0 and backward["cond"] == 1
+    assert backward["unstack"] == 1 or backward["slice"] == 3  # (JAX's transpose of stack)

@@ -178,8 +178,8 @@ def _render_md(rs: dict, plots: dict) -> list[str]:
            "numpy renderer of the same equations over JAX's time. *v&g*: value and "
            "gradient of `mean(render)` with respect to every float value of the scene (a "
            "fitting loss such as `sum((render - target)^2)`, timed by "
-           "`python -m benchmarks.render_bench`, costs more: its per-pixel cotangent is "
-           "not one constant).", ""]
+           "`python -m benchmarks.render_bench`, has a cotangent that differs from pixel "
+           "to pixel instead of one constant).", ""]
     rows = [[f"{r['size']}^2", _g(r["shadows"]), r["numpy_ms"], r["fwd_ms"], r["fwd_mpix_s"],
              r["fwd_over_numpy"], r.get("vg_ms", "-"), r.get("vg_mpix_s", "-"),
              r.get("vg_over_fwd", "-"), f"{r['max_abs_diff_vs_numpy']:.1e}"]

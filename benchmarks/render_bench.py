@@ -11,8 +11,8 @@ compiles the JAX programs), with ``block_until_ready``.
 Two value-and-grads are timed, both with respect to every float value of the scene:
 ``mean(render)`` (the ``v&g`` columns) and a fitting loss, ``sum((render - target)^2)``
 against the image of a perturbed scene (``l2``). The first has one constant cotangent per
-pixel, which XLA folds into the backward pass; the second is what a fit differentiates,
-and costs more.
+pixel, which XLA folds into the backward pass; the second, what a fit differentiates, a
+cotangent that differs from pixel to pixel.
 
     python -m benchmarks.render_bench [--sizes 128,512,1024] [--repeats N] [--by-group]
 

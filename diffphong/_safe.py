@@ -196,9 +196,9 @@ def _always(x):
 
 
 def _stored_linear(primal, ts):
-    """Tangents ``ts`` unchanged, stored (a conditional, as :func:`materialise`), with the
-    predicate taken from ``primal``, so that the map stays linear in ``ts`` and reverse
-    mode transposes it into the same conditional on the cotangents."""
+    """``ts`` unchanged, stored: a conditional (see :func:`materialise`) whose predicate is
+    taken from ``primal``. Used on tangents, the map stays linear in them, and reverse mode
+    transposes it into the same conditional on the cotangents."""
     return jax.lax.cond(_always(primal), lambda t: t,
                         lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), ts)
 
@@ -220,8 +220,7 @@ def materialise(xs):
     Jacobian, one JVP per free parameter) each would get its own copy, and the primal
     values downstream would no longer be shared between them.
     """
-    return jax.lax.cond(_always(jax.tree_util.tree_leaves(xs)[0]), lambda t: t,
-                        lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), xs)
+    return _stored_linear(jax.tree_util.tree_leaves(xs)[0], xs)
 
 
 @materialise.defjvp

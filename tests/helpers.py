@@ -1,8 +1,12 @@
-"""Shared test helpers: scene builders, a central finite-difference gradient, tree compare."""
+"""Shared test helpers: scene builders, a central finite-difference gradient, tree compare,
+primitive counts of a jaxpr."""
 
 from __future__ import annotations
 
+import collections
+
 import jax
+import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 
@@ -72,3 +76,17 @@ def lights_from_rows(kinds, rows):
         exponent=[float(r.get("exponent", 0.0)) for r in rows],
         smooth=[float(r.get("smooth", 0.0)) for r in rows],
     )
+
+
+def primitive_counts(jaxpr, counts=None) -> collections.Counter:
+    """How often each primitive occurs in ``jaxpr``, nested programs included."""
+    counts = collections.Counter() if counts is None else counts
+    for e in jaxpr.eqns:
+        counts[e.primitive.name] += 1
+        for param in e.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else [param]:
+                if isinstance(sub, jex.core.ClosedJaxpr):
+                    primitive_counts(sub.jaxpr, counts)
+                elif isinstance(sub, jex.core.Jaxpr):
+                    primitive_counts(sub, counts)
+    return counts

@@ -609,16 +609,7 @@ def test_no_scene_value_enters_the_blocks_loop_as_a_block_sized_constant(example
 
 def _conds(jaxpr) -> int:
     """The number of ``cond`` operations in ``jaxpr``, nested programs included."""
-    n = 0
-    for e in jaxpr.eqns:
-        n += e.primitive.name == "cond"
-        for param in e.params.values():
-            for sub in param if isinstance(param, (tuple, list)) else [param]:
-                if isinstance(sub, jex.core.ClosedJaxpr):
-                    n += _conds(sub.jaxpr)
-                elif isinstance(sub, jex.core.Jaxpr):
-                    n += _conds(sub)
-    return n
+    return helpers.primitive_counts(jaxpr)["cond"]
 
 
 def test_shadow_masks_are_stored_in_derivatives_of_render_only():

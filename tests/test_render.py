@@ -778,24 +778,6 @@ def test_materialise_is_the_identity(dtype, first):
                                   np.asarray(batch))
 
 
-def _primitive_counts(jaxpr, counts=None):
-    """How often each primitive occurs in ``jaxpr``, nested programs included."""
-    import collections
-
-    import jax.extend as jex
-
-    counts = collections.Counter() if counts is None else counts
-    for e in jaxpr.eqns:
-        counts[e.primitive.name] += 1
-        for param in e.params.values():
-            for sub in param if isinstance(param, (tuple, list)) else [param]:
-                if isinstance(sub, jex.core.ClosedJaxpr):
-                    _primitive_counts(sub.jaxpr, counts)
-                elif isinstance(sub, jex.core.Jaxpr):
-                    _primitive_counts(sub, counts)
-    return counts
-
-
 @pytest.mark.parametrize("first", [0.0, -0.0, -2.5])
 def test_stack3_values_and_derivatives(first):
     # stack3 is np.stack along a new last axis (a scalar component broadcast), in value,
@@ -831,9 +813,9 @@ def test_stack3_derivative_is_a_concatenate_and_its_transpose_slices():
     from diffphong._safe import stack3
 
     x = jnp.ones((4, 5))
-    value = _primitive_counts(jax.make_jaxpr(stack3)(x, x, x).jaxpr)
+    value = helpers.primitive_counts(jax.make_jaxpr(stack3)(x, x, x).jaxpr)
     assert value["concatenate"] == 0 and value["mul"] == 3
     _, vjp = jax.vjp(stack3, x, x, x)
-    backward = _primitive_counts(jax.make_jaxpr(vjp)(jnp.ones((4, 5, 3))).jaxpr)
+    backward = helpers.primitive_counts(jax.make_jaxpr(vjp)(jnp.ones((4, 5, 3))).jaxpr)
     assert backward["reduce_sum"] == 0 and backward["cond"] == 1
     assert backward["unstack"] == 1 or backward["slice"] == 3  # (JAX's transpose of stack)

@@ -64,6 +64,7 @@ from typing import Any
 import tomli_w
 
 from diffphong._scene import LIGHT_KINDS, SHADING_MODELS
+from diffphong._scene_io import _parallel
 
 from ._errors import ConfigError
 from ._noise import SensorModel
@@ -240,6 +241,10 @@ class CameraConfig:
         _set(self, "target_jitter", _vec3(w, "target_jitter", self.target_jitter, 0.0, True))
         if self.eye == self.target:
             raise _fail(w, "target", self.target, "must differ from camera.eye")
+        forward = tuple(t - e for t, e in zip(self.target, self.eye))
+        if _parallel(forward, self.up):
+            raise _fail(w, "up", self.up, "must be non-zero and not parallel to "
+                        "camera.target - camera.eye")
 
 
 @dataclasses.dataclass(frozen=True)

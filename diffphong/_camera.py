@@ -6,14 +6,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._safe import TINY, V3, cross, dot, safe_normalize
+from ._safe import TINY, V3, cross, dot, safe_normalize, unit_direction
 from ._scene import Camera
 
 
 def camera_frame(camera: Camera):
     """``(f, r, u)``: forward, right and up unit vectors (as :class:`V3`) of the camera."""
-    f = safe_normalize(V3.of(camera.target) - V3.of(camera.eye))
-    r = safe_normalize(cross(f, V3.of(camera.up)))
+    f = unit_direction(V3.of(camera.target) - V3.of(camera.eye))
+    r = safe_normalize(cross(f, unit_direction(V3.of(camera.up))))
     u = cross(r, f)
     return f, r, u
 

@@ -212,7 +212,7 @@ def _public(h: Hit) -> Hit:
 def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
     """The nearest surface along each ray ``(..., 3)``, with its exact, viewer-facing normal."""
     o, d = _split(origin, direction)
-    return _public(nearest_hit(o, d, spheres, planes))
+    return _public(nearest_hit(o, d, spheres, planes.rescaled()))
 
 
 def _sphere_blocks(o: V3, d: V3, t_max, center, radius):

@@ -47,6 +47,7 @@ def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = F
     """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``
     (``unit``: the directions are unit vectors, as primary rays are; ``given``: see
     :func:`nearest_hit`; ``stored``: see :func:`nearest_hit` and :func:`shade_v3`)."""
+    scene = _rescaled(scene)
     hit = nearest_hit(o, d, scene.spheres, scene.planes, unit, stored, given)
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
@@ -56,6 +57,12 @@ def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = F
     if scene.options.clamp:
         colour = colour.map(lambda c: jnp.clip(c, 0.0, 1.0))
     return colour, hit
+
+
+def _rescaled(scene: Scene) -> Scene:
+    """The scene with its planes' equations rescaled (:meth:`Planes.rescaled`), as every
+    intersection and shading step reads them."""
+    return eqx.tree_at(lambda s: s.planes, scene, scene.planes.rescaled())
 
 
 def radiance(scene: Scene, origin, direction):
@@ -177,7 +184,7 @@ def primary_hits(scene: Scene):
         return None
     d = primary_rays(scene.camera, scene.options.samples)
     return materialise(nearest_distance(V3.of(scene.camera.eye), d, scene.spheres,
-                                        scene.planes, unit=True))
+                                        scene.planes.rescaled(), unit=True))
 
 
 def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
@@ -216,7 +223,8 @@ def _render(scene: Scene, aux: bool, stored: bool = True):
         depth, normal, oid, mask = c.t[k], c.normal[k], c.object_id[k], c.hit[k]
     else:
         centre = primary_rays(scene.camera, 1)
-        c = _public(nearest_hit(V3.of(scene.camera.eye), centre, scene.spheres, scene.planes))
+        c = _public(nearest_hit(V3.of(scene.camera.eye), centre, scene.spheres,
+                                scene.planes.rescaled()))
         depth, normal, oid, mask = c.t[0], c.normal[0], c.object_id[0], c.hit[0]
     return RenderOutput(image=image, depth=depth, normal=normal, object_id=oid, hit=mask)
 

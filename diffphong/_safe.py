@@ -128,6 +128,19 @@ def safe_normalize(v: V3) -> V3:
     return v * safe_inv_norm(v)
 
 
+def unit_direction(v: V3) -> V3:
+    """``v / |v|`` for a direction given in a scene (a light's, the camera's ``target - eye``
+    and ``up``), of any length the float type holds; the zero vector maps to zero.
+
+    ``v`` is divided by its largest ``|component|`` first: :func:`safe_normalize` alone
+    squares it, which under- or overflows for lengths far from 1 (float32: below ~1e-12
+    it counted as zero, above ~1e19 as infinite). The derivative is exact, as the result
+    does not change along ``v`` itself.
+    """
+    m = jnp.maximum(jnp.maximum(jnp.abs(v.x), jnp.abs(v.y)), jnp.abs(v.z))
+    return safe_normalize(v * (1.0 / jnp.where(m > 0, m, 1.0)))
+
+
 def safe_pow(base, exponent, threshold=1e-10):
     """``base ** exponent`` for ``base > threshold``, else 0 (and 1 where exponent == 0).
 

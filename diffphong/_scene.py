@@ -41,8 +41,17 @@ def _whole(name: str, v, least: int, what: str) -> int:
     return int(v)
 
 
+#: The largest image side and sample count: pixel and sample coordinates are computed in
+#: the working float type, exact in float32 up to 2^24.
+MAX_SIZE = 1 << 24
+
+
 def _size(name: str, v) -> int:
-    return _whole(name, v, 1, "an integer >= 1")
+    n = _whole(name, v, 1, "an integer >= 1")
+    if n > MAX_SIZE:
+        raise ValueError(f"{name} = {v!r}: must be at most {MAX_SIZE} (2^24: pixel "
+                         "coordinates are exact in float32 up to there)")
+    return n
 
 
 def _indices(name: str, material) -> tuple[int, ...]:
@@ -136,6 +145,21 @@ class Planes(eqx.Module):
 
     def __len__(self) -> int:
         return len(self.material)
+
+    def rescaled(self) -> Planes:
+        """The same planes, each equation divided by its largest ``|a|, |b|, |c|``.
+
+        What the renderer intersects and shades: an equation and any multiple of it are
+        one plane, but ``(a, b, c)``'s squared length, which the renderer's normalisation
+        and its thresholds see, would under- or overflow for coefficients far from 1
+        (float32: ``1e-15`` or ``1e20`` rendered the plane black or not at all). The
+        derivative is exact: the render does not change along the equation's own
+        direction, so the scale's derivative drops out of the chain rule.
+        """
+        e = self.equation
+        s = jnp.maximum(jnp.maximum(jnp.abs(e[:, 0]), jnp.abs(e[:, 1])), jnp.abs(e[:, 2]))
+        return eqx.tree_at(lambda p: p.equation, self,
+                           e / jnp.where(s > 0, s, 1.0)[:, None])
 
 
 class Lights(eqx.Module):

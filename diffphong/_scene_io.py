@@ -62,17 +62,19 @@ import math
 import numbers
 import os
 import re
-import secrets
 import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
+from ._files import write_atomic
 from ._scene import (
     LIGHT_KINDS,
+    MAX_SIZE,
     SHADING_MODELS,
     Camera,
     Lights,
@@ -153,11 +155,48 @@ LIGHT_REQUIRED: dict[str, tuple[str, ...]] = {
 }
 _ALL_LIGHT_KEYS = tuple(dict.fromkeys(k for keys in LIGHT_KEYS.values() for k in keys))
 
-#: Two vectors whose cross product is below this fraction of the product of their lengths
-#: (the sine of the angle between them) count as parallel.
-PARALLEL_TOLERANCE = 1e-12
+#: Two vectors whose cross product is below this many machine epsilons of the working
+#: float type (:func:`_working`) times the product of their lengths (the sine of the angle
+#: between them: float32 7.6e-6, float64 1.4e-14) count as parallel: closer, the
+#: renderer's cross product (the camera's right vector, a plane's normal) is rounding
+#: noise.
+PARALLEL_EPS = 64
+
+
+def _working() -> np.dtype:
+    """The float type scenes render in: float32, or float64 with ``jax_enable_x64``.
+
+    Values are read as Python floats (float64) and checked against this type too: a value
+    beyond its range would become inf in the render, and a direction (a plane's normal, a
+    light's direction, the camera's ``target - eye`` and ``up``) must keep a component of
+    at least its smallest normal number once rounded to it (float32: 1.2e-38), or it is
+    the zero vector there. (The renderer normalises directions of any other length.)
+    """
+    return np.dtype(jnp.result_type(float))
+
+
+def _rounded(a) -> tuple[float, ...]:
+    """``a`` rounded to the working float type (:func:`_working`)."""
+    with np.errstate(over="ignore"):
+        return tuple(float(x) for x in np.asarray(a, dtype=_working()))
+
+
+def _in_range(f: float) -> bool:
+    return math.isfinite(_rounded([f])[0])
+
+
+def _range_note() -> str:
+    w = _working()
+    return f"within {w.name}'s range (|x| <= {float(np.finfo(w).max):.4g})"
+
+
+def _smallest() -> float:
+    return float(np.finfo(_working()).tiny)
 
 _DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
+
+_TOO_LARGE = (f"must be at most {MAX_SIZE} (2^24: pixel coordinates are exact in float32 up "
+              "to there)")
 _DEFAULT_CUTOFF = 90.0
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -233,6 +272,8 @@ def _p_number(v) -> float:
     f = float(v)
     if not math.isfinite(f):
         raise _Bad("must be a finite number")
+    if not _in_range(f):
+        raise _Bad(f"must lie {_range_note()}")
     return f
 
 
@@ -280,6 +321,8 @@ def _p_vec(n: int) -> Callable[[Any], tuple[float, ...]]:
             f = float(x)
             if not math.isfinite(f):
                 raise _Bad(f"{what}, all finite")
+            if not _in_range(f):
+                raise _Bad(f"{what}, all {_range_note()}")
             out.append(f)
         return tuple(out)
 
@@ -304,6 +347,25 @@ def _p_rgb(v) -> tuple[float, float, float]:
         return _p_vec3(v)
     except _Bad as e:
         raise _Bad(f"{e.args[0]} (RGB)") from None
+
+
+def _largest_coordinate() -> float:
+    """The largest magnitude of a position or a radius: squared distances between two
+    such points must stay finite in the working float type (float32: 4.6e18)."""
+    return math.sqrt(float(np.finfo(_working()).max)) / 4
+
+
+def _coordinates(parse):
+    """``parse`` (of a number, a point or points) checked against
+    :func:`_largest_coordinate`."""
+    def check(v):
+        out = parse(v)
+        flat = np.ravel(out)
+        if np.abs(flat).max(initial=0.0) > _largest_coordinate():
+            raise _Bad(f"must lie within +-{_largest_coordinate():.3g} (squared distances "
+                       f"overflow {_working().name} beyond)")
+        return out
+    return check
 
 
 def _p_points3(v) -> tuple[tuple[float, ...], ...]:
@@ -358,12 +420,25 @@ def _norm(a):
     return math.sqrt(_dot(a, a))
 
 
+def _too_short(a) -> bool:
+    """True if ``a``, rounded to the working float type, has no component of normal size
+    (see :func:`_working`): a zero direction there."""
+    return max(abs(x) for x in _rounded(a)) < _smallest()
+
+
+def _short_note() -> str:
+    return (f"zero in {_working().name} (no component of at least {_smallest():.3g} in "
+            "magnitude)")
+
+
 def _parallel(a, b) -> bool:
-    """True if ``a`` or ``b`` is zero or they are (anti)parallel."""
-    na, nb = _norm(a), _norm(b)
-    if na == 0.0 or nb == 0.0:
+    """True if ``a`` or ``b`` is zero (or too short to normalise) or they are
+    (anti)parallel."""
+    if _too_short(a) or _too_short(b):
         return True
-    return _norm(_cross(a, b)) <= PARALLEL_TOLERANCE * na * nb
+    na, nb = _norm(a), _norm(b)
+    tolerance = PARALLEL_EPS * float(np.finfo(_working()).eps)
+    return _norm(_cross(a, b)) <= tolerance * na * nb
 
 
 # --------------------------------------------------------------------------------------
@@ -472,14 +547,17 @@ class _Reader:
         if c is None:
             raise self.error(t, f"missing (required keys: {', '.join(CAMERA_KEYS)})")
         self.check_keys(t, c, CAMERA_KEYS, CAMERA_KEYS)
-        eye = self.get(t, c, "eye", _p_vec3)
-        target = self.get(t, c, "target", _p_vec3)
+        eye = self.get(t, c, "eye", _coordinates(_p_vec3))
+        target = self.get(t, c, "target", _coordinates(_p_vec3))
         up = self.get(t, c, "up", _p_vec3)
         fov_y = self.get(t, c, "fov_y", _p_number)
         width = self.get(t, c, "width", _p_int)
         height = self.get(t, c, "height", _p_int)
         self.check(t, c, "target", target != eye, f"must differ from eye = {_fmt(eye)}")
-        forward = _sub(target, eye)
+        forward = _sub(_rounded(target), _rounded(eye))
+        self.check(t, c, "target", not _too_short(forward),
+                   f"is too close to eye = {_fmt(eye)}: target - eye = {_fmt(forward)} is "
+                   f"{_short_note()}")
         self.check(
             t,
             c,
@@ -488,8 +566,9 @@ class _Reader:
             f"must be non-zero and not parallel to target - eye = {_fmt(forward)}",
         )
         self.check(t, c, "fov_y", 0.0 < fov_y < 180.0, "must be in (0, 180)")
-        self.check(t, c, "width", width >= 1, "must be a positive integer")
-        self.check(t, c, "height", height >= 1, "must be a positive integer")
+        for key, n in (("width", width), ("height", height)):
+            self.check(t, c, key, n >= 1, "must be a positive integer")
+            self.check(t, c, key, n <= MAX_SIZE, _TOO_LARGE)
         return Camera(eye, target, up, fov_y, width, height)
 
     def render(self, data) -> RenderOptions:
@@ -510,6 +589,7 @@ class _Reader:
         samples = self.get(t, r, "samples", _p_int, 1)
         if "samples" in r:
             self.check(t, r, "samples", samples >= 1, "must be an integer >= 1")
+            self.check(t, r, "samples", samples <= MAX_SIZE, _TOO_LARGE)
         background = self.get(t, r, "background", _p_rgb, _ZERO3)
         global_ambient = self.get(t, r, "global_ambient", _p_rgb, _ZERO3)
         for key, rgb in (("background", background), ("global_ambient", global_ambient)):
@@ -578,8 +658,8 @@ class _Reader:
         for i, s in enumerate(self.array_of_tables(data, "spheres")):
             t = f"[[spheres]] #{i}"
             self.check_keys(t, s, SPHERE_KEYS, SPHERE_KEYS)
-            centers.append(self.get(t, s, "center", _p_vec3))
-            radius = self.get(t, s, "radius", _p_number)
+            centers.append(self.get(t, s, "center", _coordinates(_p_vec3)))
+            radius = self.get(t, s, "radius", _coordinates(_p_number))
             self.check(t, s, "radius", radius > 0.0, "must be > 0")
             radii.append(radius)
             mats.append(self.material_ref(t, s, names))
@@ -613,12 +693,12 @@ class _Reader:
             raise self.error(t, f"{one_of} (got {', '.join(forms)})")
         if forms == ["equation"]:
             eq = self.get(t, p, "equation", _p_vec4)
-            self.check(
-                t, p, "equation", any(x != 0.0 for x in eq[:3]), "(a, b, c) must not be all zero"
-            )
+            self.check(t, p, "equation", any(x != 0.0 for x in eq[:3]),
+                       "(a, b, c) must not be all zero")
+            self.check(t, p, "equation", not _too_short(eq[:3]), f"(a, b, c) is {_short_note()}")
             return eq
         if forms == ["points"]:
-            p0, p1, p2 = self.get(t, p, "points", _p_points3)
+            p0, p1, p2 = self.get(t, p, "points", _coordinates(_p_points3))
             e1, e2 = _sub(p1, p0), _sub(p2, p0)
             self.check(
                 t,
@@ -628,10 +708,14 @@ class _Reader:
                 "the three points are collinear (they span no plane)",
             )
             n = _cross(e1, e2)
+            self.check(t, p, "points", not _too_short(n),
+                       f"the three points are too close together: cross(p1 - p0, p2 - p0) = "
+                       f"{_fmt(n)} is {_short_note()}")
         else:
-            point = self.get(t, p, "point", _p_vec3)
+            point = self.get(t, p, "point", _coordinates(_p_vec3))
             n = self.get(t, p, "normal", _p_vec3)
             self.check(t, p, "normal", any(x != 0.0 for x in n), "must not be zero")
+            self.check(t, p, "normal", not _too_short(n), f"is {_short_note()}")
             p0 = point
         return (n[0], n[1], n[2], -_dot(n, p0))
 
@@ -681,10 +765,11 @@ class _Reader:
                 if key in d:
                     self.nonneg(t, d, key, rgb)
                 cols[key].append(rgb)
-            cols["position"].append(self.get(t, d, "position", _p_vec3, _ZERO3))
+            cols["position"].append(self.get(t, d, "position", _coordinates(_p_vec3), _ZERO3))
             direction = self.get(t, d, "direction", _p_vec3, _ZERO3)
             if "direction" in d:
                 self.check(t, d, "direction", any(x != 0.0 for x in direction), "must not be zero")
+                self.check(t, d, "direction", not _too_short(direction), f"is {_short_note()}")
             cols["direction"].append(direction)
             att = self.get(t, d, "attenuation", _p_vec3, _DEFAULT_ATTENUATION)
             if "attenuation" in d:
@@ -891,30 +976,10 @@ def dumps_scene(scene: Scene) -> str:
 def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False) -> None:
     """Write the scene to ``path`` as TOML (see :func:`dumps_scene`).
 
-    An existing file is refused (``FileExistsError``) unless ``overwrite`` is true. The
-    file is written atomically: to a temporary file in the same directory, then renamed
-    over ``path``, so a reader never sees a partial file and a failure leaves none behind.
+    An existing file is refused (``FileExistsError``) unless ``overwrite`` is true, and so
+    are a directory and a missing parent directory (see
+    :func:`diffphong._files.check_output`). The file is written atomically: to a temporary
+    file in the same directory, then renamed over ``path``, so a reader never sees a
+    partial file and a failure leaves none behind.
     """
-    target = os.fspath(path)
-    if not overwrite and os.path.lexists(target):
-        raise FileExistsError(
-            f"{target} already exists; pass overwrite=True (--force on the command line) "
-            "to replace it"
-        )
-    text = dumps_scene(scene)
-    directory = os.path.dirname(target) or "."
-    tmp = os.path.join(directory, f".{os.path.basename(target)}.{secrets.token_hex(6)}.tmp")
-    # os.open with mode 0o666 lets the umask set the permissions, as a plain open() would.
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_atomic(path, dumps_scene(scene).encode("utf-8"), overwrite)

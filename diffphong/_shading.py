@@ -12,7 +12,17 @@ import jax
 import jax.numpy as jnp
 
 from ._geometry import T_EPSILON, Hit, occluded_v3
-from ._safe import V3, dot, materialise, safe_div, safe_inv_norm, safe_normalize, safe_pow, where3
+from ._safe import (
+    V3,
+    dot,
+    materialise,
+    safe_div,
+    safe_inv_norm,
+    safe_normalize,
+    safe_pow,
+    unit_direction,
+    where3,
+)
 from ._scene import Scene
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
@@ -41,7 +51,7 @@ def spot_factor(l: V3, axis, cutoff_deg, exponent, smooth_deg):
     ``smooth > 0`` the edge fades by a smoothstep in cosine from ``cos(cutoff)`` (0) to
     ``cos(cutoff - smooth)`` (1), as in GLSL spotlights, so that gradients reach the cone.
     """
-    s = safe_normalize(V3.of(axis))
+    s = unit_direction(V3.of(axis))
     cos_t = -dot(l, s)
     cos_cut = jnp.cos(jnp.deg2rad(cutoff_deg))
     cos_in = jnp.cos(jnp.deg2rad(cutoff_deg - smooth_deg))
@@ -128,7 +138,7 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
             out = out + ambient_term
             continue
         if kind == "directional":
-            l = -safe_normalize(V3.of(L.direction[i]))
+            l = -unit_direction(V3.of(L.direction[i]))
             spot, den = 1.0, None
             dist = jnp.inf
         else:

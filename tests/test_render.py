@@ -635,6 +635,53 @@ def test_float32_matches_float64(example_scene):
 # ----------------------------------------------------------------------------- robustness
 
 
+def _spot_scene():
+    """The SPEC scene with a spot light added (smooth edge), shadows on, 24 x 20."""
+    s = helpers.example_scene(width=24, height=20, shadows=True)
+    lights = helpers.lights_from_rows(("point", "directional", "spot"), [
+        dict(position=[3, 4, 3], ambient=0.1, diffuse=20, specular=20),
+        dict(direction=[-1, -1, -0.5], diffuse=[0.3, 0.3, 0.4], specular=0.2),
+        dict(position=[-2, 3, 2], direction=[0.5, -0.8, -0.4], diffuse=8, specular=8,
+             cutoff=35.0, exponent=4.0, smooth=10.0)])
+    return eqx.tree_at(lambda t: t.lights, s, lights)
+
+
+# Each leaf is a direction or an equation, which the renderer normalises: any multiple
+# (> 0) of it is the same scene. The factors square to values float32 cannot hold.
+RESCALED = [(lambda s: s.planes.equation, (1e-15, 1e20)),
+            (lambda s: s.lights.direction, (1e-14, 1e25)),
+            (lambda s: s.camera.up, (1e-20, 1e30))]
+
+
+def test_directions_and_plane_equations_of_any_length_render_the_same():
+    base = _spot_scene().astype(jnp.float32)
+    ref = np.asarray(dp.render(base))
+    assert ref.mean() > 0.05 and (dp.render_aux(base).object_id == 1).any()  # lit plane
+    for where, factors in RESCALED:
+        for factor in factors:
+            scaled = eqx.tree_at(where, base, where(base) * factor)
+            np.testing.assert_allclose(np.asarray(dp.render(scaled)), ref, atol=2e-6,
+                                       err_msg=f"factor {factor}")
+
+
+def test_gradients_at_rescaled_directions_scale_inversely():
+    """f(x) = f(k x) for a direction x, so grad f(k x) = grad f(x) / k (float64; k = 1e13
+    and 1e-13 put |x|^2 outside the renderer's absolute thresholds, 1e-24 to 1e24)."""
+    base = _spot_scene()
+    target = dp.render(base.replace_options(shadows=True)) * 0.9
+
+    for where, _ in RESCALED:
+        def loss(x, where=where):
+            return jnp.sum((dp.render(eqx.tree_at(where, base, x)) - target) ** 2)
+
+        grad = jax.grad(loss)
+        g = np.asarray(grad(where(base)))
+        assert np.abs(g).max() > 1e-3
+        for k in (1e-13, 1e13):
+            np.testing.assert_allclose(np.asarray(grad(where(base) * k)) * k, g,
+                                       rtol=1e-7, atol=1e-9 * np.abs(g).max())
+
+
 HYP_W = HYP_H = 9  # odd: the centre ray hits (0, 0, 0) on the plane z = 0 exactly
 HYP_EYE = np.array([0.0, 0.0, 5.0])
 

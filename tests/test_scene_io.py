@@ -451,17 +451,20 @@ def test_written_form():
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 unit = st.floats(0.0, 1.0)
 positive = st.floats(min_value=1e-300, max_value=1e300)
+# positions and radii: squared distances must stay finite (the loader's limit in float64,
+# this test's precision, is sqrt(max) / 4 = 3.35e153)
+coordinate = st.floats(-1e153, 1e153)
 
 
 @settings(max_examples=30, deadline=None)
 @given(
-    eye=st.tuples(finite, finite, finite),
+    eye=st.tuples(coordinate, coordinate, coordinate),
     ka=st.tuples(unit, unit, unit),
     alpha=positive,
-    center=st.tuples(finite, finite, finite),
-    radius=positive,
+    center=st.tuples(coordinate, coordinate, coordinate),
+    radius=st.floats(min_value=1e-300, max_value=1e153),
     eq=st.tuples(st.floats(0.5, 2.0), finite, finite, finite),
-    position=st.tuples(finite, finite, finite),
+    position=st.tuples(coordinate, coordinate, coordinate),
     att=st.tuples(positive, unit, unit),
     cutoff=st.floats(1e-6, 90.0),
 )
@@ -509,6 +512,18 @@ def test_save_refuses_to_overwrite(tmp_path):
     save_scene(loads_scene(EXAMPLE), path, overwrite=True)
     assert_leaves_identical(load_scene(str(path)), loads_scene(EXAMPLE))
     assert os.listdir(tmp_path) == ["scene.toml"]
+
+
+def test_save_into_a_directory_or_a_missing_one_is_a_clear_error(tmp_path):
+    (tmp_path / "d.toml").mkdir()
+    with pytest.raises(IsADirectoryError, match=re.escape(f"{tmp_path / 'd.toml'}: is a "
+                                                          "directory")):
+        save_scene(loads_scene(EXAMPLE), tmp_path / "d.toml", overwrite=True)
+    missing = tmp_path / "nodir" / "s.toml"
+    with pytest.raises(FileNotFoundError, match=re.escape(
+            f"{missing}: directory {tmp_path / 'nodir'} does not exist")):
+        save_scene(loads_scene(EXAMPLE), missing)
+    assert os.listdir(tmp_path) == ["d.toml"]
 
 
 def test_save_failure_leaves_no_temp_file(tmp_path, monkeypatch):
@@ -794,6 +809,71 @@ def test_error_camera_up_parallel():
         EXAMPLE.replace("up = [0, 1, 0]", "up = [0, -2, -10]"),
         "[camera] up = [0, -2, -10]: must be non-zero and not parallel to target - eye",
     )
+
+
+def test_values_are_checked_against_the_working_float_type():
+    """This process computes in float64 (conftest): its limits are float64's; the float32
+    ones are checked in a float32 process below."""
+    limit = math.sqrt(np.finfo(np.float64).max) / 4  # squared distances stay finite
+    fails(EXAMPLE.replace("radius = 1.0", "radius = 1e200"),
+          f"[[spheres]] #0 radius = 1e+200: must lie within +-{limit:.3g} (squared "
+          "distances overflow float64 beyond)")
+    fails(EXAMPLE.replace("direction = [-1, -1, -0.5]", "direction = [0, -1e-320, 0]"),
+          "direction = [0, -1e-320, 0]: is zero in float64")
+    # A sine of 2e-16 between up and target - eye is rounding noise in float64 ...
+    fails(EXAMPLE.replace("up = [0, 1, 0]", "up = [1e-15, -1, -5]"), "not parallel")
+    # ... 2e-13 is not, and neither are float32-sized differences (3.8e-7, rejected in a
+    # float32 process), nor a radius of 1e39 or lengths of 1e-30 and 1e-40.
+    for old, new in (("up = [0, 1, 0]", "up = [1e-12, -1, -5]"),
+                     ("up = [0, 1, 0]", "up = [0, -1, -5.00001]"),
+                     ("radius = 1.0", "radius = 1e39"),
+                     ("direction = [-1, -1, -0.5]", "direction = [0, -1e-40, 0]"),
+                     ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-30, 0, 0.5]")):
+        loads_scene(EXAMPLE.replace(old, new))
+
+
+FLOAT32_CHECKS = """
+import sys
+from diffphong import loads_scene
+from diffphong._scene_io import SceneError
+text = sys.stdin.read()
+for old, new in [("radius = 1.0", "radius = 1e39"),
+                 ("position = [3, 4, 3]", "position = [3e19, 4, 3]"),
+                 ("up = [0, 1, 0]", "up = [0, -1, -5.00001]"),
+                 ("eye = [0, 1.5, 5]", "eye = [0, 0.5, 1e-46]"),
+                 ("direction = [-1, -1, -0.5]", "direction = [0, -1e-40, 0]"),
+                 ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-46, 0, 0.5]"),
+                 ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-30, 0, 0.5]")]:
+    try:
+        loads_scene(text.replace(old, new))
+        print("accepted")
+    except SceneError as e:
+        print(e)
+"""
+
+
+def test_float32_limits_in_a_float32_process():
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    proc = subprocess.run([sys.executable, "-c", FLOAT32_CHECKS], input=EXAMPLE, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    f32 = np.finfo(np.float32)
+    assert lines[0].endswith(f"radius = 1e+39: must lie within float32's range (|x| <= "
+                             f"{float(f32.max):.4g})")
+    assert lines[1].endswith(f"position = [3e+19, 4, 3]: must lie within "
+                             f"+-{math.sqrt(float(f32.max)) / 4:.3g} (squared distances "
+                             f"overflow float32 beyond)")
+    assert "up = [0, -1, -5.00001]: must be non-zero and not parallel" in lines[2]
+    # 1e-46 is below float32's smallest subnormal: eye == target there
+    assert "[camera] target = [0, 0.5, 0]: is too close to eye" in lines[3]
+    assert f"zero in float32 (no component of at least {float(f32.tiny):.3g}" in lines[3]
+    assert "direction = [0, -1e-40, 0]: is zero in float32" in lines[4]  # subnormal
+    assert "equation = [0, 1e-46, 0, 0.5]: (a, b, c) is zero in float32" in lines[5]
+    assert lines[6] == "accepted"  # the plane y = -5e29, normalised by the renderer
 
 
 def test_error_camera_fov_and_size():

@@ -90,6 +90,8 @@ def leaves_equal(a, b) -> bool:
         ),
         ('[[lights]]\nkind = "point"', "lights[0].intensity: missing"),
         ("[spheres\n", "not valid TOML"),
+        ("[camera]\nup = [0, 0, 0]", "camera.up = [0, 0, 0]: must be non-zero and not parallel"),
+        ("[camera]\nup = [0, 2, 10]", "camera.up = [0, 2, 10]: must be non-zero and not parallel"),
     ],
 )
 def test_bad_configuration_is_named(text, message):
@@ -621,6 +623,17 @@ def test_refuses_to_overwrite_without_force(tmp_path):
         generate(other, n=3)
     generate(other, n=3, force=True)
     assert (other / "notes.txt").read_text() == "keep me"
+
+    foreign = tmp_path / "f"
+    foreign.mkdir()
+    (foreign / "manifest.json").write_text("not json")
+    with pytest.raises(ds.DatasetExistsError,
+                       match="holds a manifest.json that is not a diffphong dataset's"):
+        generate(foreign, n=3)
+    (tmp_path / "file").write_text("mine")
+    with pytest.raises(ds.DatasetExistsError, match="exists and is not a directory"):
+        generate(tmp_path / "file", n=3, force=True)
+    assert (tmp_path / "file").read_text() == "mine"
 
 
 def test_cli_run(tmp_path, capsys):

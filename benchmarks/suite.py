@@ -249,8 +249,11 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     if unknown:
         raise ValueError(f"unknown section(s) {unknown}: choose from {', '.join(SECTIONS)}")
     path = os.path.join(out_dir, "results.json")
-    if os.path.exists(path) and not force:
-        raise FileExistsError(f"{path} exists; pass --force to overwrite it")
+    outputs = [path, os.path.join(out_dir, "report.md")] + [
+        os.path.join(out_dir, name) for name in _report.PLOTS.values()]
+    existing = [p for p in outputs if os.path.exists(p)]
+    if existing and not force:
+        raise FileExistsError(f"{', '.join(existing)} exist(s); pass --force to overwrite")
     os.makedirs(out_dir, exist_ok=True)
 
     start = time.perf_counter()
@@ -316,7 +319,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="bench_out", metavar="DIR",
                         help="output directory (default bench_out)")
     parser.add_argument("--force", action="store_true",
-                        help="overwrite an existing DIR/results.json")
+                        help="overwrite the outputs of an earlier run in DIR")
     parser.add_argument("--sections", metavar="NAMES", type=_section_list,
                         help=f"comma-separated subset of {','.join(SECTIONS)} (default all)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random problems")

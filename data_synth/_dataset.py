@@ -45,6 +45,7 @@ import OpenImageIO as oiio
 from tqdm.auto import tqdm
 
 import diffphong
+from diffphong._files import write_atomic
 from diffphong._image_io import save_image
 from diffphong._scene_io import dumps_scene
 
@@ -79,16 +80,9 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 def atomic_write(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, then ``os.replace`` it."""
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` atomically, replacing it (the dataset's own files: the
+    refusal to overwrite a dataset is made once for the directory)."""
+    write_atomic(path, data, overwrite=True)
 
 
 def write_exr(path: str | os.PathLike, image, metadata: dict[str, str]) -> None:
@@ -209,14 +203,18 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
     """Make ``out`` ready; returns whether an earlier run of the same dataset is resumed."""
     hint = "pass --force (force=True) to overwrite it, or choose another directory"
     if out.exists() and not out.is_dir():
-        raise DatasetError(f"{out}: exists and is not a directory")
+        raise DatasetExistsError(f"{out}: exists and is not a directory; choose a directory")
     out.mkdir(parents=True, exist_ok=True)
     entries = [e for e in out.iterdir() if not is_temp_file(e.name)]
     header_path = out / PROGRESS_DIR / HEADER
     resume = False
     if (out / MANIFEST).exists():
         if not force:
-            raise DatasetExistsError(f"{out}: already holds a complete dataset; {hint}")
+            manifest = _read_json(out / MANIFEST)
+            ours = isinstance(manifest, dict) and manifest.get("format") == FORMAT
+            what = ("already holds a complete dataset" if ours else
+                    f"holds a {MANIFEST} that is not a diffphong dataset's")
+            raise DatasetExistsError(f"{out}: {what}; {hint}")
         _clear(out)
     elif header_path.exists():
         old = _read_json(header_path)

@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from ._scene import MAX_SIZE
+
 PROG = "diffphong"
 
 
@@ -14,13 +16,35 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
-def _check_outputs(paths, force: bool) -> None:
-    for p in paths:
-        if p is not None and os.path.exists(p) and not force:
-            raise CLIError(f"{p} exists; pass --force to overwrite it")
+def _check_outputs(outputs, force: bool) -> None:
+    """Check, before any work, every output given as ``(flag, path, extensions)``
+    (``path`` None: not asked for): a supported extension (distinct for the outputs of one
+    command, so no two can be one file) and a place
+    :func:`~diffphong._files.check_output` can write to (an existing directory; not an
+    existing file unless ``--force``)."""
+    from ._files import check_output
+
+    for flag, path, extensions in outputs:
+        if path is None:
+            continue
+        ext = os.path.splitext(path)[1].lower()
+        if ext not in extensions:
+            raise CLIError(f"{flag} {path}: unsupported extension {ext or '(none)'!r} "
+                           f"(supported: {', '.join(sorted(extensions))})")
+        check_output(path, force)
 
 
-def _positive_int(name):
+def _seed(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed {text!r}: must be an integer") from None
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"--seed {text!r}: must be in [0, 2**32)")
+    return v
+
+
+def _positive_int(name, most: int | None = None):
     def parse(text):
         try:
             v = int(text)
@@ -28,6 +52,8 @@ def _positive_int(name):
             raise argparse.ArgumentTypeError(f"{name} {text!r}: must be an integer") from None
         if v < 1:
             raise argparse.ArgumentTypeError(f"{name} {text!r}: must be >= 1")
+        if most is not None and v > most:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be at most {most}")
         return v
 
     return parse
@@ -39,8 +65,8 @@ def _positive_float(name):
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} {text!r}: must be a number") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be > 0")
+        if not 0 < v < float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be finite and > 0")
         return v
 
     return parse
@@ -49,11 +75,12 @@ def _positive_float(name):
 # ---------------------------------------------------------------------------- render
 def _add_render(sub):
     p = sub.add_parser("render", help="render a scene file to an image",
-                       description="Render SCENE.toml to OUT (.exr: linear float; .png, "
-                       ".jpg, .tif: sRGB-encoded).")
+                       description="Render SCENE.toml to OUT (.exr, .pfm, .hdr: linear "
+                       "float; .png, .tif, .tiff: sRGB-encoded, 8- or 16-bit; .jpg, .jpeg: "
+                       "sRGB-encoded, 8-bit).")
     p.add_argument("scene", metavar="SCENE.toml")
     p.add_argument("-o", "--output", required=True, metavar="OUT")
-    p.add_argument("--samples", type=_positive_int("--samples"),
+    p.add_argument("--samples", type=_positive_int("--samples", MAX_SIZE),
                    help="s x s supersampling (overrides [render] samples)")
     p.add_argument("--shadows", action="store_true", help="turn hard shadows on")
     p.add_argument("--model", choices=("phong", "blinn-phong"), help="reflection model")
@@ -68,11 +95,7 @@ def _cmd_render(args) -> int:
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
-    ext = os.path.splitext(args.output)[1].lower()
-    if ext not in SUPPORTED_EXTENSIONS:
-        raise CLIError(f"-o {args.output}: unsupported extension {ext or '(none)'!r} "
-                       f"(supported: {', '.join(sorted(SUPPORTED_EXTENSIONS))})")
-    _check_outputs([args.output], args.force)
+    _check_outputs([("-o", args.output, SUPPORTED_EXTENSIONS)], args.force)
     scene = load_scene(args.scene)
     changes = {}
     if args.samples:
@@ -121,7 +144,7 @@ def _add_fit(sub):
     p.add_argument("--starts", type=_positive_int("--starts"), default=1,
                    help="number of starts (the first is the initial scene; others random "
                    "within bounds)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the random starts")
     p.add_argument("--mask", metavar="M.png", help="pixels to fit (white) and ignore (black)")
     p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"))
     p.add_argument("--sigma", type=_positive_float("--sigma"),
@@ -157,9 +180,17 @@ def _cmd_fit(args) -> int:
     if len(targets) != len(args.scenes):
         raise CLIError(f"{len(targets)} target image(s) but {len(args.scenes)} --scene "
                        f"file(s): give one --scene per target")
-    _check_outputs([args.output, args.report, args.plot], args.force)
+    _check_outputs([("-o", args.output, (".toml",)), ("--report", args.report, (".json",)),
+                    ("--plot", args.plot, _plot_extensions() if args.plot else ())],
+                   args.force)
     images = [load_image(t) for t in targets]
     scenes = [load_scene(s) for s in args.scenes]
+    for target, image, scene, path in zip(targets, images, scenes, args.scenes):
+        cam = scene.camera
+        if image.shape[:2] != (cam.height, cam.width):
+            raise CLIError(f"{target} is {image.shape[1]}x{image.shape[0]} pixels, but "
+                           f"{path} renders {cam.width}x{cam.height} ([camera] width and "
+                           f"height): give a scene of the target's size")
     for target, scene, path in zip(targets, scenes, args.scenes):
         note = _settings_mismatch(target, scene, path)
         if note:
@@ -199,6 +230,14 @@ def _cmd_fit(args) -> int:
         written.append(args.plot)
     print(f"wrote {', '.join(written)}")
     return 0 if result.success else 1
+
+
+def _plot_extensions() -> tuple[str, ...]:
+    """The file types matplotlib can write, as extensions (``.png``, ``.pdf``, ...)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    return tuple(f".{e}" for e in FigureCanvasAgg(Figure()).get_supported_filetypes())
 
 
 #: The render switches a fit cannot change (static options of the scene).
@@ -260,6 +299,10 @@ def _sensor_inputs(args, images):
             target, w = sensor.fit_inputs(image)
         except FileNotFoundError:
             raise CLIError(f"--sensor {path}: no such file") from None
+        except IsADirectoryError:
+            raise CLIError(f"--sensor {path}: is a directory") from None
+        except OSError as exc:
+            raise CLIError(f"--sensor {path}: cannot read: {exc.strerror}") from None
         except (ValueError, ConfigError) as exc:  # JSONDecodeError is a ValueError
             raise CLIError(f"--sensor {path}: {exc}") from None
         targets.append(target)
@@ -293,7 +336,7 @@ def _add_demo(sub):
     p.add_argument("--out", default="demo_out", metavar="DIR")
     p.add_argument("--size", type=_positive_int("--size"), default=96)
     p.add_argument("--sigma", type=_positive_float("--sigma"), default=0.01)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
     p.add_argument("--force", action="store_true", help="overwrite earlier demo outputs")
     p.set_defaults(func=_cmd_demo)
@@ -347,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    from jax.errors import JaxRuntimeError
+
     from fitting import FitError
 
     from ._image_io import ImageIOError
@@ -354,11 +399,17 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (CLIError, SceneError, ImageIOError, FitError, FileExistsError) as exc:
+    except (CLIError, SceneError, ImageIOError, FitError, OSError) as exc:
+        # OSError: the file checks' FileExistsError, IsADirectoryError, FileNotFoundError
+        # (which name the path), and a PermissionError or full disk while writing.
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except FileNotFoundError as exc:
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+    except JaxRuntimeError as exc:
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        first = str(exc).strip().splitlines()[0]
+        print(f"{PROG} {args.command}: error: out of memory ({first}); try a smaller "
+              "image or fewer samples", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)

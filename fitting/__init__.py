@@ -1,6 +1,7 @@
 """fitting: recover scene parameters from images, with uncertainties and diagnostics."""
 
 from ._fit import SOLVERS as SOLVERS
+from ._fit import LevenbergMarquardt as LevenbergMarquardt
 from ._fit import fit as fit
 from ._fit import fit_batch as fit_batch
 from ._fit import fit_multi as fit_multi

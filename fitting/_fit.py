@@ -946,6 +946,11 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
             raise FitError(f"sigma = {sigma}: must be > 0")
         w = w / sigma
     elif noise == "poisson":
+        negative = (y < 0) & m[..., None]
+        if negative.any():
+            raise FitError(f"target image has {int(negative.sum())} negative value(s) "
+                           f"(the lowest {float(y[negative].min()):.4g}): Poisson noise has "
+                           f"none; clip the image at 0 or use noise='gaussian'")
         w = w / np.sqrt(np.maximum(y, poisson_floor))
     if weights is not None:
         wu = np.asarray(weights, dtype=np.float64)

@@ -6,12 +6,12 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from typing import Any
 
 import numpy as np
 
 from diffphong import Scene
+from diffphong._files import write_atomic
 
 
 def _jsonable(x: Any):
@@ -119,7 +119,7 @@ class FitResult:
         """The report as JSON text; written atomically to ``path`` if given."""
         text = json.dumps(self.to_dict(), indent=2)
         if path is not None:
-            write_text_atomic(path, text + "\n", overwrite)
+            write_atomic(path, (text + "\n").encode("utf-8"), overwrite)
         return text
 
     def save_scene(self, path, overwrite: bool = False, index: int = 0) -> None:
@@ -128,18 +128,3 @@ class FitResult:
 
         save_scene(self.scenes[index], path, overwrite=overwrite)
 
-
-def write_text_atomic(path, text: str, overwrite: bool = False) -> None:
-    path = os.fspath(path)
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} exists; pass --force (overwrite=True) to replace it")
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

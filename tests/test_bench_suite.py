@@ -82,6 +82,14 @@ def test_existing_results_are_not_overwritten_without_force(tiny):
         suite.run_suite(str(out), level="tiny", sections=["throughput"], log=lambda *a: None)
 
 
+def test_outputs_of_an_earlier_run_are_not_overwritten_without_force(tmp_path):
+    (tmp_path / "report.md").write_text("my notes")  # no results.json
+    with pytest.raises(FileExistsError, match=r"report\.md exist\(s\); pass --force"):
+        suite.run_suite(str(tmp_path), level="tiny", sections=["throughput"],
+                        log=lambda *a: None)
+    assert (tmp_path / "report.md").read_text() == "my notes"
+
+
 def test_cli_options():
     parser = argparse.ArgumentParser()
     suite.add_arguments(parser)

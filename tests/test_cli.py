@@ -139,7 +139,8 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     dp.save_image(small, np.zeros((8, 8, 3), np.float32))
     assert main(["fit", str(small), "--scene", str(scene_file), "--free", "materials.red.kd",
                  "-o", str(out)]) == 2
-    assert "shape (8, 8, 3)" in capsys.readouterr().err
+    assert (f"{small} is 8x8 pixels, but {scene_file} renders 24x20"
+            in capsys.readouterr().err)
     assert main(["fit", str(target), "--scene", str(scene_file), "--scene", str(scene_file),
                  "--free", "materials.red.kd", "-o", str(out)]) == 2
     assert "1 target image(s) but 2 --scene" in capsys.readouterr().err
@@ -147,6 +148,68 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     assert main(["fit", str(target), "--scene", str(scene_file), "--free",
                  "materials.red.kd", "-o", str(out)]) == 2
     assert "--force" in capsys.readouterr().err and out.read_text() == "mine"
+
+
+def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file, capsys):
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    (tmp_path / "taken.toml").mkdir()
+    (tmp_path / "sensor.json").mkdir()
+    fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd"]
+    o = str(tmp_path / "fit.toml")
+    cases = [
+        (["-o", str(tmp_path / "fit.png")],
+         f"-o {tmp_path / 'fit.png'}: unsupported extension '.png' (supported: .toml)"),
+        (["-o", o, "--report", str(tmp_path / "r.txt")],
+         "--report " + str(tmp_path / "r.txt") + ": unsupported extension '.txt' "
+         "(supported: .json)"),
+        (["-o", o, "--plot", str(tmp_path / "p.xyz")], "unsupported extension '.xyz'"),
+        (["-o", str(tmp_path / "nodir" / "fit.toml")],
+         f"{tmp_path / 'nodir' / 'fit.toml'}: directory {tmp_path / 'nodir'} does not exist"),
+        (["-o", str(tmp_path / "taken.toml"), "--force"],
+         f"{tmp_path / 'taken.toml'}: is a directory"),
+        (["-o", o, "--report", str(tmp_path / "nodir" / "r.json")], "does not exist"),
+        (["-o", o, "--sensor", str(tmp_path / "sensor.json")],
+         f"--sensor {tmp_path / 'sensor.json'}: is a directory"),
+    ]
+    for extra, message in cases:
+        assert main(fit + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (extra, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "scene.toml", "sensor.json", "t.exr", "taken.toml"]  # nothing was written
+    for flag, value, message in (("--seed", "-1", "--seed '-1': must be in [0, 2**32)"),
+                                 ("--sigma", "inf", "--sigma 'inf': must be finite and > 0")):
+        with pytest.raises(SystemExit) as e:
+            main(fit + ["-o", o, flag, value])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_out_of_memory_is_a_one_line_error(tmp_path, scene_file, capsys, monkeypatch):
+    from jax.errors import JaxRuntimeError
+
+    import diffphong._render
+
+    def exhausted(scene):
+        raise JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 120000000000 "
+                              "bytes.\n(more lines)")
+
+    monkeypatch.setattr(diffphong._render, "render", exhausted)
+    assert main(["render", str(scene_file), "-o", str(tmp_path / "x.exr")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("diffphong render: error: out of memory (RESOURCE_EXHAUSTED: Out of "
+                   "memory allocating 120000000000 bytes.); try a smaller image or fewer "
+                   "samples")
+
+
+def test_render_size_limits(tmp_path, capsys):
+    big = tmp_path / "big.toml"
+    big.write_text(SCENE.replace("width = 24", "width = 99999999999999999999"))
+    assert main(["render", str(big), "-o", str(tmp_path / "x.png")]) == 2
+    assert ("[camera] width = 99999999999999999999: must be at most 16777216"
+            in capsys.readouterr().err)
+    with pytest.raises(ValueError, match=r"render.samples = 16777217: must be at most 16777216"):
+        dp.RenderOptions(samples=2**24 + 1)
 
 
 def test_demo_runs_in_float32_subprocess(tmp_path):

@@ -795,6 +795,18 @@ def test_integer_targets_are_an_error(scene_a, target_a):
         fitting.fit_batch(np.stack([codes.astype(np.uint16)] * 2), scene_a, KD)
 
 
+def test_negative_targets_are_an_error_under_poisson_noise(scene_a, target_a):
+    dark = np.asarray(target_a) - 0.5  # a dark frame subtracted twice, say
+    n = int((dark < 0).sum())
+    with pytest.raises(FitError, match=rf"{n} negative value\(s\) \(the lowest "
+                                       rf"{dark.min():.4g}\): Poisson noise has none"):
+        fitting.fit(dark, scene_a, KD, noise="poisson")
+    mask = np.ones(dark.shape[:2], bool)
+    mask[(dark < 0).any(axis=-1)] = False  # masked pixels do not count
+    if mask.any():
+        fitting.fit(dark, scene_a, KD, noise="poisson", mask=mask, max_steps=1)
+
+
 def test_nan_pixels_are_an_error_by_default(scene_a, target_a):
     bad = target_a.copy()
     bad[3, 5, 1] = np.nan

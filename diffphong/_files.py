@@ -1,0 +1,54 @@
+"""Writing output files: checks before any work, and atomic replacement.
+
+Every writer of the toolkit (scene files, fit reports, dataset records) goes through
+:func:`write_atomic`, and the command line calls :func:`check_output` for each output path
+before it starts rendering or fitting, so that a bad path fails in a second with a message
+that names it, not after the work and not with a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+
+def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """``path`` as a :class:`~pathlib.Path` if a file can be written there.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is false.
+        IsADirectoryError: ``path`` is a directory (even with ``overwrite``).
+        FileNotFoundError: the directory that would hold ``path`` does not exist.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory")
+    if os.path.lexists(path) and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass --force (overwrite=True) to "
+                              "replace it")
+    parent = path.parent
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{path}: directory {parent} does not exist")
+    return path
+
+
+def write_atomic(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically (a temporary file next to it, then
+    :func:`os.replace`): a reader never sees a partial file and a failure leaves none.
+
+    The checks of :func:`check_output` come first; the file gets the permissions a plain
+    ``open()`` would give (``0o666`` less the umask).
+    """
+    path = check_output(path, overwrite)
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

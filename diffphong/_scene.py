@@ -44,13 +44,13 @@ def _whole(name: str, v, least: int, what: str) -> int:
 #: The largest image side and sample count: pixel and sample coordinates are computed in
 #: the working float type, exact in float32 up to 2^24.
 MAX_SIZE = 1 << 24
+TOO_LARGE = f"must be at most {MAX_SIZE} (2^24: pixel coordinates are exact in float32 up to there)"
 
 
 def _size(name: str, v) -> int:
     n = _whole(name, v, 1, "an integer >= 1")
     if n > MAX_SIZE:
-        raise ValueError(f"{name} = {v!r}: must be at most {MAX_SIZE} (2^24: pixel "
-                         "coordinates are exact in float32 up to there)")
+        raise ValueError(f"{name} = {v!r}: {TOO_LARGE}")
     return n
 
 

@@ -76,6 +76,7 @@ from ._scene import (
     LIGHT_KINDS,
     MAX_SIZE,
     SHADING_MODELS,
+    TOO_LARGE,
     Camera,
     Lights,
     Materials,
@@ -163,6 +164,16 @@ _ALL_LIGHT_KEYS = tuple(dict.fromkeys(k for keys in LIGHT_KEYS.values() for k in
 PARALLEL_EPS = 64
 
 
+_DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
+_DEFAULT_CUTOFF = 90.0
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+# --------------------------------------------------------------------------------------
+# The working float type: the limits of what a scene may hold
+# --------------------------------------------------------------------------------------
+
+
 def _working() -> np.dtype:
     """The float type scenes render in: float32, or float64 with ``jax_enable_x64``.
 
@@ -192,13 +203,6 @@ def _range_note() -> str:
 
 def _smallest() -> float:
     return float(np.finfo(_working()).tiny)
-
-_DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
-
-_TOO_LARGE = (f"must be at most {MAX_SIZE} (2^24: pixel coordinates are exact in float32 up "
-              "to there)")
-_DEFAULT_CUTOFF = 90.0
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 # --------------------------------------------------------------------------------------
@@ -568,7 +572,7 @@ class _Reader:
         self.check(t, c, "fov_y", 0.0 < fov_y < 180.0, "must be in (0, 180)")
         for key, n in (("width", width), ("height", height)):
             self.check(t, c, key, n >= 1, "must be a positive integer")
-            self.check(t, c, key, n <= MAX_SIZE, _TOO_LARGE)
+            self.check(t, c, key, n <= MAX_SIZE, TOO_LARGE)
         return Camera(eye, target, up, fov_y, width, height)
 
     def render(self, data) -> RenderOptions:
@@ -589,7 +593,7 @@ class _Reader:
         samples = self.get(t, r, "samples", _p_int, 1)
         if "samples" in r:
             self.check(t, r, "samples", samples >= 1, "must be an integer >= 1")
-            self.check(t, r, "samples", samples <= MAX_SIZE, _TOO_LARGE)
+            self.check(t, r, "samples", samples <= MAX_SIZE, TOO_LARGE)
         background = self.get(t, r, "background", _p_rgb, _ZERO3)
         global_ambient = self.get(t, r, "global_ambient", _p_rgb, _ZERO3)
         for key, rgb in (("background", background), ("global_ambient", global_ambient)):

@@ -34,18 +34,18 @@ def _forward(bound: Bound, u):
     return u
 
 
-def _inverse(bound: Bound, x: np.ndarray) -> np.ndarray:
+def _inverse(bound: Bound, x: np.ndarray, nudge: float = NUDGE) -> np.ndarray:
     k = bound.kind
     x = np.asarray(x, dtype=np.float64)
     if k in ("unit", "box", "scaled"):
         lo = 0.0 if k == "scaled" else bound.lo
         w = bound.hi - lo
-        z = np.clip((x - lo) / w, NUDGE, 1 - NUDGE)
+        z = np.clip((x - lo) / w, nudge, 1 - nudge)
         return np.log(z) - np.log1p(-z)
     if k == "positive":
         return np.log(x)
     if k == "nonneg":
-        x = np.maximum(x, NUDGE)
+        x = np.maximum(x, nudge)
         return x + np.log(-np.expm1(-x))  # inverse softplus, stable for large x
     return x
 
@@ -61,17 +61,27 @@ def check_initial(view: ParamView, theta0: np.ndarray) -> None:
             )
 
 
+def component_bounds(view: ParamView) -> tuple[np.ndarray, np.ndarray]:
+    """The lower and upper bound of every component of the free vector (``-inf``/``inf``
+    where there is none)."""
+    lo = np.concatenate([np.full(s.size, s.bound.lo, float) for s in view.specs])
+    hi = np.concatenate([np.full(s.size, s.bound.hi, float) for s in view.specs])
+    return lo, hi
+
+
 def to_natural(view: ParamView, u):
     """Unconstrained vector -> natural values (JAX, differentiable)."""
     parts = [_forward(spec.bound, u[..., sl]) for spec, sl in view.slices()]
     return jnp.concatenate(parts, axis=-1) if parts else u
 
 
-def to_unconstrained(view: ParamView, theta: np.ndarray) -> np.ndarray:
-    """Natural values -> unconstrained vector (numpy, on the host)."""
+def to_unconstrained(view: ParamView, theta: np.ndarray, nudge: float = NUDGE) -> np.ndarray:
+    """Natural values -> unconstrained vector (numpy, on the host); values within
+    ``nudge`` of a closed bound (a fraction of a bounded range; absolute for values >= 0)
+    move that far inside it."""
     theta = np.asarray(theta, dtype=np.float64)
-    return np.concatenate([_inverse(spec.bound, theta[..., sl]) for spec, sl in view.slices()],
-                          axis=-1)
+    return np.concatenate([_inverse(spec.bound, theta[..., sl], nudge)
+                           for spec, sl in view.slices()], axis=-1)
 
 
 def random_natural(view: ParamView, theta0: np.ndarray, rng: np.random.Generator) -> np.ndarray:

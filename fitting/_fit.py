@@ -29,7 +29,13 @@ from diffphong._compile import jit
 from diffphong._render import primary_hits
 
 from ._bounds import _forward as bound_forward
-from ._bounds import check_initial, random_natural, to_natural, to_unconstrained
+from ._bounds import (
+    check_initial,
+    component_bounds,
+    random_natural,
+    to_natural,
+    to_unconstrained,
+)
 from ._params import FitError, ParamSpec, ParamView, available_params, resolve
 from ._result import FitResult
 from ._uncertainty import analyse_gram
@@ -817,8 +823,8 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     Returns ``(numbers, scenes)``. ``numbers``, with leading axis B: natural values
     ``(B, N, p)``, result codes, step counts and losses ``(B, N)``; then at the best start:
     the solver's own natural-unit ``J^T J`` ``(B, p, p)`` (LM with ``keep_jacobian``; NaN
-    for other solvers), residuals and Jacobian blocks w.r.t. the natural values (as
-    :meth:`Residual.value_and_jacobian`). ``scenes``: the B fitted scenes.
+    for other solvers), ``J^T r`` ``(B, p)``, residuals and Jacobian blocks w.r.t. the
+    natural values (as :meth:`Residual.value_and_jacobian`). ``scenes``: the B fitted scenes.
     ``gate``: a ``True`` array (numpy or JAX), passed in so that it is traced (see
     _FusedJacobian).
     """
@@ -862,7 +868,9 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
             gram = jnp.full((p, p), jnp.nan, u0_b.dtype)  # none: the host forms it
             if starts == 1:
                 losses = sum(jnp.sum(x * x) for x in r)[None]
-        return (thetas, codes, steps, losses, gram, r, blocks,
+        # J^T r at the best start, in natural units, for the host's stall test
+        _, grad = _gram_grad(residual.jacobian_rows(blocks), r, p)
+        return (thetas, codes, steps, losses, gram, grad, r, blocks,
                 residual.scenes(theta, args_[0]))
 
     if u0.shape[0] == 1:
@@ -876,6 +884,72 @@ def _solve(residual: Residual, solver, u0, args, max_steps: int, gate, batch_mod
     fitted = tuple(jax.tree_util.tree_map(lambda x, k=k: x[k], out[-1])
                    for k in range(u0.shape[0]))
     return out[:-1], fitted
+
+
+#: A solve has stalled when a Gauss-Newton step from its solution, kept within the bounds,
+#: would lower ``|r|^2`` by more than ``STALL_SIGMAS^2`` residual variances (and by more
+#: than 1 % of it, and by more than 100 times its rounding level, where a noise-free
+#: float32 fit stops): a sigmoid or exponential reparameterisation driven into saturation by
+#: an overlong first step has a vanishing derivative there, and the solver stops where the
+#: loss still falls steeply in natural units.
+STALL_SIGMAS = 5.0
+
+#: How often a stalled solve is resumed before the fit reports ``stalled``: every start
+#: from where it ended, with values within ``RESUME_NUDGE`` of a bound moved that far
+#: inside (1e-2 of a range: the sigmoid's derivative ~1e-2, not the 1e-4 of a start's
+#: nudge, from which a stalled solve stalls again).
+RESUMES = 2
+RESUME_NUDGE = 1e-2
+
+
+def stalled(view, theta, gram, grad, rss: float, n_used: int, absolute: bool,
+            floor: float = 0.0):
+    """``(decrease in residual variances, [component indices it moves most])`` if the
+    solution is not a minimum (see :data:`STALL_SIGMAS`), else ``None``; ``gram``, ``grad``:
+    ``J^T J`` and ``J^T r`` in natural units; ``absolute``: the residuals are in noise
+    sigmas (variance 1) rather than scaled by ``rss / (n - p)``; ``floor``: the rounding
+    level of ``|r|^2``, ``sum (eps w y)^2`` (see :func:`loss_floor`).
+
+    The steps tried: Gauss-Newton over the components that their gradient does not hold at
+    a bound, projected into the bounds, and the same along each component alone. A step's
+    decrease is that of the linearised residuals, ``-(2 g.d + d^T H d)``.
+    """
+    lo, hi = component_bounds(view)
+    h = np.asarray(gram, np.float64)
+    g = np.asarray(grad, np.float64)
+    theta = np.asarray(theta, np.float64)
+    p = theta.size
+    if not (np.all(np.isfinite(h)) and np.all(np.isfinite(g)) and np.isfinite(rss)):
+        return None
+    var = 1.0 if absolute else rss / max(n_used - p, 1)
+    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    at_lo = theta <= lo + 1e-6 * width
+    at_hi = theta >= hi - 1e-6 * width
+    held = (at_lo & (g > 0)) | (at_hi & (g < 0))  # moving inward would raise the loss
+    diag = np.diag(h)
+    free = ~held & (diag > 0)
+
+    def fall(d):
+        return -(2.0 * g @ d + d @ h @ d)
+
+    steps = []
+    if free.any():
+        d = np.zeros(p)
+        d[free] = -np.linalg.lstsq(h[np.ix_(free, free)], g[free], rcond=1e-10)[0]
+        steps.append(np.clip(theta + d, lo, hi) - theta)
+    for i in np.flatnonzero(free):
+        d = np.zeros(p)
+        d[i] = np.clip(theta[i] - g[i] / diag[i], lo[i], hi[i]) - theta[i]
+        steps.append(d)
+    if not steps:
+        return None
+    best = max(steps, key=fall)
+    drop = fall(best)
+    if not (drop > STALL_SIGMAS**2 * var and drop > 1e-2 * rss and drop > 100.0 * floor):
+        return None
+    share = -(g * best) - 0.5 * best * (h @ best)  # each component's part of drop / 2
+    order = [int(i) for i in np.argsort(-share) if share[i] > 0.1 * share.max()]
+    return drop / var, order[:4]
 
 
 def _unsqueezed(tree):
@@ -919,11 +993,13 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     y = np.asarray(y, dtype=np.float64)
     cam = scene.camera
     want = (cam.height, cam.width, 3)
+    if y.ndim != 3 or y.shape[2] != 3:
+        raise FitError(f"target image has shape {y.shape}: it must be an (H, W, 3) array "
+                       f"of linear RGB values")
     if y.shape != want:
         raise FitError(f"target image has shape {y.shape}, but the scene's camera renders "
                        f"{want} (height, width, 3): use a scene with [camera] width = "
-                       f"{y.shape[1] if y.ndim > 1 else '?'} and height = {y.shape[0]}, or "
-                       f"resize the target")
+                       f"{y.shape[1]} and height = {y.shape[0]}, or resize the target")
     m = _load_mask(mask, y.shape)
     # (the per-pixel test over the last axis costs ~0.7 ms at 128^2: only on bad images)
     bad = None if np.isfinite(y).all() else ~np.isfinite(y).all(axis=-1)
@@ -932,18 +1008,12 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
             raise FitError(f"target image has {int(bad.sum())} pixels with NaN or inf "
                            f"values: mask them (nan_policy='mask', --nan mask) or fix the "
                            f"image")
-        if nan_policy != "mask":
-            raise FitError(f"nan_policy = {nan_policy!r}: must be 'error' or 'mask'")
-        m = m & ~bad
+        m = m & ~bad  # nan_policy == "mask" (the options are checked by _check_options)
         y = np.where(bad[..., None], 0.0, y)
-    if noise not in NOISE_MODELS:
-        raise FitError(f"noise = {noise!r}: must be one of {', '.join(NOISE_MODELS)}")
     if space not in SPACES:
         raise FitError(f"space = {space!r}: must be one of {', '.join(SPACES)}")
     w = np.ones_like(y)
     if noise == "gaussian" and sigma is not None:
-        if not sigma > 0:
-            raise FitError(f"sigma = {sigma}: must be > 0")
         w = w / sigma
     elif noise == "poisson":
         negative = (y < 0) & m[..., None]
@@ -1017,6 +1087,11 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                        f"per target")
     if not targets:
         raise FitError("no target image given")
+    for sc in scenes:
+        for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
+            if not np.all(np.isfinite(np.asarray(leaf))):
+                raise FitError(f"the initial scene's {jax.tree_util.keystr(path)[1:]} = "
+                               f"{np.asarray(leaf).tolist()} is not finite")
     names = [n.strip() for n in (free.split(",") if isinstance(free, str) else free)]
     names = [n for n in names if n]
     if not names:
@@ -1075,7 +1150,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
 
 
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
-            solver, starts, scale_cov, rcond) -> FitResult:
+            solver, starts, absolute, rcond, stall=None) -> FitResult:
     """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
     natural values of every start, ``gram`` (J^T J) and ``rss`` at the best one (``None``:
     that start's loss)."""
@@ -1086,8 +1161,18 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     comp = view.component_names()
     bases = [s.name for s in view.specs for _ in range(s.size)]
     unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
-                       scale_by_residuals=scale_cov)
+                       scale_by_residuals=not absolute)
     name, msg = _result_message(int(codes[best]))
+    warnings = list(unc.warnings)
+    if stall:
+        drop, moved = stall
+        where = ", ".join(f"{comp[i]} = {theta[i]:.4g}" for i in moved)
+        name = "stalled"
+        msg = (f"not a minimum: a step within the bounds, mostly along {where}, would "
+               f"still lower the loss by ~{drop:.3g} residual variances (after {RESUMES} "
+               f"resumes); the values and standard errors are not a fit's: try another "
+               f"initial value or more starts")
+        warnings.insert(0, f"stalled: {msg}")
     spread = None
     if starts > 1:
         spread = {
@@ -1109,7 +1194,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         covariance=unc.covariance,
         correlation=unc.correlation,
         singular_values=unc.singular_values,
-        warnings=unc.warnings,
+        warnings=warnings,
         identifiable=unc.identifiable,
         status=name,
         message=msg,
@@ -1126,8 +1211,47 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     )
 
 
+def _number(v) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
+def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noise,
+                   poisson_floor, nan_policy, free) -> None:
+    """A :class:`FitError` naming the first option with a value the fit cannot use."""
+    def bad(name, value, what):
+        raise FitError(f"{name} = {value!r}: must be {what}")
+
+    if not (_number(starts) and float(starts).is_integer() and starts >= 1):
+        bad("starts", starts, "an integer >= 1")
+    if not (_number(seed) and float(seed).is_integer() and 0 <= seed < 2**32):
+        bad("seed", seed, "an integer in [0, 2**32)")
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        if v is not None and not (_number(v) and 0 <= v < np.inf):
+            bad(name, v, "a finite number >= 0")
+    if not (_number(rcond) and 0 < rcond < 1):
+        bad("rcond", rcond, "a number in (0, 1)")
+    if not (_number(learning_rate) and 0 < learning_rate < np.inf):
+        bad("learning_rate", learning_rate, "a finite number > 0")
+    if noise not in NOISE_MODELS:
+        bad("noise", noise, f"one of {', '.join(NOISE_MODELS)}")
+    if sigma is not None:
+        if noise != "gaussian":
+            raise FitError(f"sigma = {sigma!r} is the Gaussian noise level: it does not go "
+                           f"with noise = {noise!r}")
+        if not (_number(sigma) and 0 < sigma < np.inf):
+            bad("sigma", sigma, "a finite number > 0 (for per-pixel sigmas pass weights = "
+                "1 / sigma)")
+    if not (_number(poisson_floor) and 0 < poisson_floor < np.inf):
+        bad("poisson_floor", poisson_floor, "a finite number > 0")
+    if nan_policy not in ("error", "mask"):
+        bad("nan_policy", nan_policy, "'error' or 'mask'")
+    names = [free] if isinstance(free, str) else free
+    if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
+        bad("free", free, "parameter names: a list of strings or a comma-separated string")
+
+
 def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None, atol=None,
-         max_steps=None, learning_rate=0.05, scale_covariance=True, rcond=1e-5, boxes=None,
+         max_steps=None, learning_rate=0.05, scale_covariance=None, rcond=1e-5, boxes=None,
          mask=None, weights=None, noise="gaussian", sigma=None, saturation_aware=False,
          clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3,
          batch="auto") -> list[FitResult]:
@@ -1136,8 +1260,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                                     items=len(targets_b) * int(starts))
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
-    if int(starts) < 1:
-        raise FitError(f"starts = {starts}: must be >= 1")
+    _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
+                   learning_rate=learning_rate, sigma=sigma, noise=noise,
+                   poisson_floor=poisson_floor, nan_policy=nan_policy, free=free)
     prep = dict(mask=mask, noise=noise, sigma=sigma,
                 saturation_aware=saturation_aware, clip=clip, space=space,
                 nan_policy=nan_policy, poisson_floor=poisson_floor)
@@ -1182,26 +1307,52 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         return np.asarray(xs[0])[None] if len(xs) == 1 else np.stack([np.asarray(x) for x in xs])
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
-    t0 = time.perf_counter()
-    numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
-                                 batch_mode)
-    thetas, codes, steps, losses, grams = jax.device_get(numbers[:5])
-    elapsed = (time.perf_counter() - t0) / b
-    losses_np = np.asarray(losses, dtype=np.float64)
     rows = max(y.size // 3 for y in s0.args[1])  # residuals per channel plane
-    fetched = None  # the residuals and Jacobian blocks, fetched when needed
+    # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
+    absolute = scale_covariance is False or (scale_covariance is None and sigma is not None)
+    # |r|^2's rounding level, 2 loss_floor(args), on the host
+    floors = [sum(float(np.sum(np.square(np.finfo(y.dtype).eps * w * y)))
+                  for y, w in zip(st.args[1], st.args[2])) for st in setups]
+    t0 = time.perf_counter()
+    total_steps = 0
+    for attempt in range(RESUMES + 1):
+        numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
+                                     batch_mode)
+        thetas, codes, steps, losses, grams, grads = jax.device_get(numbers[:6])
+        total_steps = total_steps + np.asarray(steps)
+        losses_np = np.asarray(losses, dtype=np.float64)
+        fetched = None  # the residuals and Jacobian blocks, fetched when needed
+        found = []
+        for k, st in enumerate(setups):
+            gram = solver_gram(grams[k], dtype, rows)
+            if gram is None:
+                if fetched is None:
+                    fetched = jax.device_get(numbers[6:])
+                gram, rss = gram_and_rss(s0.residual, *fetched, k)
+            else:
+                rss = None  # the solver's r^T r: the loss at the best start
+            best = int(np.nanargmin(np.where(np.isfinite(losses_np[k]), losses_np[k],
+                                             np.inf)))
+            # only a solve that claims convergence (not one capped by max_steps)
+            converged = _result_message(int(codes[k][best]))[0] == "successful"
+            stall = stalled(st.view, thetas[k][best], gram, grads[k],
+                            float(losses_np[k][best]) if rss is None else rss, st.n_used,
+                            absolute, floors[k]) if converged else None
+            found.append((gram, rss, stall))
+        if all(stall is None for _, _, stall in found) or attempt == RESUMES:
+            break
+        # Resume every start from where it ended (inside the bounds, where the
+        # reparameterisation's derivative is not vanishingly small); the compiled solve
+        # is reused.
+        u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64),
+                                        RESUME_NUDGE)
+                       for k, st in enumerate(setups)]).astype(np.dtype(dtype))
+    elapsed = (time.perf_counter() - t0) / b
     out = []
-    for k, st in enumerate(setups):
-        gram = solver_gram(grams[k], dtype, rows)
-        if gram is None:
-            if fetched is None:
-                fetched = jax.device_get(numbers[5:])
-            gram, rss = gram_and_rss(s0.residual, *fetched, k)
-        else:
-            rss = None  # the solver's r^T r: the loss at the best start
+    for k, (st, (gram, rss, stall)) in enumerate(zip(setups, found)):
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
-                           steps[k], losses_np[k], gram, rss, elapsed, solver, int(starts),
-                           scale_covariance, rcond))
+                           total_steps[k], losses_np[k], gram, rss, elapsed, solver,
+                           int(starts), absolute, rcond, stall))
     return out
 
 
@@ -1236,7 +1387,12 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     ``weights`` likewise one array for every item or a list of arrays, one per item (for
     example each sample's ``data_synth`` sensor weights).
     """
+    if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:
+        raise FitError(f"targets of shape {np.shape(targets)}: fit_batch needs a batch "
+                       f"(B, H, W, 3) or a list of (H, W, 3) images (one image: fit)")
     targets = list(targets)
+    if not targets:
+        raise FitError("fit_batch was given no targets")
     scenes = list(scene) if isinstance(scene, list | tuple) else [scene] * len(targets)
     if len(scenes) != len(targets):
         raise FitError(f"{len(targets)} targets but {len(scenes)} scenes")

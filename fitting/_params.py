@@ -176,10 +176,21 @@ def resolve(scene: Scene, names: Sequence[str] | str,
     out = []
     for s in chosen:
         if s.name in boxes:
-            lo, hi = boxes[s.name]
+            box = boxes[s.name]
+            try:
+                lo, hi = (float(x) for x in box)
+            except (TypeError, ValueError):
+                raise FitError(f"box for {s.name} = {box!r}: must be a pair (lo, hi) of "
+                               f"numbers") from None
             if not lo < hi:
                 raise FitError(f"box for {s.name}: lo = {lo} must be < hi = {hi}")
-            s = dataclasses.replace(s, bound=Bound("box", float(lo), float(hi)))
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise FitError(f"box for {s.name} = ({lo}, {hi}): must be finite")
+            b = s.bound
+            if not b.lo <= lo < hi <= b.hi:
+                raise FitError(f"box for {s.name} = ({lo:g}, {hi:g}): must lie within its "
+                               f"bounds {b.describe()}")
+            s = dataclasses.replace(s, bound=Bound("box", lo, hi))
         out.append(s)
     unknown_boxes = set(boxes) - {s.name for s in out}
     if unknown_boxes:

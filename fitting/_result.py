@@ -59,7 +59,7 @@ class FitResult:
     iterations: int
     loss: float
     rms: float
-    residual_variance: float
+    residual_variance: float  # rss / (n - p): chi^2 / dof when the residuals are in sigmas
     time_s: float
     solver: str
     starts: dict | None

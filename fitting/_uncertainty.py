@@ -25,7 +25,7 @@ class Uncertainty:
     stderr: np.ndarray
     correlation: np.ndarray
     singular_values: np.ndarray
-    residual_variance: float
+    residual_variance: float  # rss / dof (chi^2 / dof with absolute weights)
     dof: int
     null_directions: list[np.ndarray]
     warnings: list[str]
@@ -72,7 +72,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
     dof = max(n_used - p, 1)
-    s2 = float(rss) / dof if scale_by_residuals else 1.0
+    variance = float(rss) / dof  # chi^2 / dof when the residuals are in noise sigmas
+    s2 = variance if scale_by_residuals else 1.0
 
     # Everything below needs only the p x p Gram matrix (in float64): its eigen-
     # decomposition gives the singular values and right singular vectors of J D^-1
@@ -113,6 +114,14 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     corr[:, unconstrained] = np.nan
 
     warnings = []
+    # With absolute weights chi^2 / dof is ~1 +- sqrt(2 / dof) when the noise model holds.
+    if not scale_by_residuals and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
+        warnings.append(
+            f"chi^2 / dof = {variance:.3g} with the given noise sigmas, far from 1: the noise "
+            f"level or the model is wrong, and the standard errors are "
+            f"{'too small' if variance > 1 else 'too large'} by "
+            f"~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x "
+            f"(leave sigma out to scale them by the residuals)")
     seen = set()
     for v in null:
         msg = _describe_direction(v, names, bases)
@@ -120,4 +129,4 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         if key not in seen:
             seen.add(key)
             warnings.append(msg)
-    return Uncertainty(cov, stderr, corr, sv, s2, dof, null, warnings)
+    return Uncertainty(cov, stderr, corr, sv, variance, dof, null, warnings)

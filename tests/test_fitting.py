@@ -10,6 +10,7 @@ scene structure (the SPEC section 6 scene at 32 x 32, ``scene_a``) and a few fre
 from __future__ import annotations
 
 import functools
+import re
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -727,16 +728,22 @@ def test_saturation_aware_fit_recovers_a_clipped_highlight(saturation_setup):
 # ----------------------------------------------------------------------------- multi-start
 
 
-def test_multi_start_escapes_a_local_minimum(scene_a):
+def test_multi_start_escapes_a_local_minimum(scene_a, monkeypatch):
     # The light's only effect is a specular highlight (no diffuse): from the wrong side
     # (x = -3 instead of +3) the highlights do not overlap, and descent pushes the light
-    # away to dim the wrong highlight instead of moving it across.
+    # away to dim the wrong highlight instead of moving it across, onto a plateau where
+    # the solve stops. There the Gauss-Newton step still points back: the stall test
+    # resumes the solve, which then finds the truth from one start too.
     truth = light0(light0(scene_a, "diffuse", [0.0] * 3), "specular", [30.0] * 3)
     truth = with_leaves(truth, **{"materials.alpha": [24.0, 8.0]})
     target = render(truth)
     start = light0(truth, "position", [-3.0, 4.0, 3.0])
+    resumed = fitting.fit(target, start, POSITION)
+    assert np.allclose(resumed.value["lights.0.position"], [3.0, 4.0, 3.0], rtol=1e-5)
+    monkeypatch.setattr(fitting._fit, "RESUMES", 0)
     single = fitting.fit(target, start, POSITION)
     assert np.linalg.norm(single.value["lights.0.position"] - [3.0, 4.0, 3.0]) > 1.0
+    assert single.status == "stalled"
     # seed 0 is typical: 10 of seeds 0..11 find the truth with 8 starts in this box.
     multi = fitting.fit(target, start, POSITION, starts=8, seed=0,
                         boxes={"lights.0.position": (-4.0, 5.0)})
@@ -862,6 +869,109 @@ def test_other_bad_options(scene_a, target_a):
         fitting.fit(target_a, scene_a, KD, sigma=-1.0)
     with pytest.raises(FitError, match="2 targets but 1 scenes"):
         fitting.fit_multi([target_a, target_a], [scene_a], KD)
+
+
+def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
+    scene_nan = with_leaves(scene_a, **{"materials.ks": jnp.asarray(scene_a.materials.ks)
+                                        .at[0, 1].set(jnp.nan)})
+    cases = [
+        (dict(starts=2.5), "starts = 2.5: must be an integer >= 1"),
+        (dict(starts="3"), "starts = '3': must be an integer >= 1"),
+        (dict(seed=-1), "seed = -1: must be an integer in [0, 2**32)"),
+        (dict(rcond=2.0), "rcond = 2.0: must be a number in (0, 1)"),
+        (dict(rtol=float("nan")), "rtol = nan: must be a finite number >= 0"),
+        (dict(learning_rate=-0.1), "learning_rate = -0.1: must be a finite number > 0"),
+        (dict(sigma=float("inf")), "sigma = inf: must be a finite number > 0"),
+        (dict(sigma=np.full((H, W), 0.01)), "for per-pixel sigmas pass weights = 1 / sigma"),
+        (dict(sigma=0.01, noise="poisson"), "it does not go with noise = 'poisson'"),
+        (dict(noise="poisson", poisson_floor=0.0), "poisson_floor = 0.0: must be a finite"),
+        (dict(nan_policy="drop"), "nan_policy = 'drop': must be 'error' or 'mask'"),
+        (dict(boxes={"materials.red.kd": (0, 1, 2)}), "must be a pair (lo, hi) of numbers"),
+        (dict(boxes={"materials.red.kd": (-5, 5)}), "(-5, 5): must lie within its bounds [0, 1]"),
+    ]
+    for options, message in cases:
+        with pytest.raises(FitError, match=re.escape(message)):
+            fitting.fit(target_a, scene_a, KD, **options)
+    with pytest.raises(FitError, match=re.escape("free = None: must be parameter names")):
+        fitting.fit(target_a, scene_a, None)
+    with pytest.raises(FitError, match=re.escape("shape (): it must be an (H, W, 3) array")):
+        fitting.fit(np.float32(0.5), scene_a, KD)
+    with pytest.raises(FitError, match=re.escape("the initial scene's materials.ks = ")):
+        fitting.fit(target_a, scene_nan, ["lights.0.position"])
+    with pytest.raises(FitError, match=re.escape("fit_batch was given no targets")):
+        fitting.fit_batch([], scene_a, KD)
+    with pytest.raises(FitError, match=re.escape("fit_batch needs a batch (B, H, W, 3)")):
+        fitting.fit_batch(target_a, scene_a, KD)
+
+
+def test_a_known_sigma_gives_absolute_errors_and_checks_chi2(noise_study, scene_a):
+    """With ``sigma`` the covariance is (J^T J)^-1 of residuals in sigmas: the standard
+    errors scale with sigma (by hand: 5x for sigma 5x), and chi^2 / dof far from 1 is
+    named; without it they are scaled by the residuals and do not depend on it."""
+    noisy, _, _ = noise_study
+    y, start = noisy[0], perturbed(scene_a, KD)  # only the fitted values are off
+    right = fitting.fit(y, start, KD, sigma=SIGMA)
+    wrong = fitting.fit(y, start, KD, sigma=5 * SIGMA)
+    pooled = fitting.fit(y, start, KD)
+    np.testing.assert_allclose(wrong.stderr[KD[0]], 5 * right.stderr[KD[0]], rtol=1e-3)
+    np.testing.assert_allclose(pooled.stderr[KD[0]], right.stderr[KD[0]], rtol=0.1)
+    dof = right.n_residuals - 3
+    assert abs(right.residual_variance - 1) < 5 * np.sqrt(2 / dof)
+    assert not any("chi^2" in w for w in right.warnings)
+    assert wrong.residual_variance == pytest.approx(right.residual_variance / 25, rel=1e-3)
+    factor = 1 / np.sqrt(wrong.residual_variance)  # ~5
+    assert any(w.startswith("chi^2 / dof = 0.04") and f"too large by ~{factor:.3g}x" in w
+               for w in wrong.warnings), wrong.warnings
+
+
+def test_stall_test_by_hand():
+    """ks (three [0, 1] values) at its lower bound, loss |r|^2 with J^T J = I: a
+    Gauss-Newton step within the bounds, d = min(-g, 1) per component, lowers the loss by
+    -(2 g d + d^2) per component."""
+    from fitting._fit import STALL_SIGMAS, stalled
+
+    view = fitting.ParamView(fitting.resolve(helpers.example_scene(8, 8),
+                                             ["materials.red.ks"]))
+    assert view.size == 3 and STALL_SIGMAS**2 == 25
+    theta, h = np.zeros(3), np.eye(3)
+    # -g = 3: d = 1 (the bound), 2 * 3 - 1 = 5 per component, 15 in all: < 25 variances
+    assert stalled(view, theta, h, np.full(3, -3.0), 1e3, 10**6, absolute=True) is None
+    # -g = 20: 39 per component, 117 in all (> 1 % of rss = 10)
+    drop, moved = stalled(view, theta, h, np.full(3, -20.0), 1e3, 10**6, absolute=True)
+    assert drop == pytest.approx(117.0) and sorted(moved) == [0, 1, 2]
+    # one component pulled inward, two pushed outward (held at the bound): 39
+    drop, moved = stalled(view, theta, h, np.array([20.0, -20.0, 20.0]), 1e3, 10**6,
+                          absolute=True)
+    assert drop == pytest.approx(39.0) and moved == [1]
+    assert stalled(view, theta, h, np.full(3, 20.0), 1e3, 10**6, absolute=True) is None
+    # ... and 100 times the rounding level of rss must be below the drop
+    assert stalled(view, theta, h, np.full(3, -20.0), 1e3, 10**6, absolute=True,
+                   floor=2.0) is None
+    # pooled variance rss / (n - p) = 1, but 117 is below 1 % of rss = 200
+    assert stalled(view, theta, h, np.full(3, -20.0), 2e4, 2 * 10**4 + 3,
+                   absolute=False) is None
+
+
+def test_a_fit_driven_into_saturation_resumes_and_recovers(noise_study, scene_a,
+                                                           monkeypatch):
+    """kd started at 0.99: the first LM step jumps to kd ~ 0 (sigmoid saturation, where
+    the derivative vanishes) and the solve stopped there, reporting success. It resumes
+    from inside the bounds; without resumes the fit says it stalled."""
+    noisy, _, _ = noise_study
+    y = noisy[0]
+    kd = jnp.asarray(scene_a.materials.kd)
+    start = with_leaves(scene_a, **{"materials.kd": kd.at[0].set(0.99)})
+    truth = theta_of(scene_a, KD)
+    r = fitting.fit(y, start, KD, sigma=SIGMA)
+    assert r.success and r.status == "successful"
+    assert np.all(np.abs(flat(r.value, KD) - truth) < 4 * flat(r.stderr, KD))
+    monkeypatch.setattr(fitting._fit, "RESUMES", 0)
+    stuck = fitting.fit(y, start, KD, sigma=SIGMA)
+    if np.all(np.abs(flat(stuck.value, KD) - truth) < 4 * flat(stuck.stderr, KD)):
+        pytest.skip("this draw's first step did not saturate")
+    assert not stuck.success and stuck.status == "stalled"
+    assert stuck.warnings[0].startswith("stalled: not a minimum: a step within the bounds, "
+                                        "mostly along materials.red.kd[")
 
 
 # ----------------------------------------------------------------------------- result

@@ -12,7 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._camera import primary_rays
 from ._compile import jit
 from ._geometry import _public, _split, nearest_distance, nearest_hit
-from ._safe import V3, materialise, where3
+from ._safe import V3, materialise, unit_direction, where3
 from ._scene import Scene
 from ._shading import shade_v3
 
@@ -66,9 +66,13 @@ def _rescaled(scene: Scene) -> Scene:
 
 
 def radiance(scene: Scene, origin, direction):
-    """Radiance ``(..., 3)`` and hits of arbitrary rays ``direction`` ``(..., 3)``."""
+    """Radiance ``(..., 3)`` and hits of arbitrary rays ``direction`` ``(..., 3)``.
+
+    The directions need not be unit vectors: they are normalised (so the hits' ``t`` is
+    the distance along the ray), as the shading's view vector ``v = -d`` must be one.
+    """
     o, d = _split(origin, direction)
-    colour, h = radiance_v3(scene, o, d)
+    colour, h = radiance_v3(scene, o, unit_direction(d), unit=True)
     shape = jnp.shape(direction)[:-1]
     return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 

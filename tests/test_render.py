@@ -664,6 +664,24 @@ def test_directions_and_plane_equations_of_any_length_render_the_same():
                                        err_msg=f"factor {factor}")
 
 
+def test_radiance_of_a_ray_does_not_depend_on_the_length_of_its_direction():
+    """A ray's colour is that of its direction's line: scaling the direction changes
+    nothing, so its derivative along the direction itself is 0 (before, the view vector
+    was ``-d`` unnormalised: 2x the direction gave 10x the radiance)."""
+    s = helpers.example_scene(8, 8).replace_options(clamp=False)
+    o = jnp.asarray([0.0, 1.5, 5.0])
+    d = jnp.asarray([[0.0, -0.2, -1.0], [0.05, -0.25, -1.0], [0.3, -0.3, -1.0]])
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    ref, hit = dp.radiance(s, o, d)
+    assert np.all(np.asarray(hit.hit)) and float(jnp.max(ref)) > 0.1
+    for k in (2.5, 1e-3):
+        colour, h = dp.radiance(s, o, d * k)
+        np.testing.assert_allclose(np.asarray(colour), np.asarray(ref), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(h.t), np.asarray(hit.t), rtol=1e-12)
+    _, along = jax.jvp(lambda x: dp.radiance(s, o, x)[0], (d,), (d,))
+    np.testing.assert_allclose(np.asarray(along), 0.0, atol=1e-12)
+
+
 def test_gradients_at_rescaled_directions_scale_inversely():
     """f(x) = f(k x) for a direction x, so grad f(k x) = grad f(x) / k (float64; k = 1e13
     and 1e-13 put |x|^2 outside the renderer's absolute thresholds, 1e-24 to 1e24)."""

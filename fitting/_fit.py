@@ -929,22 +929,18 @@ def stalled(view, theta, gram, grad, rss: float, n_used: int, absolute: bool,
     diag = np.diag(h)
     free = ~held & (diag > 0)
 
-    def fall(d):
-        return -(2.0 * g @ d + d @ h @ d)
-
-    steps = []
-    if free.any():
-        d = np.zeros(p)
-        d[free] = -np.linalg.lstsq(h[np.ix_(free, free)], g[free], rcond=1e-10)[0]
-        steps.append(np.clip(theta + d, lo, hi) - theta)
-    for i in np.flatnonzero(free):
-        d = np.zeros(p)
-        d[i] = np.clip(theta[i] - g[i] / diag[i], lo[i], hi[i]) - theta[i]
-        steps.append(d)
-    if not steps:
+    if not free.any():
         return None
-    best = max(steps, key=fall)
-    drop = fall(best)
+    joint = np.zeros(p)
+    joint[free] = -np.linalg.lstsq(h[np.ix_(free, free)], g[free], rcond=1e-10)[0]
+    joint = np.clip(theta + joint, lo, hi) - theta
+    best, drop = joint, -(2.0 * g @ joint + joint @ h @ joint)
+    # each component alone: d_i, with d^T H d = H_ii d_i^2
+    alone = np.where(free, np.clip(theta - g / np.where(free, diag, 1.0), lo, hi) - theta, 0.0)
+    drops = -(2.0 * g * alone + diag * alone * alone)
+    i = int(np.argmax(drops))
+    if drops[i] > drop:
+        best, drop = np.where(np.arange(p) == i, alone, 0.0), float(drops[i])
     if not (drop > STALL_SIGMAS**2 * var and drop > 1e-2 * rss and drop > 100.0 * floor):
         return None
     share = -(g * best) - 0.5 * best * (h @ best)  # each component's part of drop / 2

@@ -1207,6 +1207,55 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     )
 
 
+#: ``noise = "poisson"`` weights a value by ``1 / sqrt(model)``, the Poisson standard
+#: deviation of unit gain; a first solve takes the observed values for the model, and up
+#: to ``POISSON_PASSES`` more (from where the last ended, the compiled solve reused) take
+#: the last solve's predictions, until no weight changes by more than
+#: ``POISSON_TOLERANCE`` (relative). The fixed point is the Poisson maximum-likelihood
+#: estimate (its score equations, ``sum (y - mu) / mu dmu/dtheta = 0``); weights from the
+#: observations alone biased the fit by up to 1.8 standard errors in an audit.
+POISSON_PASSES = 3
+POISSON_TOLERANCE = 1e-3
+
+
+def _rounding_level(st) -> float:
+    """``|r|^2``'s rounding level, ``2 loss_floor(args)``, on the host."""
+    return sum(float(np.sum(np.square(np.finfo(y.dtype).eps * w * y)))
+               for y, w in zip(st.args[1], st.args[2]))
+
+
+def _poisson_base(st, floor: float) -> list[np.ndarray]:
+    """Each target's weights without their Poisson factor ``1 / sqrt(max(y, floor))``
+    (the user's weights times the mask)."""
+    return [np.asarray(w, np.float64) * np.sqrt(np.maximum(np.asarray(y, np.float64), floor))
+            for y, w in zip(st.args[1], st.args[2])]
+
+
+def _reweighted(setups, base, r, floor: float):
+    """``setups`` with Poisson weights from the predictions ``y + r / w`` of the residual
+    parts ``r`` (leading batch axis; part ``j``: channel ``j % 3`` of target ``j // 3``),
+    and the largest relative change of a weight. Values observed as 0 where the model
+    predicts at most ``floor`` (background) have no residual and no variance: they leave
+    the count of residuals (else the pooled variance comes out low, by 25 % in an audit
+    whose images were a quarter background)."""
+    out, change = [], 0.0
+    for k, st in enumerate(setups):
+        scenes, ys, ws, sats = st.args
+        new_ws, n_used = [], 0
+        for t, (y, w, b) in enumerate(zip(ys, ws, base[k])):
+            y64, w64 = np.asarray(y, np.float64), np.asarray(w, np.float64)
+            res = np.stack([np.asarray(r[3 * t + c][k], np.float64).reshape(y.shape[:2])
+                            for c in range(3)], axis=-1)
+            pred = y64 + np.divide(res, w64, out=np.zeros_like(res), where=w64 > 0)
+            nw = np.where(w64 > 0, b / np.sqrt(np.maximum(pred, floor)), 0.0)
+            n_used += int(np.sum((nw > 0) & ~((y64 == 0) & (pred <= floor))))
+            change = max(change, float(np.max(np.abs(nw - w64) / np.where(w64 > 0, w64, 1.0))))
+            new_ws.append(nw.astype(np.asarray(w).dtype))
+        out.append(dataclasses.replace(st, args=(scenes, ys, tuple(new_ws), sats),
+                                       n_used=max(n_used, 1)))
+    return out, change
+
+
 def _number(v) -> bool:
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
 
@@ -1306,42 +1355,54 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     rows = max(y.size // 3 for y in s0.args[1])  # residuals per channel plane
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
     absolute = scale_covariance is False or (scale_covariance is None and sigma is not None)
-    # |r|^2's rounding level, 2 loss_floor(args), on the host
-    floors = [sum(float(np.sum(np.square(np.finfo(y.dtype).eps * w * y)))
-                  for y, w in zip(st.args[1], st.args[2])) for st in setups]
+    floors = [_rounding_level(st) for st in setups]
     t0 = time.perf_counter()
     total_steps = 0
-    for attempt in range(RESUMES + 1):
-        numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
-                                     batch_mode)
-        thetas, codes, steps, losses, grams, grads = jax.device_get(numbers[:6])
-        total_steps = total_steps + np.asarray(steps)
-        losses_np = np.asarray(losses, dtype=np.float64)
-        fetched = None  # the residuals and Jacobian blocks, fetched when needed
-        found = []
-        for k, st in enumerate(setups):
-            gram = solver_gram(grams[k], dtype, rows)
-            if gram is None:
-                if fetched is None:
-                    fetched = jax.device_get(numbers[6:])
-                gram, rss = gram_and_rss(s0.residual, *fetched, k)
-            else:
-                rss = None  # the solver's r^T r: the loss at the best start
-            best = int(np.nanargmin(np.where(np.isfinite(losses_np[k]), losses_np[k],
-                                             np.inf)))
-            # only a solve that claims convergence (not one capped by max_steps)
-            converged = _result_message(int(codes[k][best]))[0] == "successful"
-            stall = stalled(st.view, thetas[k][best], gram, grads[k],
-                            float(losses_np[k][best]) if rss is None else rss, st.n_used,
-                            absolute, floors[k]) if converged else None
-            found.append((gram, rss, stall))
-        if all(stall is None for _, _, stall in found) or attempt == RESUMES:
+    # Poisson weights from the model, by iterative reweighting (see POISSON_PASSES)
+    reweight = noise == "poisson" and space == "linear" and not saturation_aware
+    base = [_poisson_base(st, poisson_floor) for st in setups] if reweight else None
+    for rpass in range(POISSON_PASSES + 1 if reweight else 1):
+        for attempt in range(RESUMES + 1):
+            numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
+                                         batch_mode)
+            thetas, codes, steps, losses, grams, grads = jax.device_get(numbers[:6])
+            total_steps = total_steps + np.asarray(steps)
+            losses_np = np.asarray(losses, dtype=np.float64)
+            fetched = None  # the residuals and Jacobian blocks, fetched when needed
+            found = []
+            for k, st in enumerate(setups):
+                gram = solver_gram(grams[k], dtype, rows)
+                if gram is None:
+                    if fetched is None:
+                        fetched = jax.device_get(numbers[6:])
+                    gram, rss = gram_and_rss(s0.residual, *fetched, k)
+                else:
+                    rss = None  # the solver's r^T r: the loss at the best start
+                best = int(np.nanargmin(np.where(np.isfinite(losses_np[k]), losses_np[k],
+                                                 np.inf)))
+                # only a solve that claims convergence (not one capped by max_steps)
+                converged = _result_message(int(codes[k][best]))[0] == "successful"
+                stall = stalled(st.view, thetas[k][best], gram, grads[k],
+                                float(losses_np[k][best]) if rss is None else rss, st.n_used,
+                                absolute, floors[k]) if converged else None
+                found.append((gram, rss, stall))
+            if all(stall is None for _, _, stall in found) or attempt == RESUMES:
+                break
+            # Resume every start from where it ended (inside the bounds, where the
+            # reparameterisation's derivative is not vanishingly small); the compiled solve
+            # is reused.
+            u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64),
+                                            RESUME_NUDGE)
+                           for k, st in enumerate(setups)]).astype(np.dtype(dtype))
+        if not reweight or rpass == POISSON_PASSES:
             break
-        # Resume every start from where it ended (inside the bounds, where the
-        # reparameterisation's derivative is not vanishingly small); the compiled solve
-        # is reused.
-        u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64),
-                                        RESUME_NUDGE)
+        r = jax.device_get(numbers[6]) if fetched is None else fetched[0]
+        setups, change = _reweighted(setups, base, r, poisson_floor)
+        if change < POISSON_TOLERANCE:
+            break
+        args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
+        floors = [_rounding_level(st) for st in setups]
+        u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64))
                        for k, st in enumerate(setups)]).astype(np.dtype(dtype))
     elapsed = (time.perf_counter() - t0) / b
     out = []

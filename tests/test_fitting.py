@@ -802,6 +802,46 @@ def test_integer_targets_are_an_error(scene_a, target_a):
         fitting.fit_batch(np.stack([codes.astype(np.uint16)] * 2), scene_a, KD)
 
 
+PHOTONS = 1000.0
+
+
+@pytest.fixture(scope="module")
+def poisson_draws(target_a):
+    """Shot noise of unit gain at PHOTONS photons per unit: y = Poisson(PHOTONS mu) /
+    PHOTONS, so var(y) = mu / PHOTONS; a quarter of the SPEC scene is background (0)."""
+    rng = np.random.default_rng(7)
+    clean = np.clip(np.asarray(target_a), 0.0, None)
+    return np.stack([rng.poisson(clean * PHOTONS) / PHOTONS for _ in range(12)])
+
+
+def poisson_study(draws, scene_a):
+    free = KD + POSITION
+    results = fitting.fit_batch(draws.astype(np.float32), perturbed(scene_a, free), free,
+                                noise="poisson")
+    truth = theta_of(scene_a, free)
+    z = np.stack([(flat(r.value, free) - truth) / flat(r.stderr, free) for r in results])
+    return results, z
+
+
+def test_poisson_fits_weight_by_the_model_and_count_no_background(poisson_draws, scene_a,
+                                                                  monkeypatch):
+    """With weights 1 / sqrt(mu) the residual variance is 1 / PHOTONS (by construction),
+    and each fit lies within its standard errors of the truth, without bias. Weights
+    from the observations (POISSON_PASSES = 0) miss both."""
+    assert float(np.mean(poisson_draws == 0)) > 0.2  # background
+    results, z = poisson_study(poisson_draws, scene_a)
+    assert all(r.success for r in results)
+    s2 = np.mean([r.residual_variance for r in results])
+    assert abs(s2 * PHOTONS - 1.0) < 0.1, s2 * PHOTONS
+    n = len(results)
+    assert np.all(np.abs(z.mean(axis=0)) < 3.0 / np.sqrt(n)), z.mean(axis=0)
+    monkeypatch.setattr(fitting._fit, "POISSON_PASSES", 0)
+    old, z_old = poisson_study(poisson_draws, scene_a)
+    s2_old = np.mean([r.residual_variance for r in old])
+    assert abs(s2_old * PHOTONS - 1.0) > 0.1 or np.any(np.abs(z_old.mean(axis=0))
+                                                       > 3.0 / np.sqrt(n))
+
+
 def test_negative_targets_are_an_error_under_poisson_noise(scene_a, target_a):
     dark = np.asarray(target_a) - 0.5  # a dark frame subtracted twice, say
     n = int((dark < 0).sum())

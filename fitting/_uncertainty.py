@@ -45,8 +45,8 @@ def _describe_direction(v: np.ndarray, names: list[str], bases: list[str]) -> st
                 f"(the images do not depend on it)")
     if len(involved) >= 2:
         who = " and ".join(involved)
-        return (f"{who} are identifiable only in combination (for example as a product); "
-                f"unconstrained direction: {terms}")
+        return (f"{who} are identifiable only in combination; the images stay the same "
+                f"along the direction {terms}")
     return f"only a combination of {terms} is identifiable"
 
 

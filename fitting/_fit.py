@@ -28,14 +28,15 @@ from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
 
-from ._bounds import _forward as bound_forward
 from ._bounds import (
+    NUDGE,
     check_initial,
     component_bounds,
     random_natural,
     to_natural,
     to_unconstrained,
 )
+from ._bounds import _forward as bound_forward
 from ._params import FitError, ParamSpec, ParamView, available_params, resolve
 from ._result import FitResult
 from ._uncertainty import analyse_gram
@@ -1160,6 +1161,16 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
                        scale_by_residuals=not absolute)
     name, msg = _result_message(int(codes[best]))
     warnings = list(unc.warnings)
+    lo, hi = component_bounds(view)
+    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    edge = [i for i in range(theta.size)
+            if np.isfinite(unc.stderr[i]) and (theta[i] - lo[i] <= NUDGE * width[i]
+                                               or hi[i] - theta[i] <= NUDGE * width[i])]
+    if edge:
+        warnings.append(
+            f"{', '.join(f'{comp[i]} = {theta[i]:.4g}' for i in edge)} ended at a bound: "
+            f"the uncertainty there is one-sided, which a standard error (symmetric, from "
+            f"the curvature) does not describe")
     if stall:
         drop, moved = stall
         where = ", ".join(f"{comp[i]} = {theta[i]:.4g}" for i in moved)

@@ -964,6 +964,18 @@ def test_a_known_sigma_gives_absolute_errors_and_checks_chi2(noise_study, scene_
                for w in wrong.warnings), wrong.warnings
 
 
+def test_a_value_at_its_bound_is_named(scene_a):
+    """A truth of ks = 0 (a matte sphere): the fit ends at the bound, where a symmetric
+    standard error says nothing about the one-sided uncertainty."""
+    ks = jnp.asarray(scene_a.materials.ks)
+    truth = with_leaves(scene_a, **{"materials.ks": ks.at[0].set(0.0)})
+    start = with_leaves(scene_a, **{"materials.ks": ks.at[0].set(0.3)})
+    r = fitting.fit(render(truth), start, ["materials.red.ks"])
+    assert np.all(flat(r.value, ["materials.red.ks"]) < 1e-4)
+    assert any(w.startswith("materials.red.ks[r] = ") and "ended at a bound" in w
+               for w in r.warnings), r.warnings
+
+
 def test_stall_test_by_hand():
     """ks (three [0, 1] values) at its lower bound, loss |r|^2 with J^T J = I: a
     Gauss-Newton step within the bounds, d = min(-g, 1) per component, lowers the loss by

@@ -51,6 +51,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from ._colour import srgb_decode, srgb_encode
+from ._files import check_output
 
 __all__ = [
     "FLOAT_EXTENSIONS",
@@ -293,12 +294,10 @@ def save_image(
             f"{path}: unsupported image extension {ext or '(none)'!r}; "
             f"supported: {', '.join(SUPPORTED_EXTENSIONS)}"
         )
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass --force (overwrite=True) to replace it")
-    if path.is_dir():
-        raise ImageIOError(f"{path}: is a directory")
-    if not path.parent.is_dir():
-        raise ImageIOError(f"{path}: directory {path.parent} does not exist")
+    try:
+        check_output(path, overwrite)
+    except (IsADirectoryError, FileNotFoundError) as exc:
+        raise ImageIOError(str(exc)) from None
 
     arr = _validate_image(path, image)
     attrs = _validate_metadata(path, metadata)

@@ -760,10 +760,11 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
 
 def loss_floor(args):
     """``0.5 sum (eps w y)^2``: the rounding level of the loss ``0.5 |r|^2`` for targets
-    ``y`` and weights ``w`` in ``args`` (a relative error ``eps`` on every prediction)."""
+    ``y`` and weights ``w`` in ``args`` (a relative error ``eps`` on every prediction);
+    traced arrays inside the solve, host (numpy) arrays for :func:`_assess`."""
     _, targets, weights, _ = args
-    eps = jnp.finfo(jnp.result_type(targets[0])).eps
-    return 0.5 * sum(jnp.sum(jnp.square(eps * w * y)) for y, w in zip(targets, weights))
+    eps = np.finfo(targets[0].dtype).eps
+    return 0.5 * sum(((eps * w * y) ** 2).sum() for y, w in zip(targets, weights))
 
 
 #: ``cond * eps * sqrt(n)`` up to which the solve's own float32 ``J^T J`` serves the
@@ -1229,10 +1230,37 @@ POISSON_PASSES = 3
 POISSON_TOLERANCE = 1e-3
 
 
-def _rounding_level(st) -> float:
-    """``|r|^2``'s rounding level, ``2 loss_floor(args)``, on the host."""
-    return sum(float(np.sum(np.square(np.finfo(y.dtype).eps * w * y)))
-               for y, w in zip(st.args[1], st.args[2]))
+def _assess(residual, setups, host, numbers, dtype, absolute: bool):
+    """Per batch item of a solve: ``(J^T J, r^T r or None, stall)`` at its best start
+    (``None``: the solver's own r^T r, its loss; the stall test: :func:`stalled`), and the
+    residuals and Jacobian blocks if they had to be fetched (else ``None``). ``host``: the
+    first six of ``numbers`` (see :func:`_solve`) on the host."""
+    thetas, codes, _, losses, grams, grads = host
+    rows = max(y.size // 3 for y in setups[0].args[1])  # residuals per channel plane
+    fetched, found = None, []
+    for k, st in enumerate(setups):
+        gram = solver_gram(grams[k], dtype, rows)
+        if gram is None:
+            if fetched is None:
+                fetched = jax.device_get(numbers[6:])
+            gram, rss = gram_and_rss(residual, *fetched, k)
+        else:
+            rss = None
+        loss = np.asarray(losses[k], np.float64)
+        best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
+        # only a solve that claims convergence (not one capped by max_steps)
+        converged = _result_message(int(codes[k][best]))[0] == "successful"
+        stall = stalled(st.view, thetas[k][best], gram, grads[k],
+                        float(loss[best]) if rss is None else rss, st.n_used, absolute,
+                        2.0 * float(loss_floor(st.args))) if converged else None
+        found.append((gram, rss, stall))
+    return found, fetched
+
+
+def _restart(setups, thetas, dtype, nudge: float) -> np.ndarray:
+    """Unconstrained starts ``(B, N, p)`` from the natural values every start ended at."""
+    return np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64), nudge)
+                     for k, st in enumerate(setups)]).astype(np.dtype(dtype))
 
 
 def _poisson_base(st, floor: float) -> list[np.ndarray]:
@@ -1363,10 +1391,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         return np.asarray(xs[0])[None] if len(xs) == 1 else np.stack([np.asarray(x) for x in xs])
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
-    rows = max(y.size // 3 for y in s0.args[1])  # residuals per channel plane
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
     absolute = scale_covariance is False or (scale_covariance is None and sigma is not None)
-    floors = [_rounding_level(st) for st in setups]
     t0 = time.perf_counter()
     total_steps = 0
     # Poisson weights from the model, by iterative reweighting (see POISSON_PASSES)
@@ -1376,35 +1402,14 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         for attempt in range(RESUMES + 1):
             numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
                                          batch_mode)
-            thetas, codes, steps, losses, grams, grads = jax.device_get(numbers[:6])
-            total_steps = total_steps + np.asarray(steps)
-            losses_np = np.asarray(losses, dtype=np.float64)
-            fetched = None  # the residuals and Jacobian blocks, fetched when needed
-            found = []
-            for k, st in enumerate(setups):
-                gram = solver_gram(grams[k], dtype, rows)
-                if gram is None:
-                    if fetched is None:
-                        fetched = jax.device_get(numbers[6:])
-                    gram, rss = gram_and_rss(s0.residual, *fetched, k)
-                else:
-                    rss = None  # the solver's r^T r: the loss at the best start
-                best = int(np.nanargmin(np.where(np.isfinite(losses_np[k]), losses_np[k],
-                                                 np.inf)))
-                # only a solve that claims convergence (not one capped by max_steps)
-                converged = _result_message(int(codes[k][best]))[0] == "successful"
-                stall = stalled(st.view, thetas[k][best], gram, grads[k],
-                                float(losses_np[k][best]) if rss is None else rss, st.n_used,
-                                absolute, floors[k]) if converged else None
-                found.append((gram, rss, stall))
+            host = jax.device_get(numbers[:6])
+            total_steps = total_steps + np.asarray(host[2])
+            found, fetched = _assess(s0.residual, setups, host, numbers, dtype, absolute)
             if all(stall is None for _, _, stall in found) or attempt == RESUMES:
                 break
             # Resume every start from where it ended (inside the bounds, where the
-            # reparameterisation's derivative is not vanishingly small); the compiled solve
-            # is reused.
-            u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64),
-                                            RESUME_NUDGE)
-                           for k, st in enumerate(setups)]).astype(np.dtype(dtype))
+            # reparameterisation's derivative is not vanishingly small).
+            u0 = _restart(setups, host[0], dtype, RESUME_NUDGE)
         if not reweight or rpass == POISSON_PASSES:
             break
         r = jax.device_get(numbers[6]) if fetched is None else fetched[0]
@@ -1412,15 +1417,14 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         if change < POISSON_TOLERANCE:
             break
         args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
-        floors = [_rounding_level(st) for st in setups]
-        u0 = np.stack([to_unconstrained(st.view, np.asarray(thetas[k], np.float64))
-                       for k, st in enumerate(setups)]).astype(np.dtype(dtype))
+        u0 = _restart(setups, host[0], dtype, NUDGE)
     elapsed = (time.perf_counter() - t0) / b
+    thetas, codes, _, losses = host[:4]
     out = []
     for k, (st, (gram, rss, stall)) in enumerate(zip(setups, found)):
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
-                           total_steps[k], losses_np[k], gram, rss, elapsed, solver,
-                           int(starts), absolute, rcond, stall))
+                           total_steps[k], np.asarray(losses[k], np.float64), gram, rss,
+                           elapsed, solver, int(starts), absolute, rcond, stall))
     return out
 
 

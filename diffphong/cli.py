@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -161,8 +162,39 @@ def _add_fit(sub):
     p.add_argument("--nan", default="error", choices=("error", "mask"),
                    help="what to do with NaN/inf target pixels")
     p.add_argument("--max-steps", type=_positive_int("--max-steps"))
+    p.add_argument("--profile", metavar="NAMES",
+                   help="profile-likelihood intervals of these free components or "
+                   "parameters (comma-separated; 'all': every free component), printed and "
+                   "added to the report")
+    p.add_argument("--level", type=_level, default=0.95,
+                   help="confidence level of the --profile intervals (default 0.95)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.set_defaults(func=_cmd_fit)
+
+
+def _level(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"--level {text!r}: must be a number in (0, 1)")
+    return v
+
+
+def _profile_table(profiles, level: float) -> str:
+    """The --profile intervals beside the symmetric (Wald) ones."""
+    def end(x, at_bound):
+        return "not reached" if math.isnan(x) else f"{x:.5g}" + (" (bound)" if at_bound else "")
+
+    z = math.sqrt(next(iter(profiles.values())).threshold)
+    head = f"{'component':<32}{'fitted':>12}  {f'fitted +- {z:.3g} stderr':<26}profile"
+    rows = [f"profile-likelihood intervals at {level:.3g}:", head, "-" * (len(head) + 20)]
+    for name, p in profiles.items():
+        lo, hi = p.wald
+        rows.append(f"{name:<32}{p.estimate:>12.5g}  {f'[{lo:.5g}, {hi:.5g}]':<26}"
+                    f"[{end(p.lower, p.lower_at_bound)}, {end(p.upper, p.upper_at_bound)}]")
+    return "\n".join(rows)
 
 
 def _cmd_fit(args) -> int:
@@ -203,6 +235,12 @@ def _cmd_fit(args) -> int:
     if args.sensors:
         images, opts["weights"] = _sensor_inputs(args, images)
         opts["scale_covariance"] = False
+    profiled = None
+    if args.profile:
+        from fitting._profile import check
+
+        asked = None if args.profile.strip() == "all" else args.profile.split(",")
+        profiled = check(scenes, args.free, asked, level=args.level, **opts)
     print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
           file=sys.stderr)
     if len(images) == 1:
@@ -217,6 +255,16 @@ def _cmd_fit(args) -> int:
           f"{result.time_s:.2f} s")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
+    if profiled:
+        print(f"profiling {len(profiled)} component(s) ...", file=sys.stderr)
+        many = len(images) > 1
+        profiles = fitting.profile(images if many else images[0], scenes if many else scenes[0],
+                                   args.free, profiled, result=result, level=args.level, **opts)
+        result.profiles = {k: p.to_dict() for k, p in profiles.items()}
+        print(_profile_table(profiles, args.level))
+        for p in profiles.values():
+            for w in p.warnings:
+                print(f"warning: {w}", file=sys.stderr)
     result.save_scene(args.output, overwrite=args.force)
     written = [args.output]
     if args.report:

@@ -11,6 +11,8 @@ from ._params import ParamSpec as ParamSpec
 from ._params import ParamView as ParamView
 from ._params import available_params as available_params
 from ._params import resolve as resolve
+from ._profile import Profile as Profile
+from ._profile import profile as profile
 from ._result import FitResult as FitResult
 from ._uncertainty import analyse as analyse
 from ._uncertainty import analyse_gram as analyse_gram

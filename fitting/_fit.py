@@ -37,7 +37,7 @@ from ._bounds import (
     to_unconstrained,
 )
 from ._bounds import _forward as bound_forward
-from ._params import FitError, ParamSpec, ParamView, available_params, resolve
+from ._params import FitError, ParamSpec, ParamView, available_params, resolve, split_component
 from ._result import FitResult
 from ._uncertainty import analyse_gram
 
@@ -1046,8 +1046,10 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
 
 
 def _has(available: list[str], name: str) -> bool:
-    """Whether ``name`` is one of ``available`` (parameter names) or a prefix of one."""
-    return any(a == name or a.startswith(name + ".") for a in available)
+    """Whether ``name`` is one of ``available`` (parameter names), a prefix of one, or a
+    component of one (``materials.red.kd[r]``)."""
+    base = split_component(name)[0]
+    return any(a in (name, base) or a.startswith(name + ".") for a in available)
 
 
 def _default_tols(dtype):
@@ -1079,17 +1081,10 @@ def _weights_each(weights, n: int, of: str, per: str) -> list:
     return list(weights)
 
 
-def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
-    if len(targets) != len(scenes):
-        raise FitError(f"{len(targets)} targets but {len(scenes)} scenes: give one scene "
-                       f"per target")
-    if not targets:
-        raise FitError("no target image given")
-    for sc in scenes:
-        for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
-            if not np.all(np.isfinite(np.asarray(leaf))):
-                raise FitError(f"the initial scene's {jax.tree_util.keystr(path)[1:]} = "
-                               f"{np.asarray(leaf).tolist()} is not finite")
+def free_specs(scenes, free, boxes=None):
+    """The free parameters of ``free`` over ``scenes``: ``(specs, per_scene)``, every
+    distinct one in order of first appearance, and each scene's own (a name in several
+    scenes is one shared parameter)."""
     names = [n.strip() for n in (free.split(",") if isinstance(free, str) else free)]
     names = [n for n in names if n]
     if not names:
@@ -1113,9 +1108,24 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     missing = [n for n in names if not any(_has(avail, n) for avail in available)]
     if missing:
         resolve(scenes[0], missing)  # raises with the list of valid names
-    stray = set(boxes) - {s.name for s in specs}
+    stray = set(boxes) - {n for s in specs for n in (s.name, split_component(s.name)[0])}
     if stray:
         raise FitError(f"box given for parameters that are not free: {sorted(stray)}")
+    return specs, per_scene
+
+
+def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
+    if len(targets) != len(scenes):
+        raise FitError(f"{len(targets)} targets but {len(scenes)} scenes: give one scene "
+                       f"per target")
+    if not targets:
+        raise FitError("no target image given")
+    for sc in scenes:
+        for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
+            if not np.all(np.isfinite(np.asarray(leaf))):
+                raise FitError(f"the initial scene's {jax.tree_util.keystr(path)[1:]} = "
+                               f"{np.asarray(leaf).tolist()} is not finite")
+    specs, per_scene = free_specs(scenes, free, boxes)
     view = ParamView(specs)
     offs = {s.name: (int(a), int(b)) for s, a, b in
             zip(specs, view.offsets[:-1], view.offsets[1:])}
@@ -1334,22 +1344,42 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         bad("free", free, "parameter names: a list of strings or a comma-separated string")
 
 
+#: The options that say how targets become weighted residuals (:func:`_prepare`), with
+#: their defaults; ``weights`` is one of them, given per target or per batch item.
+PREPARATION = dict(mask=None, weights=None, noise="gaussian", sigma=None,
+                   saturation_aware=False, clip=1.0, space="linear", nan_policy="error",
+                   poisson_floor=1e-3)
+
+
+def preparation(**given) -> dict:
+    """:data:`PREPARATION` with the options ``given``; a TypeError names any other."""
+    unknown = sorted(set(given) - set(PREPARATION))
+    if unknown:
+        raise TypeError(f"unexpected fit option(s): {', '.join(unknown)}")
+    return {**PREPARATION, **given}
+
+
+def absolute_weights(scale_covariance, sigma) -> bool:
+    """Whether the weighted residuals are in noise sigmas (a known ``sigma``, or
+    ``scale_covariance=False``), so that covariances are not scaled by their variance."""
+    return scale_covariance is False or (scale_covariance is None and sigma is not None)
+
+
 def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None, atol=None,
          max_steps=None, learning_rate=0.05, scale_covariance=None, rcond=1e-5, boxes=None,
-         mask=None, weights=None, noise="gaussian", sigma=None, saturation_aware=False,
-         clip=1.0, space="linear", nan_policy="error", poisson_floor=1e-3,
-         batch="auto") -> list[FitResult]:
-    """Shared driver: ``targets_b[k]`` and ``scenes_b[k]`` are the images of batch item k."""
+         batch="auto", **given) -> list[FitResult]:
+    """Shared driver: ``targets_b[k]`` and ``scenes_b[k]`` are the images of batch item k;
+    ``given``: options of :data:`PREPARATION`."""
     batch_mode = resolve_batch_mode(batch, minimiser=solver in ("bfgs", "adam"),
                                     items=len(targets_b) * int(starts))
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+    prep = preparation(**given)
+    weights = prep.pop("weights")
+    noise, sigma, poisson_floor = prep["noise"], prep["sigma"], prep["poisson_floor"]
     _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
                    learning_rate=learning_rate, sigma=sigma, noise=noise,
-                   poisson_floor=poisson_floor, nan_policy=nan_policy, free=free)
-    prep = dict(mask=mask, noise=noise, sigma=sigma,
-                saturation_aware=saturation_aware, clip=clip, space=space,
-                nan_policy=nan_policy, poisson_floor=poisson_floor)
+                   poisson_floor=poisson_floor, nan_policy=prep["nan_policy"], free=free)
     b = len(targets_b)
     # fit_batch: one weight array per item; a single item passes a list on to its targets
     item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1
@@ -1392,11 +1422,11 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
-    absolute = scale_covariance is False or (scale_covariance is None and sigma is not None)
+    absolute = absolute_weights(scale_covariance, sigma)
     t0 = time.perf_counter()
     total_steps = 0
     # Poisson weights from the model, by iterative reweighting (see POISSON_PASSES)
-    reweight = noise == "poisson" and space == "linear" and not saturation_aware
+    reweight = noise == "poisson" and prep["space"] == "linear" and not prep["saturation_aware"]
     base = [_poisson_base(st, poisson_floor) for st in setups] if reweight else None
     for rpass in range(POISSON_PASSES + 1 if reweight else 1):
         for attempt in range(RESUMES + 1):

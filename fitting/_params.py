@@ -143,10 +143,45 @@ def available_params(scene: Scene) -> list[ParamSpec]:
     return specs
 
 
+def split_component(name: str) -> tuple[str, str | None]:
+    """``("materials.red.kd", "r")`` for ``materials.red.kd[r]``; ``(name, None)`` for a
+    name without a component label."""
+    if name.endswith("]") and "[" in name:
+        base, _, label = name[:-1].rpartition("[")
+        return base, label
+    return name, None
+
+
+def component(spec: ParamSpec, label: str) -> ParamSpec:
+    """One component of a vector parameter as a parameter of its own (``kd[r]``: the
+    other components stay as the scene has them)."""
+    i = spec.labels.index(label)
+    return dataclasses.replace(spec, name=f"{spec.name}[{label}]", index=spec.index + (i,),
+                               labels=(label,))
+
+
+def _component_hits(n: str, avail: list[ParamSpec]) -> list[ParamSpec]:
+    """``[component spec]`` for a name ``param[label]`` of an available vector
+    parameter, ``[]`` when ``n`` is not of that form; a :class:`FitError` for a label the
+    parameter does not have."""
+    base, label = split_component(n)
+    whole = [s for s in avail if s.name == base] if label is not None else []
+    if not whole:
+        return []
+    spec = whole[0]
+    if spec.size == 1 or label not in spec.labels:
+        what = ("has one value: name it without a component" if spec.size == 1 else
+                f"has the components {', '.join(spec.labels)} ({base}[{spec.labels[0]}], "
+                f"...)")
+        raise FitError(f"unknown component {n!r}: {base} {what}")
+    return [component(spec, label)]
+
+
 def resolve(scene: Scene, names: Sequence[str] | str,
             boxes: dict[str, tuple[float, float]] | None = None,
             available: list[ParamSpec] | None = None) -> list[ParamSpec]:
-    """The specs named by ``names`` (exact names or prefixes), in file order, no duplicates.
+    """The specs named by ``names`` (exact names, prefixes, or one component of a vector
+    parameter such as ``materials.red.kd[r]``), in file order, no duplicates.
 
     ``boxes`` maps parameter names to an optional ``(lo, hi)`` box for unbounded values.
     ``available``: ``available_params(scene)``, if the caller has it already.
@@ -161,6 +196,7 @@ def resolve(scene: Scene, names: Sequence[str] | str,
     chosen: list[ParamSpec] = []
     for n in names:
         hits = [s for s in avail if s.name == n or s.name.startswith(n + ".")]
+        hits = hits or _component_hits(n, avail)
         if not hits:
             valid = [s.name for s in avail]
             close = difflib.get_close_matches(n, valid, n=3)
@@ -170,13 +206,22 @@ def resolve(scene: Scene, names: Sequence[str] | str,
         for h in hits:
             if h not in chosen:
                 chosen.append(h)
-    order = {s.name: i for i, s in enumerate(avail)}
+    whole = {s.name for s in chosen}
+    for s in chosen:
+        base, label = split_component(s.name)
+        if label is not None and base in whole:
+            raise FitError(f"{s.name} is a component of {base}, which is free already: "
+                           f"name one or the other")
+    order = {s.name: (i, 0) for i, s in enumerate(avail)}
+    order.update({f"{s.name}[{lab}]": (i, j) for i, s in enumerate(avail)
+                  for j, lab in enumerate(s.labels)})
     chosen.sort(key=lambda s: order[s.name])
     boxes = boxes or {}
     out = []
     for s in chosen:
-        if s.name in boxes:
-            box = boxes[s.name]
+        key = s.name if s.name in boxes else split_component(s.name)[0]  # kd[r]: kd's box
+        if key in boxes:
+            box = boxes[key]
             try:
                 lo, hi = (float(x) for x in box)
             except (TypeError, ValueError):
@@ -192,7 +237,7 @@ def resolve(scene: Scene, names: Sequence[str] | str,
                                f"bounds {b.describe()}")
             s = dataclasses.replace(s, bound=Bound("box", lo, hi))
         out.append(s)
-    unknown_boxes = set(boxes) - {s.name for s in out}
+    unknown_boxes = set(boxes) - {n for s in out for n in (s.name, split_component(s.name)[0])}
     if unknown_boxes:
         raise FitError(f"box given for parameters that are not free: {sorted(unknown_boxes)}")
     return out

@@ -65,6 +65,9 @@ class FitResult:
     starts: dict | None
     scenes: list[Scene]
     n_residuals: int
+    #: profile-likelihood intervals (``fitting.profile``'s ``Profile.to_dict()`` by
+    #: component), when they were asked for (the CLI's ``--profile``)
+    profiles: dict = dataclasses.field(default_factory=dict)
 
     @property
     def scene(self) -> Scene:
@@ -113,6 +116,7 @@ class FitResult:
             "n_residuals": self.n_residuals,
             "time_s": self.time_s,
             "starts": self.starts,
+            **({"profiles": self.profiles} if self.profiles else {}),
         })
 
     def to_json(self, path: str | os.PathLike | None = None, overwrite: bool = False) -> str:

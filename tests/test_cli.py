@@ -127,6 +127,28 @@ def test_fit_end_to_end(tmp_path, scene_file):
     assert plot.stat().st_size > 0
 
 
+def test_fit_profile_intervals_are_printed_and_reported(tmp_path, scene_file, capsys):
+    truth = dp.load_scene(scene_file)
+    clean = np.asarray(dp.render(truth))
+    noisy = clean + 0.01 * np.random.default_rng(0).standard_normal(clean.shape)
+    target = tmp_path / "target.exr"
+    dp.save_image(target, noisy.astype(np.float32))
+    report = tmp_path / "r.json"
+    rc = main(["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+               "--sigma", "0.01", "--profile", "materials.red.kd[g]", "--level", "0.9",
+               "-o", str(tmp_path / "fit.toml"), "--report", str(report)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "profile-likelihood intervals at 0.9:" in out and "fitted +- 1.64 stderr" in out
+    rep = json.loads(report.read_text())
+    p = rep["profiles"]["materials.red.kd[g]"]
+    value = rep["parameters"]["materials.red.kd"]["value"][1]
+    assert p["level"] == 0.9 and p["estimate"] == pytest.approx(value)
+    assert p["lower"] < value < p["upper"]
+    assert p["threshold"] == pytest.approx(1.6448536269514722**2)  # chi^2_1 at 0.9
+    assert [line for line in out.splitlines() if line.startswith("materials.red.kd[g]")]
+
+
 def test_fit_errors(tmp_path, scene_file, capsys):
     target = tmp_path / "t.exr"
     dp.save_image(target, np.zeros((20, 24, 3), np.float32))
@@ -171,6 +193,9 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
         (["-o", o, "--report", str(tmp_path / "nodir" / "r.json")], "does not exist"),
         (["-o", o, "--sensor", str(tmp_path / "sensor.json")],
          f"--sensor {tmp_path / 'sensor.json'}: is a directory"),
+        (["-o", o, "--profile", "materials.red.ks"],
+         "cannot profile 'materials.red.ks': not a free component of the fit"),
+        (["-o", o, "--profile", "all", "--noise", "poisson"], "noise = 'poisson' reweights"),
     ]
     for extra, message in cases:
         assert main(fit + extra) == 2, extra
@@ -179,7 +204,8 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "scene.toml", "sensor.json", "t.exr", "taken.toml"]  # nothing was written
     for flag, value, message in (("--seed", "-1", "--seed '-1': must be in [0, 2**32)"),
-                                 ("--sigma", "inf", "--sigma 'inf': must be finite and > 0")):
+                                 ("--sigma", "inf", "--sigma 'inf': must be finite and > 0"),
+                                 ("--level", "1", "--level '1': must be a number in (0, 1)")):
         with pytest.raises(SystemExit) as e:
             main(fit + ["-o", o, flag, value])
         assert e.value.code == 2 and message in capsys.readouterr().err

@@ -1,0 +1,310 @@
+"""Profile-likelihood intervals: how far a fitted value can move before the data object.
+
+For a free component ``theta_k`` the profile loss is the weighted sum of squares with
+``theta_k`` held at ``v`` and every other free value fitted again,
+``RSS_p(v) = min_{theta_-k} RSS(v, theta_-k)``. The interval at ``level`` is every ``v``
+with
+
+    (RSS_p(v) - RSS_min) / s^2 <= q ,
+
+``s^2 = 1`` and ``q`` the chi^2_1 quantile when the weights are known inverse noise sigmas
+(``sigma=`` or ``scale_covariance=False``: a likelihood-ratio interval), else ``s^2 =
+RSS_min / (n - p)`` and ``q`` the F(1, n - p) quantile (the exact interval of a linear
+model with unknown noise). For a model linear in its free values this is the Wald interval
+``theta_k +- sqrt(q) stderr``; where it is not, and at a bound (ks fitted to 0, a
+shininess at 1000), it is the one to believe: it follows the loss, not its curvature at
+one point, and it stops at the bound instead of crossing it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from diffphong import Scene
+
+from ._bounds import component_bounds
+from ._fit import PREPARATION, _setup, absolute_weights, fit, fit_multi, free_specs, preparation
+from ._params import FitError, ParamView, available_params, component, split_component
+from ._result import FitResult
+
+#: The search steps in standard errors (without a finite one: a 20th of a bounded range,
+#: else a 10th of ``|value| + 1``) and stops refining an end when a point's ``delta`` is
+#: within ``TOLERANCE`` (relative) of the threshold or its bracket within ``TOLERANCE``
+#: of a step; ``MAX_FITS``: the default limit of fits per side.
+TOLERANCE = 0.02
+MAX_FITS = 12
+
+
+@dataclasses.dataclass
+class Profile:
+    """The profile of one free component. ``values`` and ``delta`` are the evaluated
+    points, sorted: ``delta = (RSS_p(v) - RSS_min) / s^2``, to compare with
+    ``threshold``. ``lower``/``upper`` are ``nan`` where the search ran out of fits (the
+    profile stayed below the threshold: the data do not bound the value on that side);
+    ``*_at_bound`` means the interval reaches the parameter's bound."""
+
+    component: str
+    level: float
+    estimate: float
+    stderr: float
+    lower: float
+    upper: float
+    lower_at_bound: bool
+    upper_at_bound: bool
+    threshold: float
+    values: np.ndarray
+    delta: np.ndarray
+    fits: int
+    warnings: list[str]
+
+    @property
+    def wald(self) -> tuple[float, float]:
+        """The symmetric interval ``estimate +- sqrt(threshold) stderr``."""
+        half = math.sqrt(self.threshold) * self.stderr
+        return self.estimate - half, self.estimate + half
+
+    def to_dict(self) -> dict:
+        f = lambda x: float(x) if math.isfinite(x) else None  # noqa: E731
+        return {
+            "level": self.level, "estimate": f(self.estimate), "stderr": f(self.stderr),
+            "lower": f(self.lower), "upper": f(self.upper),
+            "lower_at_bound": self.lower_at_bound, "upper_at_bound": self.upper_at_bound,
+            "wald": [f(w) for w in self.wald], "threshold": self.threshold,
+            "values": [float(v) for v in self.values],
+            "delta": [float(d) for d in self.delta], "fits": self.fits,
+            "warnings": list(self.warnings),
+        }
+
+
+@eqx.filter_jit
+def _rss(residual, scenes, args):
+    return sum(jnp.sum(jnp.square(p)) for p in residual._residual_of_scenes(scenes, args))
+
+
+def _with_value(scenes: Sequence[Scene], name: str, v: float) -> list[Scene]:
+    """``scenes`` with free component ``name`` (a scalar parameter, or ``param[label]``)
+    set to ``v`` in each scene that has it."""
+    base, label = split_component(name)
+    out = []
+    for sc in scenes:
+        spec = next((s for s in available_params(sc) if s.name == base), None)
+        if spec is not None:
+            sc = (component(spec, label) if label is not None else spec).set(
+                sc, jnp.asarray([v]))
+        out.append(sc)
+    return out
+
+
+def _components(names: list[str], comp: list[str], components) -> list[str]:
+    """The free components to profile: ``components`` (component or parameter names, or
+    ``None`` for all) among a fit's parameter ``names`` and component names ``comp``."""
+    if components is None:
+        return list(comp)
+    asked = [components] if isinstance(components, str) else list(components)
+    out = []
+    for c in asked:
+        hits = [n for n in comp if n == c or split_component(n)[0] == c]
+        if not hits:
+            raise FitError(f"cannot profile {c!r}: not a free component of the fit (free: "
+                           f"{', '.join(comp)})")
+        out += [h for h in hits if h not in out]
+    return out
+
+
+def check(scenes, free, components=None, *, level=0.95, max_fits=MAX_FITS, **options):
+    """The components :func:`profile` would profile, or the :class:`FitError` it would
+    raise for its arguments, without fitting (the CLI checks before it fits)."""
+    if not (isinstance(level, float | int) and 0 < level < 1):
+        raise FitError(f"level = {level!r}: must be a number in (0, 1)")
+    if not (isinstance(max_fits, int) and max_fits >= 2):
+        raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
+    if options.get("noise") == "poisson":
+        raise FitError("noise = 'poisson' reweights the residuals from the model, so "
+                       "profile losses at different values are not comparable: profile a "
+                       "fit with fixed weights (weights = 1 / sigma per value)")
+    view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
+    return _components(view.names, view.component_names(), components)
+
+
+def profile(target, scene, free, components=None, *, result: FitResult | None = None,
+            level: float = 0.95, max_fits: int = MAX_FITS, **options) -> dict[str, Profile]:
+    """Profile-likelihood intervals of free components (module docstring).
+
+    ``target``/``scene``: as for :func:`fitting.fit`, or lists of them as for
+    :func:`fitting.fit_multi`; ``free`` and ``options``: the fit's. ``components``:
+    component names (``materials.red.kd[r]``, ``materials.red.alpha``) or parameter names
+    (all their components); ``None``: every free component. ``result``: the fit of these
+    data, if done already (else it is fitted here). Each profile point is a fit of the
+    other free values from the neighbouring point's, with the same options (one compiled
+    program per profiled component).
+    """
+    many = isinstance(target, list | tuple)
+    targets = list(target) if many else [target]
+    scenes = list(scene) if many else [scene]
+    chosen = check(scenes, free, components, level=level, max_fits=max_fits, **options)
+
+    def run(scs, fr, **more):
+        opts = {**options, **more}
+        return (fit_multi(targets, scs, fr, **opts) if many
+                else fit(targets[0], scs[0], fr, **opts))
+
+    if result is None:
+        result = run(scenes, free)
+    prep = preparation(**{k: v for k, v in options.items() if k in PREPARATION})
+    absolute = absolute_weights(options.get("scale_covariance"), prep["sigma"])
+    view = ParamView(free_specs(scenes, free, options.get("boxes"))[0])
+    if result.component_names != view.component_names():
+        raise FitError(f"result is a fit of {', '.join(result.names)}, not of the free set "
+                       f"{', '.join(view.names)}")
+    lo, hi = component_bounds(view)
+    dof = max(result.n_residuals - view.size, 1)
+    q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
+    # (a noise-free fit's variance may be 0: every step then leaves the interval)
+    scale = 1.0 if absolute else max(result.loss / dof, np.finfo(np.float64).tiny)
+    estimate = np.concatenate([np.ravel(result.value[n]) for n in result.names])
+    stderr = np.concatenate([np.ravel(result.stderr[n]) for n in result.names])
+    comp = view.component_names()
+    out = {}
+    for name in chosen:
+        k = comp.index(name)
+        base = split_component(name)[0]
+        rest = [c for c in comp if split_component(c)[0] == base and c != name]
+        rest = [n for n in result.names if n != base] + rest
+
+        def evaluate(v, start, name=name, rest=rest):
+            scs = _with_value(start, name, v)
+            if rest:
+                r = run(scs, rest, starts=1)  # from the neighbouring point's fit
+                return float(r.loss), r.scenes, r.status
+            st = _setup(targets, scs, [name], boxes=options.get("boxes"), **prep)
+            return float(_rss(st.residual, list(scs), st.args)), scs, "successful"
+
+        spec = next(sp for sp, sl in view.slices() if sl.start <= k < sl.stop)
+        closed = (spec.bound.kind in ("unit", "box", "nonneg"),
+                  spec.bound.kind in ("unit", "box", "scaled"))
+        est = float(estimate[k])
+        probe = _Probe(evaluate, result.loss, scale)
+        probe.seen[est] = (result.loss, result.scenes)
+
+        def search(name=name, est=est, se=float(stderr[k]), bounds=(float(lo[k]),
+                   float(hi[k])), closed=closed, probe=probe):
+            return _search(name, est, se, bounds, closed, probe, q, level, max_fits)
+
+        prof = search()
+        v, least = probe.least()
+        if least < result.loss - 1e-3 * q * scale:
+            # the fit stopped short of the minimum (at a bound, the reparameterisation
+            # approaches it only in the limit): again, relative to the least loss found
+            probe.reference = least
+            prof = search()
+            prof.warnings.insert(0, f"{name} = {v:.6g} fits better than the fit's {est:.6g} "
+                                    f"(by {(result.loss - least) / scale:.3g} variances): "
+                                    f"the interval is relative to that loss")
+        out[name] = prof
+    return out
+
+
+class _Probe:
+    """Profile evaluations: ``probe(v, start)`` fits at ``v`` from the scenes ``start``
+    (once per value: later calls reuse it) and returns ``(delta, fitted scenes)``, with
+    ``delta`` relative to the loss ``reference``."""
+
+    def __init__(self, evaluate, reference: float, scale: float):
+        self.evaluate, self.reference, self.scale = evaluate, reference, scale
+        self.seen: dict[float, tuple[float, list]] = {}
+        self.statuses: list[str] = []
+
+    def __call__(self, v: float, start):
+        if v not in self.seen:
+            rss, scenes, status = self.evaluate(v, start)
+            self.seen[v] = (rss, scenes)
+            self.statuses.append(status)
+        rss, scenes = self.seen[v]
+        return (rss - self.reference) / self.scale, scenes
+
+    def least(self) -> tuple[float, float]:
+        """The value with the least loss, and that loss."""
+        v = min(self.seen, key=lambda x: self.seen[x][0])
+        return v, self.seen[v][0]
+
+
+def _search(name, est, se, bounds, closed, probe, q, level, max_fits) -> Profile:
+    """Both ends of the interval: steps outward from ``est`` (each up to 4x the last,
+    aimed at the crossing of a quadratic profile) until ``delta >= q`` or the bound, then
+    :func:`_refine`; at most ``max_fits`` fits per side."""
+    lo, hi = bounds
+    width = hi - lo
+    if math.isfinite(se) and se > 0:
+        h0 = se
+    else:
+        h0 = 0.05 * width if math.isfinite(width) else 0.1 * (abs(est) + 1.0)
+    ends, at_bound = [], []
+    for side, bound, shut in ((-1.0, lo, closed[0]), (1.0, hi, closed[1])):
+        # the last value toward the bound: the bound itself when it is attainable (ks =
+        # 0), else a thousandth of the way from it (a radius of 0 does not render)
+        edge = (side * math.inf if not math.isfinite(bound)
+                else bound if shut else bound + 1e-3 * (est - bound))
+        v_in, (d_in, start) = est, probe(est, None)
+        h, end, reached, fits = h0, math.nan, False, 0
+        while fits < max_fits:
+            v = est + side * h
+            last = (v - edge) * side >= 0
+            v = edge if last else v
+            d, fitted = probe(v, start)
+            fits += 1
+            if d >= q:
+                end = _refine(v_in, d_in, v, d, q, h0, start, probe, max_fits - fits)
+                break
+            v_in, d_in, start = v, d, fitted
+            if last:
+                end, reached = bound, True
+                break
+            grow = math.sqrt(q / d) if d > 0 else 4.0
+            h = abs(v - est) * min(max(1.1 * grow, 1.5), 4.0)
+        ends.append(end)
+        at_bound.append(reached)
+    values = np.array(sorted(probe.seen))
+    delta = np.array([probe(v, None)[0] for v in values])
+    warnings = []
+    bad = [s for s in probe.statuses if s != "successful"]
+    if bad:
+        warnings.append(f"{len(bad)} of {len(probe.statuses)} profile fits ended {bad[0]!r}: "
+                        f"their losses may be above the profile's")
+    for side, e in zip(("lower", "upper"), ends):
+        if math.isnan(e):
+            warnings.append(f"the {side} end of {name}'s interval was not reached within "
+                            f"{max_fits} fits: the data hardly bound it on that side")
+    return Profile(component=name, level=float(level), estimate=est, stderr=se,
+                   lower=ends[0], upper=ends[1], lower_at_bound=at_bound[0],
+                   upper_at_bound=at_bound[1], threshold=q, values=values, delta=delta,
+                   fits=len(probe.statuses), warnings=warnings)
+
+
+def _refine(a, da, b, db, q, h0, start, probe, budget) -> float:
+    """The crossing of ``delta = q`` between ``a`` (below) and ``b`` (above): interpolation
+    on ``sqrt(delta)``, which is linear in the value for a quadratic profile; each new
+    point is fitted from ``a``'s solution."""
+    def fraction(da, db):
+        ra, rb = math.sqrt(max(da, 0.0)), math.sqrt(db)
+        return (math.sqrt(q) - ra) / (rb - ra) if rb > ra else 0.5
+
+    for _ in range(max(budget, 0)):
+        if abs(b - a) <= TOLERANCE * h0:
+            break
+        # kept off the bracket's ends, so that the bracket shrinks
+        v = a + min(max(fraction(da, db), 0.05), 0.95) * (b - a)
+        d, fitted = probe(v, start)
+        if abs(d - q) <= TOLERANCE * q:
+            return v
+        if d >= q:
+            b, db = v, d
+        else:
+            a, da, start = v, d, fitted
+    return a + fraction(da, db) * (b - a)

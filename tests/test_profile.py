@@ -1,0 +1,152 @@
+"""Profile-likelihood intervals (fitting.profile) and single components as free values.
+
+The expectations come from closed forms: with the clamp off and the shininess fixed, the
+image is linear in kd and ks, channel by channel, so ordinary least squares on basis
+images (numpy, below) gives the unconstrained estimate and its standard error, and a
+linear model's profile is the parabola ``(v - theta)^2 / se^2``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import diffphong as dp
+import fitting
+from tests import helpers
+
+SIGMA = 0.01
+KD = (0.7, 0.2, 0.2)
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile: chi^2_1(0.95) = Z95^2
+FREE = ["materials.red.kd", "materials.red.ks"]
+
+
+def with_red(scene, kd, ks):
+    m = scene.materials
+    return eqx.tree_at(lambda s: (s.materials.kd, s.materials.ks), scene,
+                       (m.kd.at[0].set(np.asarray(kd, float)),
+                        m.ks.at[0].set(np.asarray(ks, float))))
+
+
+@pytest.fixture(scope="module")
+def linear_problem():
+    """A noisy target of a sphere with ks = 0 (seed 0: the least-squares ks of the red
+    channel is negative, outside the bound), and per channel the least-squares (kd, ks)
+    and their covariance from basis images."""
+    scene = helpers.example_scene(32, 32).replace_options(clamp=False)
+    r0 = np.asarray(dp.render(with_red(scene, [0] * 3, [0] * 3)))
+    rd = np.asarray(dp.render(with_red(scene, [1] * 3, [0] * 3))) - r0
+    rs = np.asarray(dp.render(with_red(scene, [0] * 3, [1] * 3))) - r0
+    clean = np.asarray(dp.render(with_red(scene, KD, [0] * 3)))
+    y = clean + SIGMA * np.random.default_rng(0).standard_normal(clean.shape)
+    ols = []
+    for c in range(3):
+        x = np.stack([rd[..., c].ravel(), rs[..., c].ravel()], axis=1) / SIGMA
+        b = (y[..., c] - r0[..., c]).ravel() / SIGMA
+        theta = np.linalg.solve(x.T @ x, x.T @ b)
+        ols.append((theta, np.sqrt(np.diag(np.linalg.inv(x.T @ x)))))
+    start = with_red(scene, [0.5] * 3, [0.3] * 3)
+    result = fitting.fit(y, start, FREE, sigma=SIGMA)
+    return y, start, result, ols
+
+
+def test_the_least_squares_ks_of_red_is_outside_its_bound(linear_problem):
+    _, _, result, ols = linear_problem
+    assert ols[0][0][1] < -0.5 * ols[0][1][1]  # the setting the next test needs
+    assert result.value["materials.red.ks"][0] < 1e-3
+    assert any("ended at a bound" in w for w in result.warnings)
+
+
+def test_profile_intervals_of_a_linear_model(linear_problem):
+    y, start, result, ols = linear_problem
+    prof = fitting.profile(y, start, FREE, ["materials.red.kd[b]", "materials.red.ks[r]"],
+                           result=result, sigma=SIGMA)
+    q = Z95**2
+    # inside the bounds (the blue ks fitted with kd[b] held anywhere in its interval stays
+    # positive: 0.003-0.012): the profile is the parabola, the interval the Wald one
+    p = prof["materials.red.kd[b]"]
+    (kd_b, _), (se_b, _) = ols[2]
+    assert p.threshold == pytest.approx(q, rel=1e-12)
+    assert p.lower == pytest.approx(kd_b - Z95 * se_b, abs=0.02 * se_b)
+    assert p.upper == pytest.approx(kd_b + Z95 * se_b, abs=0.02 * se_b)
+    assert not (p.lower_at_bound or p.upper_at_bound)
+    assert np.allclose(p.delta, (p.values - kd_b) ** 2 / se_b**2, atol=1e-3)
+    # ks of red: its least-squares value theta < 0, so the constrained minimum is at 0,
+    # where the loss is theta^2 / se^2 above the parabola's; the interval is [0, u] with
+    # (u - theta)^2 = theta^2 + q se^2
+    p = prof["materials.red.ks[r]"]
+    (_, theta), (_, se) = ols[0]
+    assert p.lower == 0.0 and p.lower_at_bound
+    assert p.upper == pytest.approx(theta + np.sqrt(theta**2 + q * se**2), abs=0.02 * se)
+    assert not p.upper_at_bound
+    wald_lo, _ = p.wald
+    assert wald_lo < 0  # what the symmetric interval says instead
+    report = p.to_dict()
+    assert report["lower"] == 0.0 and report["lower_at_bound"] is True
+
+
+def test_profile_of_a_single_free_value_follows_the_loss(linear_problem):
+    """With nothing else free, each profile point is the loss itself: checked against the
+    weighted sum of squares of the render, in numpy."""
+    _, start, _, _ = linear_problem
+    truth = with_red(start, KD, [0.5] * 3)  # alpha = 32
+    clean = np.asarray(dp.render(truth))
+    y = clean + SIGMA * np.random.default_rng(1).standard_normal(clean.shape)
+    m = truth.materials
+    scene = eqx.tree_at(lambda t: t.materials.alpha, truth, m.alpha.at[0].set(20.0))
+    free = ["materials.red.alpha"]
+    result = fitting.fit(y, scene, free, sigma=SIGMA)
+    p = fitting.profile(y, scene, free, result=result, sigma=SIGMA)["materials.red.alpha"]
+
+    def loss(alpha):
+        m = scene.materials
+        s = eqx.tree_at(lambda t: t.materials.alpha, scene, m.alpha.at[0].set(alpha))
+        return float(np.sum(((np.asarray(dp.render(s)) - y) / SIGMA) ** 2))
+
+    least = min(result.loss, min(loss(v) for v in p.values))
+    for v, d in zip(p.values, p.delta):
+        assert d == pytest.approx(loss(v) - least, abs=1e-6 * least)
+    assert not (p.lower_at_bound or p.upper_at_bound)
+    assert loss(p.lower) - least == pytest.approx(p.threshold, rel=0.03)
+    assert loss(p.upper) - least == pytest.approx(p.threshold, rel=0.03)
+    assert p.lower < result.value["materials.red.alpha"][0] < p.upper
+
+
+def test_single_components_are_free_values_of_their_own(linear_problem):
+    y, start, result, _ = linear_problem
+    names = ["materials.red.kd[r]", "materials.red.kd[g]", "materials.red.kd[b]",
+             "materials.red.ks"]
+    split = fitting.fit(y, start, names, sigma=SIGMA)
+    assert split.component_names == result.component_names
+    for n, comp in zip(("materials.red.kd", "materials.red.ks"), ((0, 3), (3, 6))):
+        whole = np.concatenate([np.ravel(split.value[x]) for x in split.names])[slice(*comp)]
+        assert np.allclose(whole, result.value[n], atol=1e-8)
+    one = fitting.fit(y, start, ["materials.red.kd[g]"], sigma=SIGMA)
+    kd = np.asarray(one.scene.materials.kd[0])
+    assert kd[0] == kd[2] == 0.5  # the other components stay where the scene had them
+    assert kd[1] != 0.5
+
+
+@pytest.mark.parametrize("names, message", [
+    (["materials.red.kd[q]"], "unknown component 'materials.red.kd[q]': materials.red.kd "
+                              "has the components r, g, b"),
+    (["materials.red.alpha[x]"], "materials.red.alpha has one value"),
+    (["materials.red.kd", "materials.red.kd[r]"], "materials.red.kd[r] is a component of "
+                                                  "materials.red.kd, which is free already"),
+])
+def test_bad_component_names_are_named(names, message):
+    scene = helpers.example_scene(8, 8)
+    with pytest.raises(fitting.FitError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        fitting.resolve(scene, names)
+
+
+def test_profile_options_are_checked(linear_problem):
+    y, start, result, _ = linear_problem
+    for kwargs, message in (({"level": 1.5}, "level = 1.5: must be a number in"),
+                            ({"max_fits": 1}, "max_fits = 1: must be an integer >= 2"),
+                            ({"noise": "poisson"}, "noise = 'poisson' reweights")):
+        with pytest.raises(fitting.FitError, match=message):
+            fitting.profile(y, start, FREE, result=result, **kwargs)
+    with pytest.raises(fitting.FitError, match="cannot profile 'lights.0.position'"):
+        fitting.profile(y, start, FREE, ["lights.0.position"], result=result)

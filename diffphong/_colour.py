@@ -116,8 +116,9 @@ def srgb_encode(linear) -> np.ndarray:
     """
     arr, out_dtype = _as_float64(linear, "srgb_encode")
     with domain_range_scale("reference"):
-        result = colour.cctf_encoding(arr, function="sRGB")
-    return _finish(result, out_dtype)
+        # (at least 1-d: colour-science's scalar path turns NaN into a number)
+        result = colour.cctf_encoding(np.atleast_1d(arr), function="sRGB")
+    return _finish(np.reshape(result, arr.shape), out_dtype)
 
 
 def srgb_decode(encoded) -> np.ndarray:
@@ -133,8 +134,9 @@ def srgb_decode(encoded) -> np.ndarray:
     """
     arr, out_dtype = _as_float64(encoded, "srgb_decode")
     with domain_range_scale("reference"):
-        result = colour.cctf_decoding(arr, function="sRGB")
-    return _finish(result, out_dtype)
+        # (at least 1-d: colour-science's scalar path turns NaN into a number)
+        result = colour.cctf_decoding(np.atleast_1d(arr), function="sRGB")
+    return _finish(np.reshape(result, arr.shape), out_dtype)
 
 
 def linear_to_xyz(rgb) -> np.ndarray:

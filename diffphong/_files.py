@@ -17,16 +17,17 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """``path`` as a :class:`~pathlib.Path` if a file can be written there.
 
     Raises:
-        FileExistsError: ``path`` exists (a directory too) and ``overwrite`` is false.
-        IsADirectoryError: ``path`` is a directory (with ``overwrite``).
+        IsADirectoryError: ``path`` is a directory (which ``overwrite`` would not replace,
+            so it is not asked for).
+        FileExistsError: ``path`` exists and ``overwrite`` is false.
         FileNotFoundError: the directory that would hold ``path`` does not exist.
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory")
     if os.path.lexists(path) and not overwrite:
         raise FileExistsError(f"{path} already exists; pass --force (overwrite=True) to "
                               "replace it")
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a directory")
     parent = path.parent
     if not parent.is_dir():
         raise FileNotFoundError(f"{path}: directory {parent} does not exist")

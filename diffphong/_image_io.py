@@ -44,6 +44,7 @@ OpenImageIO quirks handled here (OIIO 3.2):
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from pathlib import Path
 
@@ -101,18 +102,17 @@ def _extension(path: Path) -> str:
 
 def _oiio_error(obj=None) -> str:
     """Collect pending OIIO error text from ``obj`` (if given) and the global state."""
-    messages = []
+    texts = []
     if obj is not None:
         try:
-            msg = obj.geterror()
+            texts.append(obj.geterror())
         except Exception:  # pragma: no cover - defensive
-            msg = ""
-        if msg:
-            messages.append(msg.strip())
-    msg = oiio.geterror()
-    if msg:
-        messages.append(msg.strip())
-    return "; ".join(messages) if messages else "no error message from OpenImageIO"
+            pass
+    texts.append(oiio.geterror())
+    # OIIO's messages may run over several lines, repeated: one line, each part once
+    parts = [ln.strip() for t in texts if t for ln in t.splitlines() if ln.strip()]
+    parts = list(dict.fromkeys(parts))
+    return "; ".join(parts) if parts else "no error message from OpenImageIO"
 
 
 def _validate_image(path: Path, image) -> np.ndarray:
@@ -163,16 +163,32 @@ def _validate_metadata(path: Path, metadata) -> dict[str, str]:
     return out
 
 
-def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
-    """Return ``(pixels, oiio_format, colorspace)`` ready to hand to OIIO."""
+def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
+                   half_name: str = "half=True") -> str | None:
+    """What is wrong with writing ``ext`` with ``bits`` and ``half``, or ``None``; the
+    options are named ``bits_name``/``half_name`` (the command line passes its flags)."""
     if ext in FLOAT_EXTENSIONS:
         if bits not in (None, 32):
-            raise ImageIOError(
-                f"{path}: bits={bits} is not valid for {ext} (float format); "
-                "use half=True for 16-bit half floats in EXR"
-            )
+            return (f"{bits_name}{bits} is not valid for {ext} (a float format); use "
+                    f"{half_name} for 16-bit half floats in EXR")
         if half and ext not in _HALF_EXTENSIONS:
-            raise ImageIOError(f"{path}: half=True is only supported for .exr files")
+            return f"{half_name} is only valid for .exr files, not {ext}"
+        return None
+    if half:
+        return f"{half_name} is only valid for .exr files, not {ext}"
+    if bits not in (None, 8, 16):
+        return f"{bits_name}{bits}: must be 8 or 16 for {ext}"
+    if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
+        return f"{ext} supports only 8 bits per channel, got {bits_name}16"
+    return None
+
+
+def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
+    """Return ``(pixels, oiio_format, colorspace)`` ready to hand to OIIO."""
+    problem = format_problem(ext, bits, half)
+    if problem:
+        raise ImageIOError(f"{path}: {problem}")
+    if ext in FLOAT_EXTENSIONS:
         if ext == ".hdr" and np.any(arr < 0):
             raise ImageIOError(
                 f"{path}: Radiance .hdr cannot store negative values "
@@ -186,21 +202,16 @@ def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
                     f"(|x| > {_HALF_MAX}); save as float32 (half=False)"
                 )
             return arr.astype(np.float16), "half", _LINEAR_COLORSPACE
-        pixels = arr.astype(np.float32)
+        with np.errstate(over="ignore"):  # counted just below
+            pixels = arr.astype(np.float32)
         n_bad = int((~np.isfinite(pixels).all(axis=-1)).sum())
         if n_bad:
             raise ImageIOError(f"{path}: {n_bad} pixel(s) overflow float32")
         return pixels, "float", _LINEAR_COLORSPACE
 
     # Integer, sRGB-encoded formats.
-    if half:
-        raise ImageIOError(f"{path}: half=True is only valid for .exr files, not {ext}")
     if bits is None:
         bits = 8
-    if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
-        raise ImageIOError(f"{path}: {ext} supports only 8 bits per channel, got bits=16")
-    if bits not in (8, 16):
-        raise ImageIOError(f"{path}: bits must be 8 or 16 for {ext}, got {bits}")
     clipped = np.clip(arr.astype(np.float64), 0.0, 1.0)
     encoded = srgb_encode(clipped)
     maxval = (1 << bits) - 1
@@ -362,6 +373,31 @@ def _open_input(path: Path, config: oiio.ImageSpec | None = None):
 
 
 _FLOAT_BASETYPES = {oiio.HALF, oiio.FLOAT, oiio.DOUBLE}
+#: the colour-space tags OpenImageIO gives files that declare linear values (a PNG with
+#: gAMA 1.0: ``lin_rec709_scene``); integer files so tagged are not sRGB-decoded
+_LINEAR_TAG = re.compile(r"(?i)^(lin|linear)([_ ]|$)")
+
+
+def _colour_channels(path: Path, names: list[str]) -> tuple[int, ...]:
+    """The indices of the R, G, B channels among ``names`` (OpenImageIO's channel names:
+    case aside, bare or of the first layer that has all three, ``diffuse.R``), or three
+    times the grey channel ``Y`` (with at most an alpha ``A`` beside it: ``X, Y, Z`` is not
+    grey); any other layout is an error naming the channels, since guessing (two channels
+    as grey and alpha, depth as red) gives wrong colours."""
+    layers: dict[str, dict[str, int]] = {}
+    for i, n in enumerate(names):
+        layer, _, channel = n.rpartition(".")
+        layers.setdefault(layer, {}).setdefault(channel.lower(), i)
+    order = sorted(layers, key=lambda layer: layer != "")  # bare channels first
+    for layer in order:
+        found = layers[layer]
+        if all(c in found for c in "rgb"):
+            return found["r"], found["g"], found["b"]
+    for layer in order:
+        if "y" in layers[layer] and set(layers[layer]) <= {"y", "a"}:
+            return (layers[layer]["y"],) * 3
+    raise ImageIOError(f"{path}: channels {', '.join(names)}: neither colour (R, G, B) nor "
+                       f"grey (Y, with at most an alpha A)")
 
 
 def load_image(path: str | os.PathLike) -> np.ndarray:
@@ -369,15 +405,19 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 
     Float pixel formats (EXR, PFM, HDR, float TIFF...) are returned as stored.
     Integer pixel formats (PNG, JPEG, TIFF...) are taken to be sRGB-encoded and
-    decoded to linear with colour-science (computed in float64).  Greyscale
-    (1 channel, or 2 with alpha) is replicated to three channels; alpha and any
-    further channels beyond the first three are dropped, leaving the colour
-    channels exactly as stored in the file (OIIO's automatic premultiplication
-    of unassociated-alpha formats such as PNG is disabled).  Only the first
-    subimage is read.
+    decoded to linear with colour-science (computed in float64), unless the file
+    declares linear values (OpenImageIO's ``oiio:ColorSpace`` tag ``lin_...``, as
+    for a PNG with gAMA 1.0): then they are only scaled to [0, 1].  The channels
+    are chosen by name: R, G, B (bare, or of the first layer that has all three),
+    or grey Y, replicated to three channels; alpha and any other channels are
+    dropped, leaving the colour channels exactly as stored in the file (OIIO's
+    automatic premultiplication of unassociated-alpha formats such as PNG is
+    disabled).  Only the first subimage is read.
 
     Raises:
-        ImageIOError: The file is missing, unreadable or has no channels.
+        ImageIOError: The file is missing or unreadable, has neither R, G, B nor Y
+            channels, or its pixels do not cover its display window (EXR crops and
+            overscan).
     """
     path = Path(path)
     inp = _open_input(path)
@@ -393,6 +433,14 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
             read_as = "uint16"
         else:  # other integer types: let OIIO normalise to [0, 1]
             read_as = "float"
+        window = (spec.x, spec.y, spec.width, spec.height)
+        full = (spec.full_x, spec.full_y, spec.full_width, spec.full_height)
+        if window != full:
+            raise ImageIOError(
+                f"{path}: its pixels ({spec.width}x{spec.height} at {spec.x}, {spec.y}) do "
+                f"not cover its display window ({spec.full_width}x{spec.full_height} at "
+                f"{spec.full_x}, {spec.full_y}): crop or pad it to the display window first")
+        colorspace = spec.get_string_attribute("oiio:ColorSpace")
         pixels = inp.read_image(0, 0, 0, spec.nchannels, read_as)
         if pixels is None:
             raise ImageIOError(f"{path}: reading pixels failed: {_oiio_error(inp)}")
@@ -402,10 +450,9 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     pixels = np.asarray(pixels)
     if pixels.ndim == 2:
         pixels = pixels[:, :, None]
-    nch = pixels.shape[-1]
-    if nch == 0:
+    if pixels.shape[-1] == 0:
         raise ImageIOError(f"{path}: image has no channels")
-    rgb = np.repeat(pixels[..., :1], 3, axis=-1) if nch < 3 else pixels[..., :3]
+    rgb = pixels[..., list(_colour_channels(path, list(spec.channelnames)))]
 
     if is_float:
         return np.ascontiguousarray(rgb, dtype=np.float32)
@@ -415,6 +462,8 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         encoded = rgb.astype(np.float64) / 65535.0
     else:
         encoded = rgb.astype(np.float64)
+    if _LINEAR_TAG.match(colorspace):
+        return np.ascontiguousarray(encoded, dtype=np.float32)
     return np.ascontiguousarray(srgb_decode(encoded), dtype=np.float32)
 
 

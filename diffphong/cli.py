@@ -92,11 +92,15 @@ def _add_render(sub):
 
 
 def _cmd_render(args) -> int:
-    from ._image_io import SUPPORTED_EXTENSIONS, save_image
+    from ._image_io import SUPPORTED_EXTENSIONS, format_problem, save_image
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
     _check_outputs([("-o", args.output, SUPPORTED_EXTENSIONS)], args.force)
+    problem = format_problem(os.path.splitext(args.output)[1].lower(), args.bits, args.half,
+                             bits_name="--bits ", half_name="--half")
+    if problem:
+        raise CLIError(f"-o {args.output}: {problem}")
     scene = load_scene(args.scene)
     changes = {}
     if args.samples:

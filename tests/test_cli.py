@@ -91,6 +91,25 @@ def test_render_bad_scene_is_one_line_error(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_render_checks_bits_and_half_before_rendering(tmp_path, scene_file, capsys,
+                                                     monkeypatch):
+    import diffphong._render
+
+    def no_render(scene):
+        raise AssertionError("rendered before the output options were checked")
+
+    monkeypatch.setattr(diffphong._render, "render", no_render)
+    for name, flags, message in (("a.jpg", ["--bits", "16"], ".jpg supports only 8 bits per "
+                                                             "channel, got --bits 16"),
+                                 ("a.png", ["--half"], "--half is only valid for .exr files"),
+                                 ("a.exr", ["--bits", "8"], "--bits 8 is not valid for .exr")):
+        out = tmp_path / name
+        assert main(["render", str(scene_file), "-o", str(out)] + flags) == 2
+        err = capsys.readouterr().err
+        assert f"-o {out}: {message}" in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
+
+
 def test_render_bad_extension_and_missing_file(tmp_path, scene_file, capsys):
     assert main(["render", str(scene_file), "-o", str(tmp_path / "x.bmpx")]) == 2
     assert "unsupported extension" in capsys.readouterr().err
@@ -190,6 +209,7 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
          f"{tmp_path / 'nodir' / 'fit.toml'}: directory {tmp_path / 'nodir'} does not exist"),
         (["-o", str(tmp_path / "taken.toml"), "--force"],
          f"{tmp_path / 'taken.toml'}: is a directory"),
+        (["-o", str(tmp_path / "taken.toml")], f"{tmp_path / 'taken.toml'}: is a directory"),
         (["-o", o, "--report", str(tmp_path / "nodir" / "r.json")], "does not exist"),
         (["-o", o, "--sensor", str(tmp_path / "sensor.json")],
          f"--sensor {tmp_path / 'sensor.json'}: is a directory"),

@@ -336,3 +336,11 @@ def test_bad_shapes_raise(func, shape):
     with pytest.raises(ValueError, match=func.__name__) as info:
         func(np.zeros(shape))
     assert str(shape) in str(info.value)
+
+
+@pytest.mark.parametrize("fn", [srgb_encode, srgb_decode])
+def test_a_scalar_nan_stays_nan(fn):
+    """colour-science's scalar path gives -0.055 (encode) and 0 (decode) for NaN."""
+    assert np.isnan(fn(np.nan)) and np.isnan(fn(np.array(np.nan)))
+    assert np.shape(fn(np.array(np.nan))) == ()
+    assert fn(0.5) == pytest.approx(fn(np.array([0.5]))[0], rel=0, abs=0)

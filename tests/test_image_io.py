@@ -447,3 +447,77 @@ def test_load_directory_rejected(tmp_path):
 
 def test_image_io_error_is_value_error():
     assert issubclass(ImageIOError, ValueError)
+
+
+def _write_named(path, pixels, names, **window):
+    """A float EXR with the channel ``names`` (and optionally a data window)."""
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, "float")
+    spec.channelnames = tuple(names)
+    for key, value in window.items():
+        setattr(spec, key, value)
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec)
+    assert out.write_image(np.ascontiguousarray(pixels, np.float32))
+    out.close()
+
+
+@pytest.mark.parametrize(("names", "values", "expected"), [
+    (["B", "G", "R"], [0.3, 0.2, 0.1], [0.1, 0.2, 0.3]),  # by name, not by position
+    (["r", "g", "b", "Z"], [0.1, 0.2, 0.3, 9.0], [0.1, 0.2, 0.3]),
+    (["Y", "A"], [0.4, 0.5], [0.4, 0.4, 0.4]),
+    (["diffuse.R", "diffuse.G", "diffuse.B", "specular.R", "specular.G", "specular.B"],
+     [0.1, 0.2, 0.3, 0.7, 0.8, 0.9], [0.1, 0.2, 0.3]),  # the first layer
+])
+def test_load_chooses_colour_channels_by_name(tmp_path, names, values, expected):
+    path = tmp_path / "named.exr"
+    _write_named(path, np.array([[values]], np.float32), names)
+    np.testing.assert_array_equal(load_image(path)[0, 0], np.float32(expected))
+
+
+@pytest.mark.parametrize("names", [["R", "G"], ["X", "Y", "Z"], ["Z"], ["u", "v", "depth"]])
+def test_load_refuses_channels_that_are_neither_colour_nor_grey(tmp_path, names):
+    """Two channels had been read as grey and alpha (G lost), depth as red, XYZ as RGB."""
+    path = tmp_path / "odd.exr"
+    _write_named(path, np.full((1, 1, len(names)), 0.5, np.float32), names)
+    with pytest.raises(ImageIOError, match=f"{path}: channels .*: neither colour"):
+        load_image(path)
+
+
+def test_load_refuses_a_data_window_other_than_the_display_window(tmp_path):
+    path = tmp_path / "crop.exr"
+    _write_named(path, np.ones((2, 2, 3), np.float32), "RGB", x=1, y=1, full_x=0, full_y=0,
+                 full_width=4, full_height=4)
+    with pytest.raises(ImageIOError, match=r"pixels \(2x2 at 1, 1\) do not cover its display "
+                                           r"window \(4x4 at 0, 0\)"):
+        load_image(path)
+
+
+def test_integer_files_declared_linear_are_not_srgb_decoded(tmp_path):
+    path = tmp_path / "linear.png"
+    spec = oiio.ImageSpec(2, 2, 3, "uint8")
+    spec.attribute("oiio:ColorSpace", "lin_rec709_scene")  # written as gAMA 1.0
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), spec)
+    out.write_image(np.full((2, 2, 3), 128, np.uint8))
+    out.close()
+    np.testing.assert_allclose(load_image(path), 128 / 255, rtol=1e-7)
+
+
+def test_oiio_errors_are_one_line(tmp_path, ldr_image):
+    good = tmp_path / "good.png"
+    save_image(good, ldr_image)
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(good.read_bytes()[:120])
+    with pytest.raises(ImageIOError) as info:
+        load_image(cut)
+    assert str(cut) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_float64_beyond_float32_is_an_error_without_a_numpy_warning(tmp_path):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ImageIOError, match="1 pixel\\(s\\) overflow float32"):
+            save_image(tmp_path / "big.exr", np.full((1, 1, 3), 1e300))

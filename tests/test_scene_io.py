@@ -516,9 +516,10 @@ def test_save_refuses_to_overwrite(tmp_path):
 
 def test_save_into_a_directory_or_a_missing_one_is_a_clear_error(tmp_path):
     (tmp_path / "d.toml").mkdir()
-    with pytest.raises(IsADirectoryError, match=re.escape(f"{tmp_path / 'd.toml'}: is a "
-                                                          "directory")):
-        save_scene(loads_scene(EXAMPLE), tmp_path / "d.toml", overwrite=True)
+    for overwrite in (False, True):  # not "pass --force", which could not help
+        with pytest.raises(IsADirectoryError, match=re.escape(f"{tmp_path / 'd.toml'}: is a "
+                                                              "directory")):
+            save_scene(loads_scene(EXAMPLE), tmp_path / "d.toml", overwrite=overwrite)
     missing = tmp_path / "nodir" / "s.toml"
     with pytest.raises(FileNotFoundError, match=re.escape(
             f"{missing}: directory {tmp_path / 'nodir'} does not exist")):

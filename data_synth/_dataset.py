@@ -34,7 +34,6 @@ import json
 import os
 import re
 import secrets
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -172,16 +171,45 @@ class GenerateResult:
         )
 
 
-def _clear(out: Path) -> None:
-    """Remove the files of a dataset (and nothing else) from ``out``."""
+def _is_sample_file(name: str, n: int) -> bool:
+    """Whether ``name`` is a sample file of a dataset of ``n`` samples (its index digits)."""
+    m = re.match(rf"^(\d{{{index_digits(n)}}})_(clean|observed|scene|noise)\.[a-z]+$", name)
+    return m is not None and int(m.group(1)) < n
+
+
+def _clear(out: Path, n: int) -> None:
+    """Remove the files of the dataset of ``n`` samples in ``out``, and nothing else: its
+    manifest, configuration, sample files and progress records (the progress directory
+    itself once nothing else is in it)."""
     for entry in out.iterdir():
         name = entry.name
         if name == PROGRESS_DIR and entry.is_dir():
-            shutil.rmtree(entry)
+            _remove_progress(out)
         elif entry.is_file() and (
-            name in (MANIFEST, CONFIG_FILE) or _SAMPLE_FILE.match(name) or is_temp_file(name)
+            name in (MANIFEST, CONFIG_FILE) or _is_sample_file(name, n) or is_temp_file(name)
         ):
             entry.unlink()
+
+
+def _remove_progress(out: Path) -> None:
+    """Remove the progress records (and the directory, once nothing else is in it)."""
+    d = out / PROGRESS_DIR
+    if not d.is_dir():
+        return
+    for rec in d.iterdir():
+        if rec.is_file() and (rec.name == HEADER or is_temp_file(rec.name)
+                              or re.fullmatch(r"\d+\.json", rec.name)):
+            rec.unlink()
+    if not any(d.iterdir()):
+        d.rmdir()
+
+
+def _collisions(entries) -> list[str]:
+    """The names among ``entries`` that a dataset would write or remove (a manifest, a
+    configuration, a progress directory, sample files)."""
+    return sorted(e.name + ("/" if e.is_dir() else "") for e in entries
+                  if e.name in (MANIFEST, CONFIG_FILE, PROGRESS_DIR)
+                  or _SAMPLE_FILE.match(e.name))
 
 
 def _remove_temp_files(out: Path) -> None:
@@ -200,43 +228,50 @@ def _read_json(path: Path):
 
 
 def _prepare(out: Path, header: dict, force: bool) -> bool:
-    """Make ``out`` ready; returns whether an earlier run of the same dataset is resumed."""
+    """Make ``out`` ready; returns whether an earlier run of the same dataset is resumed.
+    ``force`` replaces a diffphong dataset (complete or partial) in ``out``; files that
+    are not one's stay, and if a dataset would write over them nothing is done."""
     hint = "pass --force (force=True) to overwrite it, or choose another directory"
     if out.exists() and not out.is_dir():
         raise DatasetExistsError(f"{out}: exists and is not a directory; choose a directory")
     out.mkdir(parents=True, exist_ok=True)
     entries = [e for e in out.iterdir() if not is_temp_file(e.name)]
     header_path = out / PROGRESS_DIR / HEADER
+    manifest = _read_json(out / MANIFEST) if (out / MANIFEST).exists() else None
+    old = _read_json(header_path) if header_path.exists() else None
+    ours = next((d for d in (manifest, old) if isinstance(d, dict)
+                 and d.get("format") == FORMAT and isinstance(d.get("n"), int)), None)
     resume = False
-    if (out / MANIFEST).exists():
-        if not force:
-            manifest = _read_json(out / MANIFEST)
-            ours = isinstance(manifest, dict) and manifest.get("format") == FORMAT
-            what = ("already holds a complete dataset" if ours else
-                    f"holds a {MANIFEST} that is not a diffphong dataset's")
-            raise DatasetExistsError(f"{out}: {what}; {hint}")
-        _clear(out)
-    elif header_path.exists():
-        old = _read_json(header_path)
-        if old == header and not force:
-            resume = True
-        elif not force:
-            what = "unreadable progress record"
-            if isinstance(old, dict):
-                keys = ("generator_version", "config", "seed", "n")
-                diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
-                what = f"a different {', '.join(diff)}"
-            raise DatasetExistsError(
-                f"{out}: holds a partial dataset with {what} (not resumable); {hint}"
-            )
+    if ours is None:
+        if (out / MANIFEST).exists() or header_path.exists():
+            what = (f"holds a {MANIFEST} that is not a diffphong dataset's"
+                    if (out / MANIFEST).exists() else "holds an unreadable progress record")
+        elif entries:
+            what = "directory is not empty and holds no diffphong dataset"
         else:
-            _clear(out)
-    elif entries:
-        if not force:
+            what = None
+        clash = _collisions(entries)
+        if what and (not force or clash):
+            # --force replaces a diffphong dataset only: never files that are not one's
+            shown = ", ".join(clash[:5]) + (", ..." if len(clash) > 5 else "")
             raise DatasetExistsError(
-                f"{out}: directory is not empty and holds no diffphong dataset; {hint}"
-            )
-        _clear(out)
+                f"{out}: {what}; "
+                + (f"{shown} would be replaced, and they are not a diffphong dataset's: "
+                   f"choose an empty or new directory" if clash else hint))
+    elif manifest is ours:
+        if not force:
+            raise DatasetExistsError(f"{out}: already holds a complete dataset; {hint}")
+        _clear(out, ours["n"])
+    elif old == header and not force:
+        resume = True
+    elif not force:
+        keys = ("generator_version", "config", "seed", "n")
+        diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
+        raise DatasetExistsError(
+            f"{out}: holds a partial dataset with a different {', '.join(diff)} (not "
+            f"resumable); {hint}")
+    else:
+        _clear(out, ours["n"])
     _remove_temp_files(out)
     if not resume:
         (out / PROGRESS_DIR).mkdir(exist_ok=True)
@@ -276,7 +311,11 @@ def generate_dataset(
         n: Number of samples (>= 1).
         seed: Dataset seed in ``[0, 2**32)``; sample ``i`` depends only on ``seed`` and ``i``.
         force: Overwrite an existing complete dataset or one of another configuration
-            (only the dataset's own files are removed).
+            (only the dataset's own files are removed: its manifest, configuration,
+            progress records and sample files of its index width below its ``n``). A
+            directory that holds no diffphong dataset but files a dataset would write
+            (``manifest.json``, ``config.toml``, ``progress/``, ``NNN_scene.toml``...) is
+            refused even with ``force``; other files stay beside the new dataset.
         chunk: Scenes rendered per batched call. Chunks start at multiples of
             ``min(chunk, n)`` and are always rendered whole, also when resuming.
         progress: Show a tqdm progress bar.
@@ -346,7 +385,7 @@ def generate_dataset(
         "files": dict(sorted(files.items())),
     }
     atomic_write(out / MANIFEST, _json_bytes(manifest))
-    shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
+    _remove_progress(out)
     seconds = time.perf_counter() - start
     return GenerateResult(out, n, n - skipped, skipped, seconds)
 

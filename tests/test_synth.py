@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -634,6 +635,34 @@ def test_refuses_to_overwrite_without_force(tmp_path):
     with pytest.raises(ds.DatasetExistsError, match="exists and is not a directory"):
         generate(tmp_path / "file", n=3, force=True)
     assert (tmp_path / "file").read_text() == "mine"
+
+
+def test_force_replaces_only_a_diffphong_dataset(tmp_path):
+    """--force had deleted a foreign manifest, a user's config.toml, files named like
+    samples and a user folder progress/ (it deleted by name)."""
+    foreign = tmp_path / "f"
+    (foreign / "progress" / "run1").mkdir(parents=True)
+    files = {"manifest.json": '{"name": "my web app"}', "config.toml": "mine = 1",
+             "2023_scene.toml": "x", "progress/run1/log.txt": "log", "notes.txt": "n"}
+    for name, text in files.items():
+        (foreign / name).write_text(text)
+    before = tree_hashes(foreign)
+    with pytest.raises(ds.DatasetExistsError, match=re.escape(
+            "2023_scene.toml, config.toml, manifest.json, progress/ would be replaced, and "
+            "they are not a diffphong dataset's: choose an empty or new directory")):
+        generate(foreign, n=3, force=True)
+    assert tree_hashes(foreign) == before
+    # a dataset's own files go; a user's beside them stay, even if named like samples
+    out = generate(tmp_path / "d", n=3).path
+    (out / "notes.txt").write_text("keep")
+    (out / "123_scene.toml").write_text("keep")  # not this dataset's index width
+    (out / "progress").mkdir()
+    (out / "progress" / "mine.txt").write_text("keep")
+    generate(out, n=2, seed=4, force=True)
+    for name in ("notes.txt", "123_scene.toml", "progress/mine.txt"):
+        assert (out / name).read_text() == "keep"
+    assert not (out / "00002_scene.toml").exists()  # the old dataset's third sample
+    assert ds.Dataset(out).seed == 4
 
 
 def test_cli_run(tmp_path, capsys):

@@ -63,10 +63,10 @@ from typing import Any
 
 import tomli_w
 
-from diffphong._scene import LIGHT_KINDS, SHADING_MODELS
+from diffphong._scene import LIGHT_KINDS, MAX_SIZE, SHADING_MODELS
 from diffphong._scene_io import _parallel
 
-from ._errors import ConfigError
+from ._errors import LARGEST, ConfigError, show
 from ._noise import SensorModel
 
 Range = tuple[float, float]
@@ -78,20 +78,14 @@ Vec3 = tuple[float, float, float]
 # --------------------------------------------------------------------------------------
 
 
-def _show(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return f'"{v}"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_show(x) for x in v) + "]"
-    if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
-        return str(int(v))
-    return repr(v)
-
-
 def _fail(where: str, key: str, value: Any, reason: str) -> ConfigError:
-    return ConfigError(f"{where}.{key} = {_show(value)}: {reason}")
+    return ConfigError(f"{where}.{key} = {show(value)}: {reason}")
+
+
+def _magnitude(where, key, v, xs) -> None:
+    if max(abs(x) for x in xs) > LARGEST:
+        raise _fail(where, key, v, f"must lie within +-{LARGEST:.3g} (datasets render in "
+                                   f"float32, where squared distances overflow beyond)")
 
 
 def _is_number(v: Any) -> bool:
@@ -104,18 +98,21 @@ def _num(where, key, v, lo=None, hi=None, lo_open=False) -> float:
     x = float(v)
     if not math.isfinite(x):
         raise _fail(where, key, v, "must be finite")
+    _magnitude(where, key, v, [x])
     if lo is not None and (x <= lo if lo_open else x < lo):
-        raise _fail(where, key, v, f"must be {'>' if lo_open else '>='} {_show(float(lo))}")
+        raise _fail(where, key, v, f"must be {'>' if lo_open else '>='} {show(float(lo))}")
     if hi is not None and x > hi:
-        raise _fail(where, key, v, f"must be <= {_show(float(hi))}")
+        raise _fail(where, key, v, f"must be <= {show(float(hi))}")
     return x
 
 
-def _int(where, key, v, lo=None) -> int:
+def _int(where, key, v, lo=None, hi=None) -> int:
     if not isinstance(v, numbers.Integral) or isinstance(v, bool):
         raise _fail(where, key, v, "must be an integer")
     if lo is not None and v < lo:
         raise _fail(where, key, v, f"must be >= {lo}")
+    if hi is not None and v > hi:
+        raise _fail(where, key, v, f"must be <= {hi}")
     return int(v)
 
 
@@ -127,7 +124,7 @@ def _bool(where, key, v) -> bool:
 
 def _choice(where, key, v, options) -> str:
     if v not in options:
-        raise _fail(where, key, v, f"must be one of {', '.join(map(_show, options))}")
+        raise _fail(where, key, v, f"must be one of {', '.join(map(show, options))}")
     return v
 
 
@@ -140,15 +137,16 @@ def _vec3(where, key, v, lo=None, scalar_ok=False) -> Vec3:
     out = tuple(float(x) for x in v)
     if not all(map(math.isfinite, out)):
         raise _fail(where, key, v, "must be finite")
+    _magnitude(where, key, v, out)
     if lo is not None and min(out) < lo:
-        raise _fail(where, key, v, f"every component must be >= {_show(float(lo))}")
+        raise _fail(where, key, v, f"every component must be >= {show(float(lo))}")
     return out  # type: ignore[return-value]
 
 
 def _rgb(where, key, v, lo=0.0, hi=None) -> Vec3:
     out = _vec3(where, key, v, lo=lo, scalar_ok=True)
     if hi is not None and max(out) > hi:
-        raise _fail(where, key, v, f"every component must be <= {_show(float(hi))}")
+        raise _fail(where, key, v, f"every component must be <= {show(float(hi))}")
     return out
 
 
@@ -161,6 +159,7 @@ def _range(where, key, v, lo=None, hi=None, lo_open=False) -> Range:
     a, b = float(v[0]), float(v[1])
     if not (math.isfinite(a) and math.isfinite(b)):
         raise _fail(where, key, v, "must be finite")
+    _magnitude(where, key, v, (a, b))
     if a > b:
         raise _fail(where, key, v, "empty range (lo > hi)")
     if lo is not None and (a <= lo if lo_open else a < lo):
@@ -176,11 +175,11 @@ def _set(obj, name, value) -> None:
 
 def _check_keys(where: str, data: dict, valid) -> None:
     if not isinstance(data, dict):
-        raise ConfigError(f"{where} = {_show(data)}: must be a table")
+        raise ConfigError(f"{where} = {show(data)}: must be a table")
     for key in data:
         if key not in valid:
             raise ConfigError(
-                f"{where}.{key} = {_show(data[key])}: unknown key (valid: {', '.join(valid)})"
+                f"{where}.{key} = {show(data[key])}: unknown key (valid: {', '.join(valid)})"
             )
 
 
@@ -210,9 +209,9 @@ class ImageConfig:
 
     def __post_init__(self):
         w = "image"
-        _set(self, "width", _int(w, "width", self.width, lo=1))
-        _set(self, "height", _int(w, "height", self.height, lo=1))
-        _set(self, "samples", _int(w, "samples", self.samples, lo=1))
+        _set(self, "width", _int(w, "width", self.width, lo=1, hi=MAX_SIZE))
+        _set(self, "height", _int(w, "height", self.height, lo=1, hi=MAX_SIZE))
+        _set(self, "samples", _int(w, "samples", self.samples, lo=1, hi=MAX_SIZE))
         _set(self, "model", _choice(w, "model", self.model, SHADING_MODELS))
         _set(self, "shadows", _bool(w, "shadows", self.shadows))
         _set(self, "clamp", _bool(w, "clamp", self.clamp))
@@ -354,8 +353,8 @@ class LightPrior:
         for axis, a, b in zip("xyz", self.position_min, self.position_max):
             if a > b:
                 raise ConfigError(
-                    f"lights.position_min = {_show(self.position_min)}, position_max = "
-                    f"{_show(self.position_max)}: empty range in {axis} (lo > hi)"
+                    f"lights.position_min = {show(self.position_min)}, position_max = "
+                    f"{show(self.position_max)}: empty range in {axis} (lo > hi)"
                 )
         att = _vec3(w, "attenuation", self.attenuation, lo=0.0)
         if not any(att):
@@ -383,7 +382,7 @@ class LightPrior:
     @classmethod
     def from_dict(cls, data: dict, where: str = "lights") -> LightPrior:
         if not isinstance(data, dict):
-            raise ConfigError(f"{where} = {_show(data)}: must be a table")
+            raise ConfigError(f"{where} = {show(data)}: must be a table")
         if "kind" not in data:
             raise ConfigError(f"{where}.kind: missing (one of {', '.join(LIGHT_KINDS)})")
         kind = _choice(where, "kind", data["kind"], LIGHT_KINDS)
@@ -438,6 +437,9 @@ class SynthConfig:
         lights = tuple(self.lights)
         if not all(isinstance(light, LightPrior) for light in lights):
             raise ConfigError("lights: expected a sequence of LightPrior")
+        if not lights:
+            raise ConfigError("lights = []: give at least one light (or leave lights out for "
+                              "the default ones); unlit scenes are black")
         _set(self, "lights", lights)
 
     def replace(self, **sections) -> SynthConfig:
@@ -459,11 +461,11 @@ class SynthConfig:
     @classmethod
     def from_dict(cls, data: dict) -> SynthConfig:
         if not isinstance(data, dict):
-            raise ConfigError(f"configuration must be a table, got {_show(data)}")
+            raise ConfigError(f"configuration must be a table, got {show(data)}")
         for key in data:
             if key not in SECTIONS:
                 raise ConfigError(
-                    f"{key} = {_show(data[key])}: unknown table (valid: {', '.join(SECTIONS)})"
+                    f"{key} = {show(data[key])}: unknown table (valid: {', '.join(SECTIONS)})"
                 )
         kwargs: dict[str, Any] = {}
         for name, section_cls in _SECTION_TYPES.items():
@@ -475,7 +477,7 @@ class SynthConfig:
         if "lights" in data:
             lights = data["lights"]
             if not isinstance(lights, list):
-                raise ConfigError(f"lights = {_show(lights)}: must be an array of tables")
+                raise ConfigError(f"lights = {show(lights)}: must be an array of tables")
             kwargs["lights"] = tuple(
                 LightPrior.from_dict(d, f"lights[{i}]") for i, d in enumerate(lights)
             )

@@ -1,6 +1,31 @@
-"""The two error types of ``data_synth``."""
+"""The error types of ``data_synth``, and how their messages show values and limits."""
 
 from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+#: The largest magnitude of any number in a configuration: datasets render in float32,
+#: where squared distances between points beyond this overflow (the scene-file format's
+#: limit on positions and radii, so that every sampled scene file loads).
+LARGEST = math.sqrt(float(np.finfo(np.float32).max)) / 4
+
+
+def show(v: Any) -> str:
+    """``v`` as TOML writes it (``true``, ``"text"``, ``[1, 2]``)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(show(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {show(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
+        return str(int(v))
+    return repr(v)
 
 
 class ConfigError(ValueError):

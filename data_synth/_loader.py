@@ -18,7 +18,7 @@ from diffphong._scene_io import load_scene
 
 from ._batch import stack_scenes
 from ._config import SynthConfig
-from ._dataset import FORMAT, HEADER, MANIFEST, PROGRESS_DIR, sha256_file
+from ._dataset import FORMAT, HEADER, MANIFEST, PROGRESS_DIR, ROLES, sha256_file
 from ._errors import ConfigError, DatasetError
 from ._noise import SensorModel
 
@@ -54,7 +54,10 @@ class Dataset:
         self.path = Path(path)
         manifest_path = self.path / MANIFEST
         if not self.path.is_dir():
-            raise DatasetError(f"{self.path}: no such dataset directory")
+            raise DatasetError(f"{self.path}: " + ("not a directory (a dataset is a directory "
+                                                   "holding manifest.json)" if
+                                                   self.path.exists() else
+                                                   "no such dataset directory"))
         if not manifest_path.is_file():
             if (self.path / PROGRESS_DIR / HEADER).is_file():
                 raise DatasetError(
@@ -72,10 +75,24 @@ class Dataset:
             self.config = SynthConfig.from_dict(manifest["config"])
             self._samples = list(manifest["samples"])
             self._files = dict(manifest["files"])
-        except (KeyError, TypeError, ConfigError) as exc:
+            self.seed = int(manifest["seed"])
+            for e in self._samples:
+                missing = [r for r in ROLES if r not in e]
+                if missing:
+                    raise ValueError(f"sample {e.get('index', '?')} has no "
+                                     f"{', '.join(missing)}")
+            # file names, never paths: nothing outside the directory is read
+            names = list(self._files) + [e[r] for e in self._samples for r in ROLES]
+            stray = [n for n in names if not isinstance(n, str) or Path(n).name != n
+                     or n in ("", ".", "..")]
+            if stray:
+                raise ValueError(f"{stray[0]!r} is not a file name in the dataset directory")
+        except KeyError as exc:
+            raise DatasetError(f"{manifest_path}: malformed manifest: no {exc.args[0]!r}"
+                               ) from None
+        except (TypeError, ValueError, AttributeError, ConfigError) as exc:
             raise DatasetError(f"{manifest_path}: malformed manifest: {exc}") from None
         self.manifest = manifest
-        self.seed = int(manifest["seed"])
         if verify:
             self.verify()
 
@@ -103,6 +120,9 @@ class Dataset:
         return len(self._samples)
 
     def _entry(self, i: int) -> dict:
+        if isinstance(i, bool) or not isinstance(i, int | np.integer):
+            raise TypeError(f"a sample index must be an integer, not {i!r} (for several "
+                            f"samples: load_batch(indices) or a loop)")
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range for a dataset of {len(self)}")
         return self._samples[i]
@@ -110,7 +130,7 @@ class Dataset:
     def files(self, i: int) -> dict[str, Path]:
         """Paths of sample ``i``'s files: ``{"clean", "observed", "scene", "noise"}``."""
         e = self._entry(i)
-        return {role: self.path / e[role] for role in ("clean", "observed", "scene", "noise")}
+        return {role: self.path / e[role] for role in ROLES}
 
     def __getitem__(self, i: int) -> Sample:
         f = self.files(i)

@@ -27,20 +27,30 @@ import numpy as np
 
 from diffphong._colour import srgb_decode, srgb_encode
 
-from ._errors import ConfigError
+from ._errors import LARGEST, ConfigError, show
 
 NOISE_KEYS = ("exposure", "photons", "read_sigma", "clip", "bits")
 
 
-def _number(section: str, key: str, value: Any, *, minimum: float = 0.0) -> float:
+def _number(section: str, key: str, value: Any, *, minimum: float = 0.0,
+            above: bool = False) -> float:
+    """A finite number ``>= minimum`` (``> minimum`` with ``above``) within +-``LARGEST``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ConfigError(f"{section}.{key} = {value!r}: must be a number")
+        raise ConfigError(f"{section}.{key} = {show(value)}: must be a number")
     x = float(value)
     if not math.isfinite(x):
-        raise ConfigError(f"{section}.{key} = {value!r}: must be finite")
-    if x < minimum:
-        raise ConfigError(f"{section}.{key} = {value!r}: must be >= {minimum:g}")
+        raise ConfigError(f"{section}.{key} = {show(value)}: must be finite")
+    if x < minimum or (above and x == minimum):
+        raise ConfigError(f"{section}.{key} = {show(value)}: must be {'>' if above else '>='} "
+                          f"{minimum:g}")
+    if x > LARGEST:
+        raise ConfigError(f"{section}.{key} = {show(value)}: must be <= {LARGEST:.3g}")
     return x
+
+
+#: The most photons per unit of linear value (``photons * exposure``): beyond it the shot
+#: noise, ``1 / sqrt(k)`` relative, is below float32's resolution (1e15: 3e-8).
+MOST_PHOTONS = 1e15
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +58,7 @@ class SensorModel:
     """Sensor/noise parameters (the ``[noise]`` table of a synthesis configuration).
 
     Attributes:
-        exposure: Multiplies the clean image first (default 1, >= 0).
+        exposure: Multiplies the clean image first (default 1, > 0).
         photons: Photon scale ``k`` of the Poisson shot noise, ``Poisson(k x) / k``; 0 turns
             shot noise off (default 1000, >= 0).
         read_sigma: Standard deviation of the additive Gaussian read noise, linear units
@@ -68,13 +78,21 @@ class SensorModel:
 
     def __post_init__(self):
         s = "noise"
-        object.__setattr__(self, "exposure", _number(s, "exposure", self.exposure))
+        # (exposure 0 would leave nothing but noise: no signal to fit)
+        object.__setattr__(self, "exposure", _number(s, "exposure", self.exposure,
+                                                     above=True))
         object.__setattr__(self, "photons", _number(s, "photons", self.photons))
         object.__setattr__(self, "read_sigma", _number(s, "read_sigma", self.read_sigma))
+        if self.photons * self.exposure > MOST_PHOTONS:
+            raise ConfigError(
+                f"{s}.photons = {show(self.photons)} at exposure = {show(self.exposure)}: "
+                f"photons * exposure must be <= {MOST_PHOTONS:g} (the shot noise is below "
+                f"float32's resolution beyond; photons = 0 turns it off)")
         if not isinstance(self.clip, bool):
-            raise ConfigError(f"{s}.clip = {self.clip!r}: must be true or false")
+            raise ConfigError(f"{s}.clip = {show(self.clip)}: must be true or false")
         if isinstance(self.bits, bool) or self.bits not in (0, 8, 16):
-            raise ConfigError(f"{s}.bits = {self.bits!r}: must be 0 (float EXR), 8 or 16 (PNG)")
+            raise ConfigError(f"{s}.bits = {show(self.bits)}: must be 0 (float EXR), 8 or 16 "
+                              f"(PNG)")
         object.__setattr__(self, "bits", int(self.bits))
 
     @property
@@ -207,9 +225,10 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
     if sensor.read_sigma > 0:
         x = x + rng.normal(0.0, sensor.read_sigma, size=x.shape)
         steps.append("read")
-    low = float(np.mean(x < 0.0)) if x.size else 0.0
-    high = float(np.mean(x > 1.0)) if x.size else 0.0
+    low = high = 0.0  # without the clip step nothing is clipped
     if sensor.clip or sensor.bits:
+        low = float(np.mean(x < 0.0)) if x.size else 0.0
+        high = float(np.mean(x > 1.0)) if x.size else 0.0
         x = np.clip(x, 0.0, 1.0)
         steps.append("clip")
     if sensor.bits:

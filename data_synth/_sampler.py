@@ -10,7 +10,10 @@ on every platform and in both JAX float modes.
 Every sampled value is rounded to float32 before the scene is built (the dataset is
 rendered in float32), and the constraints are checked on the rounded values: spheres keep
 ``min_gap`` between their surfaces and never cut the floor (``center.y - radius >=
-plane.height``).
+plane.height``). A scene whose eye or point / spot light lies inside a sphere or at or
+below the floor (an image of a sphere's inside, or black) is drawn again from where the
+generator stands, up to :data:`SCENE_DRAWS` times (so a configuration that cannot produce
+such scenes draws exactly what it drew before this rule).
 """
 
 from __future__ import annotations
@@ -228,11 +231,44 @@ def _sample_leaves(config: SynthConfig, rng: np.random.Generator) -> dict[str, n
     return v
 
 
+def _degenerate(config: SynthConfig, v: dict[str, np.ndarray]) -> str | None:
+    """What makes a drawn scene useless, or ``None``: the eye or a point or spot light
+    inside a sphere or at or below the floor (the image is then a sphere's inside or
+    black)."""
+    floor = float(_f32(config.plane.height))
+    centers = v["spheres.center"].astype(np.float64)
+    radii = v["spheres.radius"].astype(np.float64)
+    points = [("the camera's eye", v["camera.eye"])]
+    points += [(f"light {i}'s position", v["lights.position"][i])
+               for i, p in enumerate(config.lights) if p.kind in ("point", "spot")]
+    for what, x in points:
+        x = _f32(x).astype(np.float64)
+        if x[1] <= floor:
+            return f"{what} at or below the floor (y = {x[1]:.4g} <= plane.height)"
+        inside = np.linalg.norm(centers - x, axis=-1) <= radii
+        if np.any(inside):
+            return f"{what} inside sphere {int(np.argmax(inside))}"
+    return None
+
+
+#: Draws of a whole scene before a configuration whose draws keep putting the eye or a
+#: light inside a sphere or under the floor is an error.
+SCENE_DRAWS = 100
+
+
 def sample_host_scene(config: SynthConfig, key) -> Scene:
     """Like :func:`sample_scene`, with float32 NumPy leaves (fast; for batch rendering)."""
     treedef, paths = _template(config)
-    values = _sample_leaves(config, host_rng(key))
-    return jax.tree_util.tree_unflatten(treedef, [_f32(values[p]) for p in paths])
+    rng = host_rng(key)
+    for _ in range(SCENE_DRAWS):
+        values = _sample_leaves(config, rng)
+        problem = _degenerate(config, values)
+        if problem is None:
+            return jax.tree_util.tree_unflatten(treedef, [_f32(values[p]) for p in paths])
+    raise ConfigError(
+        f"{SCENE_DRAWS} scenes drawn in a row had {problem}: move camera.eye (and its "
+        f"jitter) or the lights' position_min / position_max away from the spheres "
+        f"(spheres.x, spheres.z, spheres.radius) and above plane.height")
 
 
 def sample_scene(config: SynthConfig, key) -> Scene:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -68,10 +69,27 @@ def leaves_equal(a, b) -> bool:
         ("[spheres]\nradius = [0.5, 0.1]", "spheres.radius = [0.5, 0.1]: empty range"),
         ("[noise]\nread_sigma = -0.1", "noise.read_sigma = -0.1: must be >= 0"),
         ("[noise]\nphotons = -5", "noise.photons = -5: must be >= 0"),
-        ("[noise]\nexposure = -1", "noise.exposure = -1: must be >= 0"),
+        ("[noise]\nexposure = -1", "noise.exposure = -1: must be > 0"),
+        ("[noise]\nexposure = 0", "noise.exposure = 0: must be > 0"),  # pure noise
+        ("[noise]\nphotons = 'many'", 'noise.photons = "many": must be a number'),
+        ("[noise]\nbits = true", "noise.bits = true: must be 0"),
+        # beyond these, numpy's Poisson draw had failed with a traceback naming no key
+        ("[noise]\nphotons = 1e14\nexposure = 100", "noise.photons = 100000000000000 at "
+                                                    "exposure = 100: photons * exposure "
+                                                    "must be <= 1e+15"),
+        ("[noise]\nphotons = 1e300", "noise.photons = 1e+300: must be <= 4.61e+18"),
+        # sampled scene files must load: the scene format's limit on coordinates
+        ("[camera]\neye = [0, 1e30, 1e30]", "camera.eye = [0, 1e+30, 1e+30]: must lie within "
+                                           "+-4.61e+18"),
+        ("[plane]\nheight = 1e30", "plane.height = 1e+30: must lie within +-4.61e+18"),
+        ("[spheres]\nradius = 1e30", "spheres.radius = [1e+30, 1e+30]: must lie within"),
+        ('[[lights]]\nkind = "point"\nintensity = 1e300', "lights[0].intensity = "
+                                                          "[1e+300, 1e+300]: must lie within"),
+        ("[image]\nwidth = 40000000", "image.width = 40000000: must be <= 16777216"),
+        ("lights = []", "lights = []: give at least one light"),
         ("[noise]\nbits = 12", "noise.bits = 12: must be 0"),
         ("[noise]\ngain = 2", "noise.gain = 2: unknown key"),
-        ("[bogus]\nx = 1", "bogus = "),
+        ("[bogus]\nx = 1", "bogus = {x = 1}: unknown table"),
         ("[materials]\nhue = [0.2, 1.5]", "materials.hue = [0.2, 1.5]: must lie at or below 1"),
         ("[image]\nwidth = 0", "image.width = 0: must be >= 1"),
         ('[[lights]]\nkind = "laser"\nintensity = 1', 'lights[0].kind = "laser"'),
@@ -192,6 +210,31 @@ def _angle_deg(a, b) -> float:
     a, b = np.asarray(a, float), np.asarray(b, float)
     c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
     return math.degrees(math.acos(np.clip(c, -1.0, 1.0)))
+
+
+def test_no_scene_puts_the_eye_or_a_light_inside_a_sphere_or_under_the_floor():
+    """A configuration whose boxes reach into the spheres' region and below the floor (an
+    audit: 35-42 % of such draws had been an image of a sphere's inside, or black): every
+    scene is drawn again until none of that holds; one that cannot avoid it is an error."""
+    cfg = ds.SynthConfig(
+        camera=ds.CameraConfig(eye=(0.0, 0.4, 0.0), eye_jitter=(1.5, 0.6, 1.5),
+                               target=(0.0, 0.5, -3.0)),
+        spheres=ds.SpheresConfig(count=2, radius=(0.5, 0.8), x=(-1.0, 1.0), z=(-1.0, 1.0)),
+        lights=(ds.LightPrior(kind="point", intensity=(5.0, 10.0),
+                              position_min=(-1.0, -0.5, -1.0), position_max=(1.0, 1.5, 1.0)),),
+    )
+    for s in ds.sample_scenes(cfg, seed=0, n=60):
+        c = np.asarray(s.spheres.center, np.float64)
+        r = np.asarray(s.spheres.radius, np.float64)
+        for x in (np.asarray(s.camera.eye, np.float64), np.asarray(s.lights.position[0],
+                                                                    np.float64)):
+            assert x[1] > cfg.plane.height
+            assert np.all(np.linalg.norm(c - x, axis=1) > r)
+    trapped = dataclasses.replace(cfg, camera=ds.CameraConfig(
+        eye=(0.0, -1.0, 0.0), eye_jitter=(0.0, 0.5, 0.0), target=(0.0, 0.5, -3.0)))
+    with pytest.raises(ds.ConfigError, match="100 scenes drawn in a row had the camera's eye "
+                                             "at or below the floor"):
+        ds.sample_scenes(trapped, seed=0, n=1)
 
 
 def test_sampled_scenes_respect_ranges_and_never_intersect():
@@ -444,6 +487,11 @@ def test_noise_is_seeded_exposure_clips_and_quantises(tmp_path):
     plain, rec = ds.apply_noise(img, ds.SensorModel(photons=0, read_sigma=0, bits=0), 0)
     assert rec["steps"] == ["clip"]
     np.testing.assert_array_equal(plain, img.astype(np.float32))
+    # without the clip step nothing is clipped (the record had said ~25 % each)
+    raw, rec = ds.apply_noise(img, ds.SensorModel(exposure=1.5, read_sigma=0.1, clip=False,
+                                                  bits=0), 0)
+    assert "clip" not in rec["steps"] and raw.max() > 1 and raw.min() < 0
+    assert rec["clipped_low"] == rec["clipped_high"] == 0
 
 
 # --------------------------------------------------------------------------------------
@@ -535,6 +583,31 @@ def test_loader_names_corrupted_and_missing_files(tmp_path):
     assert len(ds.Dataset(out, verify=False)) == 3
     with pytest.raises(ds.DatasetError, match="no manifest.json"):
         ds.Dataset(tmp_path)
+
+
+def test_loader_names_malformed_manifests_and_bad_indices(tmp_path):
+    out = generate(tmp_path / "d", n=2).path
+    good = json.loads((out / "manifest.json").read_text())
+    data = ds.Dataset(out)
+    for index in (slice(0, 2), "0", 1.0, True):
+        with pytest.raises(TypeError, match="a sample index must be an integer"):
+            data[index]
+
+    def edited(change):
+        m = json.loads(json.dumps(good))
+        change(m)
+        (out / "manifest.json").write_text(json.dumps(m))
+
+    for change, message in ((lambda m: m.pop("seed"), "malformed manifest: no 'seed'"),
+                            (lambda m: m["samples"][0].pop("clean"),
+                             "malformed manifest: sample 0 has no clean"),
+                            (lambda m: m["files"].update({"../x.toml": "0" * 64}),
+                             "'../x.toml' is not a file name in the dataset directory")):
+        edited(change)
+        with pytest.raises(ds.DatasetError, match=re.escape(message)):
+            ds.Dataset(out)
+    with pytest.raises(ds.DatasetError, match="config.toml: not a directory"):
+        ds.Dataset(out / "config.toml")
 
 
 def _stop_after(k):

@@ -142,9 +142,11 @@ def _add_fit(sub):
                    help="comma-separated parameter names or prefixes, e.g. "
                    "materials.red.kd,lights.0.position")
     p.add_argument("-o", "--output", required=True, metavar="FIT.toml",
-                   help="the initial scene with the fitted values")
+                   help="the initial scene with the fitted values (several targets: FIT.toml "
+                   "for the first, FIT.1.toml, ... for the others)")
     p.add_argument("--report", metavar="REPORT.json")
-    p.add_argument("--plot", metavar="FIT.png", help="target, fit and residual side by side")
+    p.add_argument("--plot", metavar="FIT.png", help="target, fit and residual side by side "
+                   "(several targets: FIT.png, FIT.1.png, ...)")
     p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
     p.add_argument("--starts", type=_positive_int("--starts"), default=1,
                    help="number of starts (the first is the initial scene; others random "
@@ -216,8 +218,12 @@ def _cmd_fit(args) -> int:
     if len(targets) != len(args.scenes):
         raise CLIError(f"{len(targets)} target image(s) but {len(args.scenes)} --scene "
                        f"file(s): give one --scene per target")
-    _check_outputs([("-o", args.output, (".toml",)), ("--report", args.report, (".json",)),
-                    ("--plot", args.plot, _plot_extensions() if args.plot else ())],
+    # one fitted scene (and plot) per target: -o FIT.toml, FIT.1.toml, ...
+    outputs = _numbered(args.output, len(targets))
+    plots = _numbered(args.plot, len(targets)) if args.plot else [None]
+    _check_outputs([("-o", o, (".toml",)) for o in outputs]
+                   + [("--report", args.report, (".json",))]
+                   + [("--plot", p, _plot_extensions() if p else ()) for p in plots],
                    args.force)
     images = [load_image(t) for t in targets]
     scenes = [load_scene(s) for s in args.scenes]
@@ -269,19 +275,28 @@ def _cmd_fit(args) -> int:
         for p in profiles.values():
             for w in p.warnings:
                 print(f"warning: {w}", file=sys.stderr)
-    result.save_scene(args.output, overwrite=args.force)
-    written = [args.output]
+    for k, out in enumerate(outputs):
+        result.save_scene(out, overwrite=args.force, index=k)
+    written = list(outputs)
     if args.report:
         result.to_json(args.report, overwrite=args.force)
         written.append(args.report)
     if args.plot:
         from fitting._plot import plot_fit
 
-        fitted = np.asarray(render(result.scene))
-        plot_fit(images[0], fitted, args.plot, title=f"{args.free} ({args.solver})")
-        written.append(args.plot)
+        for k, (image, plot) in enumerate(zip(images, plots)):
+            fitted = np.asarray(render(result.scenes[k]))
+            where = f", {targets[k]}" if len(images) > 1 else ""
+            plot_fit(image, fitted, plot, title=f"{args.free} ({args.solver}{where})")
+            written.append(plot)
     print(f"wrote {', '.join(written)}")
     return 0 if result.success else 1
+
+
+def _numbered(path: str, n: int) -> list[str]:
+    """``path`` and, for ``n > 1``, ``stem.1.ext`` ... ``stem.{n-1}.ext`` beside it."""
+    stem, ext = os.path.splitext(path)
+    return [path] + [f"{stem}.{k}{ext}" for k in range(1, n)]
 
 
 def _plot_extensions() -> tuple[str, ...]:

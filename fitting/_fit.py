@@ -1065,6 +1065,7 @@ class _Setup:
     theta0: np.ndarray
     args: tuple
     n_used: int
+    notes: tuple[str, ...] = ()  # warnings about the set-up itself
 
 
 def _weights_each(weights, n: int, of: str, per: str) -> list:
@@ -1131,13 +1132,18 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
             zip(specs, view.offsets[:-1], view.offsets[1:])}
     maps = tuple(tuple((s, *offs[s.name]) for s in found) for found in per_scene)
     theta0 = np.zeros(view.size)
-    filled = set()
-    for sc, found in zip(scenes, per_scene):
+    filled, notes = set(), []
+    for k, (sc, found) in enumerate(zip(scenes, per_scene)):
         for s in found:
+            a, b = offs[s.name]
+            value = np.asarray(s.leaf(sc), np.float64)[s.index].reshape(-1)
             if s.name not in filled:
-                a, b = offs[s.name]
-                theta0[a:b] = np.asarray(s.leaf(sc), np.float64)[s.index].reshape(-1)
+                theta0[a:b] = value
                 filled.add(s.name)
+            elif not np.array_equal(value, theta0[a:b]) and s.name not in notes:
+                notes.append(s.name)
+    notes = [f"{n} is shared by the scenes but their initial values differ: the fit "
+             f"started from the first scene's that has it" for n in notes]
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
     per_target = _weights_each(prep.get("weights"), len(targets), f"{len(targets)} targets",
@@ -1154,7 +1160,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                         saturation_aware=prep["saturation_aware"], space=prep["space"],
                         clip=float(prep["clip"]))
     args = (tuple(scenes), tuple(ys), tuple(ws), tuple(sats))
-    return _Setup(residual, view, theta0, args, n_used)
+    return _Setup(residual, view, theta0, args, n_used, tuple(notes))
 
 
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
@@ -1168,20 +1174,34 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     rss = float(losses[best]) if rss is None else rss
     comp = view.component_names()
     bases = [s.name for s in view.specs for _ in range(s.size)]
-    unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
-                       scale_by_residuals=not absolute)
-    name, msg = _result_message(int(codes[best]))
-    warnings = list(unc.warnings)
     lo, hi = component_bounds(view)
-    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
-    edge = [i for i in range(theta.size)
-            if np.isfinite(unc.stderr[i]) and (theta[i] - lo[i] <= NUDGE * width[i]
-                                               or hi[i] - theta[i] <= NUDGE * width[i])]
-    if edge:
+    bounded = np.isfinite(hi - lo)
+    unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
+                       scale_by_residuals=not absolute,
+                       spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0))
+    name, msg = _result_message(int(codes[best]))
+    warnings = list(setup.notes) + list(unc.warnings)
+    if name != "successful":
+        # a solve cut short is not at a minimum: chi^2 says nothing about the noise model
+        warnings = [w for w in warnings if not w.startswith("chi^2 / dof")]
+    width = np.where(bounded, hi - lo, 1.0)
+    finite = np.isfinite(unc.stderr)
+    at = [i for i in range(theta.size)
+          if finite[i] and (theta[i] - lo[i] <= NUDGE * width[i]
+                            or hi[i] - theta[i] <= NUDGE * width[i])]
+    near = [i for i in range(theta.size) if finite[i] and i not in at
+            and min(theta[i] - lo[i], hi[i] - theta[i]) < 2.0 * unc.stderr[i]]
+    if at:
         warnings.append(
-            f"{', '.join(f'{comp[i]} = {theta[i]:.4g}' for i in edge)} ended at a bound: "
+            f"{', '.join(f'{comp[i]} = {theta[i]:.4g}' for i in at)} ended at a bound: "
             f"the uncertainty there is one-sided, which a standard error (symmetric, from "
-            f"the curvature) does not describe")
+            f"the curvature) does not describe (fitting.profile, --profile: an interval "
+            f"that stops at the bound)")
+    if near:
+        warnings.append(
+            f"{', '.join(f'{comp[i]} = {theta[i]:.4g} +- {unc.stderr[i]:.3g}' for i in near)}"
+            f": a bound lies within 2 standard errors, so the symmetric interval crosses it "
+            f"(fitting.profile, --profile: an interval that stops at the bound)")
     if stall:
         drop, moved = stall
         where = ", ".join(f"{comp[i]} = {theta[i]:.4g}" for i in moved)
@@ -1310,7 +1330,7 @@ def _number(v) -> bool:
 
 
 def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noise,
-                   poisson_floor, nan_policy, free) -> None:
+                   poisson_floor, nan_policy, free, clip) -> None:
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
         raise FitError(f"{name} = {value!r}: must be {what}")
@@ -1337,6 +1357,8 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
                 "1 / sigma)")
     if not (_number(poisson_floor) and 0 < poisson_floor < np.inf):
         bad("poisson_floor", poisson_floor, "a finite number > 0")
+    if not (_number(clip) and 0 < clip < np.inf):
+        bad("clip", clip, "a finite number > 0 (the value clipped targets saturate at)")
     if nan_policy not in ("error", "mask"):
         bad("nan_policy", nan_policy, "'error' or 'mask'")
     names = [free] if isinstance(free, str) else free
@@ -1379,7 +1401,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     noise, sigma, poisson_floor = prep["noise"], prep["sigma"], prep["poisson_floor"]
     _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
                    learning_rate=learning_rate, sigma=sigma, noise=noise,
-                   poisson_floor=poisson_floor, nan_policy=prep["nan_policy"], free=free)
+                   poisson_floor=poisson_floor, nan_policy=prep["nan_policy"], free=free,
+                   clip=prep["clip"])
     b = len(targets_b)
     # fit_batch: one weight array per item; a single item passes a list on to its targets
     item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1

@@ -76,6 +76,10 @@ class FitResult:
 
     def table(self, truth: dict[str, np.ndarray] | None = None) -> str:
         """A plain-text table: parameter, (true), initial, fitted +- standard error."""
+        missing = [n for n in self.names if truth is not None and n not in truth]
+        if missing:
+            raise KeyError(f"truth has no {', '.join(missing)} (give every fitted parameter: "
+                           f"{', '.join(self.names)})")
         flat = lambda d: np.concatenate([np.ravel(d[n]) for n in self.names])  # noqa: E731
         ini, val, se = flat(self.initial), flat(self.value), flat(self.stderr)
         tru = flat(truth) if truth is not None else None
@@ -130,5 +134,7 @@ class FitResult:
         """Write the fitted scene as a TOML scene file (loadable as any scene)."""
         from diffphong._scene_io import save_scene
 
+        if not -len(self.scenes) <= index < len(self.scenes):
+            raise IndexError(f"index = {index}: this fit has {len(self.scenes)} scene(s)")
         save_scene(self.scenes[index], path, overwrite=overwrite)
 

@@ -35,23 +35,40 @@ class Uncertainty:
         return not self.null_directions
 
 
-def _describe_direction(v: np.ndarray, names: list[str], bases: list[str]) -> str:
+def _describe_direction(v: np.ndarray, col: np.ndarray, names: list[str],
+                        bases: list[str]) -> tuple[str, str, list[int]]:
+    """``(what, along, big)``: which parameters a null direction ``v`` of the
+    column-scaled problem involves (``big``: its components above a tenth of the largest,
+    a unit-free measure), as the start of a warning, and the direction in natural units
+    (column norms ``col``)."""
     order = np.argsort(-np.abs(v))
     big = [i for i in order if abs(v[i]) > 0.1 * abs(v[order[0]])]
     involved = sorted({bases[i] for i in big}, key=lambda b: bases.index(b))
-    terms = ", ".join(f"{v[i]:+.2f} {names[i]}" for i in big)
-    if len(involved) == 1 and len(big) == 1:
-        return (f"{names[big[0]]} is not identifiable from these data "
-                f"(the images do not depend on it)")
+    natural = v / col
+    natural = natural / np.abs(natural[big]).max()
+    terms = ", ".join(f"{natural[i]:+.3g} {names[i]}" for i in big)
     if len(involved) >= 2:
-        who = " and ".join(involved)
-        return (f"{who} are identifiable only in combination; the images stay the same "
-                f"along the direction {terms}")
-    return f"only a combination of {terms} is identifiable"
+        return (f"{' and '.join(involved)} are identifiable only in combination; the images "
+                f"stay the same along", terms, big)
+    return f"{involved[0]} is identifiable only up to a change along", terms, big
+
+
+def _single(names: list[str], dead: bool, effect: float) -> str:
+    """The warning for components unidentifiable each by itself (one parameter's)."""
+    one = len(names) == 1
+    who = f"{', '.join(names)} {'is' if one else 'are'}"
+    if dead:
+        return (f"{who} not identifiable from these data: the images do not change with "
+                f"{'it' if one else 'them'} at any pixel (also the case for a value that acts "
+                f"only through a hard edge, such as a spot's cutoff with smooth = 0)")
+    return (f"{who} not identifiable from these data: across {'its' if one else 'their'} "
+            f"range {'it' if one else 'each'} changes the images by at most {effect:.2g} of "
+            f"what the most influential value does (below rcond)")
 
 
 def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: list[str],
-            n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True) -> Uncertainty:
+            n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True,
+            spans: np.ndarray | None = None) -> Uncertainty:
     """Covariance, standard errors, correlations and unconstrained directions.
 
     ``jac``: ``(n, p)`` weighted Jacobian in natural units; ``residuals``: ``(n,)``;
@@ -61,14 +78,20 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
     J = np.asarray(jac, dtype=np.float64)
     r = np.asarray(residuals, dtype=np.float64)
     return analyse_gram(J.T @ J, float(r @ r), names, bases, n_used, rcond=rcond,
-                        scale_by_residuals=scale_by_residuals)
+                        scale_by_residuals=scale_by_residuals, spans=spans)
 
 
 def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str],
-                 n_used: int, rcond: float = 1e-5,
-                 scale_by_residuals: bool = True) -> Uncertainty:
+                 n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True,
+                 spans: np.ndarray | None = None) -> Uncertainty:
     """:func:`analyse` from the Gram matrix ``J^T J`` ``(p, p)`` (float64) and the residual
-    sum of squares: everything needed, without the tall Jacobian."""
+    sum of squares: everything needed, without the tall Jacobian.
+
+    ``spans``: how far each component can plausibly move (a bounded range's width, else
+    its magnitude + 1); a component whose column norm times its span is below ``rcond``
+    of the largest such product changes the images too little to be measured and is
+    reported like one they do not depend on (column scaling alone hides it: a tiny column
+    that is not collinear with the others keeps a scaled singular value near 1)."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
     dof = max(n_used - p, 1)
@@ -89,11 +112,15 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     vt = vecs[:, order].T
     smax = sv[0] if sv.size and sv[0] > 0 else 1.0
     null = [vt[k] for k in range(len(sv)) if sv[k] <= rcond * smax]
-    for k in np.flatnonzero(dead):
+    effect = col * (np.ones(p) if spans is None else np.asarray(spans, np.float64))
+    weak = ~dead & (effect < rcond * effect.max(initial=0.0))
+    alone = {}  # components unidentifiable by themselves: whether their column is zero
+    for k in np.flatnonzero(dead | weak):
         e = np.zeros(p)
         e[k] = 1.0
         if not any(abs(v[k]) > 0.99 for v in null):
             null.append(e)
+        alone[int(k)] = bool(dead[k])
 
     # Pseudo-inverse of J^T J in scaled coordinates, then unscaled: D^-1 (Js^T Js)^+ D^-1.
     inv_s2 = np.where(sv > rcond * smax, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
@@ -105,6 +132,9 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         unconstrained |= np.abs(v) > 1e-3
     var[unconstrained] = np.inf
     stderr = np.sqrt(np.maximum(var, 0.0))
+    # (a covariance of unconstrained values is not one: NaN there, as their correlations)
+    cov[unconstrained, :] = np.nan
+    cov[:, unconstrained] = np.nan
     # Correlations do not depend on s^2 (which is 0 for a perfect fit): use the unscaled
     # covariance.
     cov_u = cov_s / np.outer(col_safe, col_safe)
@@ -122,11 +152,26 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             f"{'too small' if variance > 1 else 'too large'} by "
             f"~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x "
             f"(leave sigma out to scale them by the residuals)")
-    seen = set()
+    # one warning per set of parameters involved, listing every direction (per-channel
+    # degeneracies give one per colour channel); components alone get their own
+    grouped: dict[str, list[str]] = {}
+    named = set(alone)
     for v in null:
-        msg = _describe_direction(v, names, bases)
-        key = msg.split(";")[0]
-        if key not in seen:
-            seen.add(key)
-            warnings.append(msg)
+        k = int(np.argmax(np.abs(v)))
+        if k in alone and abs(v[k]) > 0.99:
+            continue
+        what, along, big = _describe_direction(v, col_safe, names, bases)
+        grouped.setdefault(what, []).append(along)
+        named.update(big)
+    warnings += [f"{what} {' and along '.join(alongs)}" for what, alongs in grouped.items()]
+    singles: dict[tuple[str, bool], list[int]] = {}
+    for k, is_dead in sorted(alone.items()):
+        singles.setdefault((bases[k], is_dead), []).append(k)
+    top = max(effect.max(initial=0.0), 1e-300)
+    warnings += [_single([names[k] for k in ks], is_dead, max(effect[ks]) / top)
+                 for (_, is_dead), ks in singles.items()]
+    stray = [names[i] for i in np.flatnonzero(unconstrained) if i not in named]
+    if stray:
+        warnings.append(f"{', '.join(stray)}: also in a direction the data do not constrain "
+                        f"(with a small share), so the standard error is infinite")
     return Uncertainty(cov, stderr, corr, sv, variance, dof, null, warnings)

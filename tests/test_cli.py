@@ -168,6 +168,29 @@ def test_fit_profile_intervals_are_printed_and_reported(tmp_path, scene_file, ca
     assert [line for line in out.splitlines() if line.startswith("materials.red.kd[g]")]
 
 
+def test_fit_of_several_targets_writes_every_fitted_scene(tmp_path, scene_file):
+    """-o had written the first scene only: a value free in the second alone was lost."""
+    blue = '[materials.blue]\nka = 0.1\nkd = [0.1, 0.2, 0.8]\nks = 0.5\nalpha = 32\n\n'
+    second = SCENE.replace("[materials.red]", blue + "[materials.red]").replace(
+        'material = "red"', 'material = "blue"')
+    truths = [dp.load_scene(scene_file), dp.loads_scene(second)]
+    paths = []
+    for k, (truth, text) in enumerate(zip(truths, (SCENE, second))):
+        target = tmp_path / f"t{k}.exr"
+        dp.save_image(target, dp.render(truth))
+        init = tmp_path / f"init{k}.toml"
+        init.write_text(text.replace("kd = [0.1, 0.2, 0.8]", "kd = [0.3, 0.3, 0.3]"))
+        paths += ["--target", str(target), "--scene", str(init)]
+    out, plot = tmp_path / "fit.toml", tmp_path / "fit.png"
+    assert main(["fit", *paths, "--free", "materials.red.ks,materials.blue.kd", "-o", str(out),
+                 "--plot", str(plot)]) == 0
+    blue = dp.load_scene(tmp_path / "fit.1.toml").materials
+    np.testing.assert_allclose(np.asarray(blue.kd[blue.names.index("blue")]), [0.1, 0.2, 0.8],
+                               rtol=1e-3)
+    assert "blue" not in dp.load_scene(out).materials.names
+    assert plot.stat().st_size > 0 and (tmp_path / "fit.1.png").stat().st_size > 0
+
+
 def test_fit_errors(tmp_path, scene_file, capsys):
     target = tmp_path / "t.exr"
     dp.save_image(target, np.zeros((20, 24, 3), np.float32))

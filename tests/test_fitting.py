@@ -765,6 +765,7 @@ def test_fit_multi_shares_the_material_across_two_lightings(scene_a):
     res = fitting.fit_multi(targets, starts, MATERIAL)
     assert res.success, res.status
     assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+    assert not any("initial values differ" in w for w in res.warnings)
     assert len(res.scenes) == 2
     assert np.allclose(np.asarray(res.scenes[1].lights.position[0]), [-3.0, 3.0, 2.0])
     for fitted, want in zip(res.scenes, targets):
@@ -774,7 +775,8 @@ def test_fit_multi_shares_the_material_across_two_lightings(scene_a):
 def test_fit_multi_takes_one_weight_array_per_target(scene_a):
     truths = [scene_a, light0(scene_a, "position", [-3.0, 3.0, 2.0])]
     targets = [render(s) for s in truths]
-    starts = [perturbed(s, MATERIAL, seed=7) for s in truths]
+    # the second scene's start differs: the first scene's is taken, and the fit says so
+    starts = [perturbed(truths[0], MATERIAL, seed=7), perturbed(truths[1], MATERIAL, seed=8)]
     # Image 2 replaced by garbage and weighted 0: the fit is that of image 1 alone.
     junk = np.full_like(targets[1], 0.9)
     ones = np.ones_like(targets[0])
@@ -782,6 +784,9 @@ def test_fit_multi_takes_one_weight_array_per_target(scene_a):
                             weights=[ones, np.zeros_like(ones)])
     assert res.success, res.status
     assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+    assert [w for w in res.warnings if "initial values differ" in w] == [
+        f"{n} is shared by the scenes but their initial values differ: the fit started from "
+        f"the first scene's that has it" for n in MATERIAL]
     with pytest.raises(FitError, match="3 weight arrays for 2 targets"):
         fitting.fit_multi(targets, starts, MATERIAL, weights=[ones] * 3)
 
@@ -926,6 +931,10 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(sigma=0.01, noise="poisson"), "it does not go with noise = 'poisson'"),
         (dict(noise="poisson", poisson_floor=0.0), "poisson_floor = 0.0: must be a finite"),
         (dict(nan_policy="drop"), "nan_policy = 'drop': must be 'error' or 'mask'"),
+        # clip: "x" was a bare TypeError, nan censored nothing, 0 censored everything
+        (dict(clip="x"), "clip = 'x': must be a finite number > 0"),
+        (dict(clip=float("nan"), saturation_aware=True), "clip = nan: must be a finite"),
+        (dict(clip=0.0, saturation_aware=True), "clip = 0.0: must be a finite number > 0"),
         (dict(boxes={"materials.red.kd": (0, 1, 2)}), "must be a pair (lo, hi) of numbers"),
         (dict(boxes={"materials.red.kd": (-5, 5)}), "(-5, 5): must lie within its bounds [0, 1]"),
     ]
@@ -1050,3 +1059,66 @@ def test_result_report(material_fit, scene_a, tmp_path):
     assert rep["parameters"]["materials.red.alpha"]["value"] == pytest.approx(32.0, rel=1e-6)
     assert rep["parameters"]["materials.red.kd"]["initial"] == pytest.approx(
         res.initial["materials.red.kd"].tolist())
+
+
+# ------------------------------------------------------ identifiability from Gram matrices
+# Hand-made J^T J: the expectations are arithmetic on them, independent of any fit.
+
+
+def test_a_component_too_weak_to_measure_is_unidentifiable():
+    """Column scaling hides a tiny column that is not collinear with the others (an audit:
+    a highlight masked out left ks with a standard error of 4e9 and no warning)."""
+    gram = np.diag([4.0, 1e-18, 0.0])
+    u = fitting.analyse_gram(gram, 10.0, ["a", "b[r]", "c"], ["a", "b", "c"], 100)
+    assert not u.identifiable
+    assert u.stderr[0] == pytest.approx(np.sqrt(10.0 / 97 / 4.0))  # s^2 / G_aa
+    assert np.isinf(u.stderr[1]) and np.isinf(u.stderr[2])
+    assert np.isnan(u.covariance[1, 1]) and np.isnan(u.covariance[0, 2])
+    assert u.warnings == [
+        "b[r] is not identifiable from these data: across its range it changes the images "
+        "by at most 5e-10 of what the most influential value does (below rcond)",
+        "c is not identifiable from these data: the images do not change with it at any "
+        "pixel (also the case for a value that acts only through a hard edge, such as a "
+        "spot's cutoff with smooth = 0)"]
+    # the span decides: the same column over a 1e10 times wider range is measurable
+    wide = fitting.analyse_gram(np.diag([4.0, 1e-18]), 10.0, ["a", "b"], ["a", "b"], 100,
+                                spans=np.array([1.0, 1e10]))
+    assert wide.identifiable and not wide.warnings
+
+
+def test_a_scale_free_parameter_is_named_with_the_direction_it_cannot_tell():
+    """A direction's length: the data constrain everything but the change along d itself
+    (the warning had said that only that combination is identifiable)."""
+    d = np.array([2.0, 2.0, 1.0]) / 3.0
+    gram = np.eye(3) - np.outer(d, d)
+    names = ["dir[x]", "dir[y]", "dir[z]"]
+    u = fitting.analyse_gram(gram, 1.0, names, ["dir"] * 3, 50)
+    assert u.warnings in (["dir is identifiable only up to a change along +1 dir[x], "
+                           "+1 dir[y], +0.5 dir[z]"],
+                          ["dir is identifiable only up to a change along -1 dir[x], "
+                           "-1 dir[y], -0.5 dir[z]"])
+
+
+def test_every_direction_of_a_per_channel_degeneracy_is_listed():
+    """ka x light ambient per channel: three null directions, one warning listing all
+    three (it had shown one channel); a component with a small share in a null direction
+    is named too."""
+    names = [f"ka[{c}]" for c in "rgb"] + [f"la[{c}]" for c in "rgb"]
+    bases = ["ka"] * 3 + ["la"] * 3
+    gram = np.zeros((6, 6))
+    for c in range(3):  # columns ka_c and la_c equal: only their sum is measured
+        gram[np.ix_([c, c + 3], [c, c + 3])] = 1.0
+    u = fitting.analyse_gram(gram, 1.0, names, bases, 50)
+    assert len(u.warnings) == 1
+    w = u.warnings[0]
+    assert w.startswith("ka and la are identifiable only in combination; the images stay "
+                        "the same along")
+    assert all(f"ka[{c}]" in w and f"la[{c}]" in w for c in "rgb")
+    assert w.count(" and along ") == 2
+    # a third parameter with a 5 % share in the null direction of a and b
+    v = np.array([1.0, -1.0, 0.05]) / np.sqrt(2.0025)
+    gram = np.eye(3) - np.outer(v, v)
+    u = fitting.analyse_gram(gram, 1.0, ["a", "b", "s"], ["a", "b", "s"], 50)
+    assert np.isinf(u.stderr[2])
+    assert u.warnings[-1] == ("s: also in a direction the data do not constrain (with a small "
+                              "share), so the standard error is infinite")

@@ -56,6 +56,19 @@ def test_the_least_squares_ks_of_red_is_outside_its_bound(linear_problem):
     assert ols[0][0][1] < -0.5 * ols[0][1][1]  # the setting the next test needs
     assert result.value["materials.red.ks"][0] < 1e-3
     assert any("ended at a bound" in w for w in result.warnings)
+    # blue's ks: 0.0077 +- 0.0080 by least squares, so 0 is within 2 standard errors
+    near = [w for w in result.warnings if "a bound lies within 2 standard errors" in w]
+    assert len(near) == 1 and near[0].startswith("materials.red.ks[b] = 0.00769")
+
+
+def test_a_solve_cut_short_does_not_blame_the_noise_model(linear_problem):
+    """chi^2 / dof of a solve stopped by max_steps says nothing about the noise."""
+    y, start, _, _ = linear_problem
+    capped = fitting.fit(y, start, FREE, sigma=SIGMA, max_steps=1)
+    assert capped.status != "successful"
+    # far from 1 (the warning's threshold: 1 + 5 sqrt(2 / dof) = 1.13)
+    assert capped.loss / (capped.n_residuals - 6) > 1.5
+    assert not any(w.startswith("chi^2 / dof") for w in capped.warnings)
 
 
 def test_profile_intervals_of_a_linear_model(linear_problem):

@@ -1,4 +1,4 @@
-"""Profile-likelihood intervals: how far a fitted value can move before the data object.
+"""Profile-likelihood intervals: how far a fitted value can move before the data rule it out.
 
 For a free component ``theta_k`` the profile loss is the weighted sum of squares with
 ``theta_k`` held at ``v`` and every other free value fitted again,
@@ -32,7 +32,7 @@ from diffphong import Scene
 from ._bounds import component_bounds
 from ._fit import PREPARATION, _setup, absolute_weights, fit, fit_multi, free_specs, preparation
 from ._params import FitError, ParamView, available_params, component, split_component
-from ._result import FitResult
+from ._result import FitResult, _jsonable
 
 #: The search steps in standard errors (without a finite one: a 20th of a bounded range,
 #: else a 10th of ``|value| + 1``) and stops refining an end when a point's ``delta`` is
@@ -71,16 +71,10 @@ class Profile:
         return self.estimate - half, self.estimate + half
 
     def to_dict(self) -> dict:
-        f = lambda x: float(x) if math.isfinite(x) else None  # noqa: E731
-        return {
-            "level": self.level, "estimate": f(self.estimate), "stderr": f(self.stderr),
-            "lower": f(self.lower), "upper": f(self.upper),
-            "lower_at_bound": self.lower_at_bound, "upper_at_bound": self.upper_at_bound,
-            "wald": [f(w) for w in self.wald], "threshold": self.threshold,
-            "values": [float(v) for v in self.values],
-            "delta": [float(d) for d in self.delta], "fits": self.fits,
-            "warnings": list(self.warnings),
-        }
+        """JSON-able (non-finite numbers as ``None``), without the component's name."""
+        d = dataclasses.asdict(self)
+        d.pop("component")
+        return _jsonable({**d, "wald": list(self.wald)})
 
 
 @eqx.filter_jit

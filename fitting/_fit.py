@@ -1133,7 +1133,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     maps = tuple(tuple((s, *offs[s.name]) for s in found) for found in per_scene)
     theta0 = np.zeros(view.size)
     filled, notes = set(), []
-    for k, (sc, found) in enumerate(zip(scenes, per_scene)):
+    for sc, found in zip(scenes, per_scene):
         for s in found:
             a, b = offs[s.name]
             value = np.asarray(s.leaf(sc), np.float64)[s.index].reshape(-1)
@@ -1176,14 +1176,13 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     bases = [s.name for s in view.specs for _ in range(s.size)]
     lo, hi = component_bounds(view)
     bounded = np.isfinite(hi - lo)
+    name, msg = _result_message(int(codes[best]))
+    # (a solve cut short is not at a minimum: its chi^2 says nothing about the noise)
     unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
                        scale_by_residuals=not absolute,
-                       spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0))
-    name, msg = _result_message(int(codes[best]))
+                       spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
+                       check_chi2=name == "successful")
     warnings = list(setup.notes) + list(unc.warnings)
-    if name != "successful":
-        # a solve cut short is not at a minimum: chi^2 says nothing about the noise model
-        warnings = [w for w in warnings if not w.startswith("chi^2 / dof")]
     width = np.where(bounded, hi - lo, 1.0)
     finite = np.isfinite(unc.stderr)
     at = [i for i in range(theta.size)

@@ -83,7 +83,7 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
 
 def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str],
                  n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True,
-                 spans: np.ndarray | None = None) -> Uncertainty:
+                 spans: np.ndarray | None = None, check_chi2: bool = True) -> Uncertainty:
     """:func:`analyse` from the Gram matrix ``J^T J`` ``(p, p)`` (float64) and the residual
     sum of squares: everything needed, without the tall Jacobian.
 
@@ -91,7 +91,9 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     its magnitude + 1); a component whose column norm times its span is below ``rcond``
     of the largest such product changes the images too little to be measured and is
     reported like one they do not depend on (column scaling alone hides it: a tiny column
-    that is not collinear with the others keeps a scaled singular value near 1)."""
+    that is not collinear with the others keeps a scaled singular value near 1).
+    ``check_chi2``: warn when chi^2 / dof of absolute weights is far from 1 (not for a
+    solve that stopped short of a minimum)."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
     dof = max(n_used - p, 1)
@@ -145,7 +147,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
 
     warnings = []
     # With absolute weights chi^2 / dof is ~1 +- sqrt(2 / dof) when the noise model holds.
-    if not scale_by_residuals and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
+    if check_chi2 and not scale_by_residuals and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
         warnings.append(
             f"chi^2 / dof = {variance:.3g} with the given noise sigmas, far from 1: the noise "
             f"level or the model is wrong, and the standard errors are "

@@ -128,17 +128,41 @@ def safe_normalize(v: V3) -> V3:
     return v * safe_inv_norm(v)
 
 
+@jax.custom_jvp
+def scale_free(v, m):
+    """``v / m`` (``v`` where ``m == 0``), for ``m`` the largest ``|component|`` of the
+    vector or equation ``v`` belongs to, whose every use is invariant to its scale.
+
+    Its derivative drops the scale's own term ``-v dm / m^2``: that term lies along ``v``,
+    which the result's users do not see (a direction normalised, a plane equation), so the
+    gradients they give are exact; and it would overflow for small ``m`` (``m^2`` below the
+    float type's range: a light direction of length 1e-253 in float64 gave NaN). For ``m``
+    below the smallest normal number (which scene files refuse) the derivative is 0.
+    """
+    return v / jnp.where(m > 0, m, 1.0)
+
+
+@scale_free.defjvp
+def _scale_free_jvp(primals, tangents):
+    v, m = primals
+    dv, _ = tangents
+    s = jnp.where(m > 0, m, 1.0)
+    normal = m >= jnp.finfo(jnp.result_type(m)).tiny
+    return v / s, jnp.where(normal, dv / jnp.where(normal, s, 1.0), 0.0)
+
+
 def unit_direction(v: V3) -> V3:
     """``v / |v|`` for a direction given in a scene (a light's, the camera's ``target - eye``
     and ``up``), of any length the float type holds; the zero vector maps to zero.
 
-    ``v`` is divided by its largest ``|component|`` first: :func:`safe_normalize` alone
-    squares it, which under- or overflows for lengths far from 1 (float32: below ~1e-12
-    it counted as zero, above ~1e19 as infinite). The derivative is exact, as the result
-    does not change along ``v`` itself.
+    ``v`` is divided by its largest ``|component|`` first (:func:`scale_free`):
+    :func:`safe_normalize` alone squares it, which under- or overflows for lengths far
+    from 1 (float32: below ~1e-12 it counted as zero, above ~1e19 as infinite). The
+    derivative is that of the render: every user normalises, so nothing sees the
+    direction's length.
     """
     m = jnp.maximum(jnp.maximum(jnp.abs(v.x), jnp.abs(v.y)), jnp.abs(v.z))
-    return safe_normalize(v * (1.0 / jnp.where(m > 0, m, 1.0)))
+    return safe_normalize(v.map(lambda c: scale_free(c, m)))
 
 
 def safe_pow(base, exponent, threshold=1e-10):

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._safe import scale_free
+
 LightKind = Literal["ambient", "point", "directional", "spot"]
 LIGHT_KINDS: tuple[str, ...] = ("ambient", "point", "directional", "spot")
 SHADING_MODELS: tuple[str, ...] = ("phong", "blinn-phong")
@@ -158,8 +160,7 @@ class Planes(eqx.Module):
         """
         e = self.equation
         s = jnp.maximum(jnp.maximum(jnp.abs(e[:, 0]), jnp.abs(e[:, 1])), jnp.abs(e[:, 2]))
-        return eqx.tree_at(lambda p: p.equation, self,
-                           e / jnp.where(s > 0, s, 1.0)[:, None])
+        return eqx.tree_at(lambda p: p.equation, self, scale_free(e, s[:, None]))
 
 
 class Lights(eqx.Module):

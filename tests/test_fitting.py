@@ -1122,3 +1122,42 @@ def test_every_direction_of_a_per_channel_degeneracy_is_listed():
     assert np.isinf(u.stderr[2])
     assert u.warnings[-1] == ("s: also in a direction the data do not constrain (with a small "
                               "share), so the standard error is infinite")
+
+
+def test_standard_error_of_a_mean_by_hand():
+    """y = theta + e at three points, residuals (1, -1, 0): dof = n - p = 2, s^2 = 2 / 2,
+    and the standard error is that of a mean of three, sqrt(s^2 / 3)."""
+    u = fitting.analyse(np.ones((3, 1)), np.array([1.0, -1.0, 0.0]), ["m"], ["m"], n_used=3)
+    assert u.dof == 2 and u.residual_variance == pytest.approx(1.0)
+    assert u.stderr[0] == pytest.approx(np.sqrt(1.0 / 3.0))
+
+
+@pytest.mark.parametrize("names", [["materials.red.kd", "materials.red.alpha"],
+                                   ["lights.0.attenuation", "lights.0.diffuse",
+                                    "spheres.0.radius", "lights.0.position"]])
+def test_bound_transforms_round_trip(names):
+    """A fit starts from the initial value itself (a mirrored inverse had started kd at
+    1 - kd, unnoticed by fits that converge anyway): natural -> unconstrained -> natural."""
+    from fitting._bounds import to_natural, to_unconstrained
+
+    view = fitting.ParamView(fitting.resolve(helpers.example_scene(8, 8), names))
+    theta = np.linspace(0.05, 0.9, view.size)  # inside every bound
+    back = np.asarray(to_natural(view, jnp.asarray(to_unconstrained(view, theta))))
+    np.testing.assert_allclose(back, theta, rtol=1e-12)
+
+
+def test_name_prefixes_end_at_a_dot_and_open_bounds_exclude_their_end():
+    scene = helpers.example_scene(8, 8)
+    with pytest.raises(FitError, match="unknown parameter name 'materials.red.k'"):
+        fitting.resolve(scene, ["materials.red.k"])  # not ka, kd, ks
+    assert {s.name for s in fitting.resolve(scene, "lights.0")} == {
+        "lights.0.position", "lights.0.ambient", "lights.0.diffuse", "lights.0.specular",
+        "lights.0.attenuation"}
+    from fitting._bounds import check_initial
+
+    for name, message in (("materials.red.alpha", r"\(0, 1000\]"),
+                          ("spheres.0.radius", r"\(0, inf\)")):
+        view = fitting.ParamView(fitting.resolve(scene, [name]))
+        with pytest.raises(FitError, match=rf"{re.escape(name)} = \[0\.0\] is outside its "
+                                           rf"bounds {message}"):
+            check_initial(view, np.zeros(1))

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import diffphong as dp
@@ -327,6 +327,64 @@ def test_ambient_attenuation(kind):
     np.testing.assert_allclose(on, PKA * La * f * spot, rtol=1e-10)
 
 
+def test_clamp_applies_to_the_sum_with_emission():
+    """The clamp of SPEC section 4 applies once, to the whole sum: emission included
+    (before it, not after), and two lights whose terms are each below 1 but not their sum.
+    Centre pixel: l = n = v = z, q = 1 for the point light."""
+    ke = np.array([0.9, 0.1, 0.0])
+    lit = PKD * 0.5  # (0.25, 0.3, 0.35)
+    got = centre(std_scene(clamp=True, plane_mat=dict(ke=ke),
+                           point=dict(position=[0.0, 0.0, 1.0], diffuse=0.5)))
+    np.testing.assert_allclose(got, np.minimum(ke + lit, 1.0), rtol=1e-12)  # (1, 0.4, 0.35)
+    two = dict(point=dict(position=[0.0, 0.0, 1.0], diffuse=1.0),
+               directional=dict(direction=[0.0, 0.0, -1.0], diffuse=0.8))
+    terms = PKD * 1.0, PKD * 0.8  # (0.5, 0.6, 0.7) and (0.4, 0.48, 0.56): each below 1
+    assert max(terms[0].max(), terms[1].max()) < 1
+    np.testing.assert_allclose(centre(std_scene(clamp=True, **two)),
+                               np.minimum(terms[0] + terms[1], 1.0), rtol=1e-12)
+
+
+def test_sphere_shading_uses_the_unit_normal_at_any_radius():
+    """A sphere of radius 2 about (0, 0, -1): the centre ray meets its top (0, 0, 1), where
+    n = z; a point light at (0, 0, 3): l = z, q = 2, so the pixel is kd Ld / 4 (every other
+    test's shaded sphere has radius 1, where an unnormalised normal goes unnoticed)."""
+    got = centre(std_scene(point=dict(position=[0.0, 0.0, 3.0], diffuse=1.0),
+                           sphere=([0.0, 0.0, -1.0], 2.0)))
+    np.testing.assert_allclose(got, rgb(SPHERE_MAT["kd"]) / 4.0, rtol=1e-12)
+
+
+def test_a_shadow_ray_ends_at_the_light():
+    """SPEC section 4: occluders count on the segment from the point to the light only. A
+    sphere on the ray from the centre pixel's point (the origin) through the light (1, 0, 1),
+    but beyond the light, casts no shadow."""
+    light, centre_s, radius = np.array([1.0, 0.0, 1.0]), np.array([2.0, 0.0, 2.0]), 0.3
+    d = unit(light)
+    t = float(np.dot(centre_s, d))
+    assert np.linalg.norm(centre_s - t * d) < radius and t - radius > np.linalg.norm(light)
+    kw = dict(point=dict(position=light, diffuse=2.0, specular=1.0), sphere=(centre_s, radius))
+    n = np.array([0.0, 0.0, 1.0])
+    expected = bracket(d, n, n, PKD, 2.0, PKS, 1.0, PALPHA) / 2.0  # q^2 = 2
+    np.testing.assert_allclose(centre(std_scene(shadows=True, **kw)), expected, rtol=1e-10)
+
+
+def test_float32_shadows_agree_with_float64_in_a_scene_a_hundred_times_larger():
+    """The shadow ray starts off the surface: without that offset, float32 rounding of a
+    hit point 100 units away put it below its own surface (shadow acne: 29 pixels off by
+    up to 0.11 in an audit). Lengths x 100, light intensities x 100^2: the same image."""
+    k = 100.0
+    s = helpers.example_scene(48, 36, shadows=True)
+    s = eqx.tree_at(
+        lambda s: (s.camera.eye, s.camera.target, s.spheres.center, s.spheres.radius,
+                   s.planes.equation, s.lights.position, s.lights.diffuse, s.lights.specular),
+        s, (s.camera.eye * k, s.camera.target * k, s.spheres.center * k, s.spheres.radius * k,
+            s.planes.equation.at[:, 3].multiply(k), s.lights.position * k,
+            s.lights.diffuse.at[0].multiply(k * k), s.lights.specular.at[0].multiply(k * k)))
+    reference = np.asarray(dp.render(helpers.example_scene(48, 36, shadows=True)))
+    np.testing.assert_allclose(np.asarray(dp.render(s)), reference, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(dp.render(s.astype(jnp.float32)), np.float64),
+                               reference, atol=1e-4)
+
+
 def seg_sphere_distance(a, b, c):
     """Distance from point c to the segment [a, b]."""
     ab = b - a
@@ -590,6 +648,12 @@ def test_aux_buffers(example_scene):
     np.testing.assert_array_equal(normal[~hit], 0.0)
     # aux.image is the image
     np.testing.assert_allclose(aux.image, dp.render(example_scene), rtol=1e-12)
+    # with supersampling the buffers still come from the pixel centre's ray (for an even
+    # s no sub-sample lies there), the image from the mean of the sub-samples
+    for s in (2, 3):
+        sub = dp.render_aux(example_scene.replace_options(samples=s))
+        np.testing.assert_array_equal(np.asarray(sub.object_id), oid)
+        np.testing.assert_allclose(np.asarray(sub.depth)[hit], t[hit], rtol=1e-10)
 
 
 def test_background(example_scene):
@@ -684,7 +748,8 @@ def test_radiance_of_a_ray_does_not_depend_on_the_length_of_its_direction():
 
 def test_gradients_at_rescaled_directions_scale_inversely():
     """f(x) = f(k x) for a direction x, so grad f(k x) = grad f(x) / k (float64; k = 1e13
-    and 1e-13 put |x|^2 outside the renderer's absolute thresholds, 1e-24 to 1e24)."""
+    and 1e-13 put |x|^2 outside the renderer's absolute thresholds, 1e-24 to 1e24; at
+    k = 1e-250, k^2 underflows: the derivative of the scale had made the gradient NaN)."""
     base = _spot_scene()
     target = dp.render(base.replace_options(shadows=True)) * 0.9
 
@@ -695,7 +760,7 @@ def test_gradients_at_rescaled_directions_scale_inversely():
         grad = jax.grad(loss)
         g = np.asarray(grad(where(base)))
         assert np.abs(g).max() > 1e-3
-        for k in (1e-13, 1e13):
+        for k in (1e-13, 1e13, 1e-250, 1e250):
             np.testing.assert_allclose(np.asarray(grad(where(base) * k)) * k, g,
                                        rtol=1e-7, atol=1e-9 * np.abs(g).max())
 
@@ -806,8 +871,26 @@ def hyp_args(draw):
     )
 
 
+#: found by this test (a random seed of a mutation audit): a directional light of length
+#: 1.9e-253, whose scale's derivative overflowed (NaN gradients of its direction)
+TINY_DIRECTION = (
+    (-2.7636965243062965, -0.04053779636398591, -2.2250738585072014e-308), 0.44028159249396603,
+    (0.8506879869191977, -2.4222171724655324e-232, 2.6590459296024136), 0.05,
+    [(0.17014768127400218, 0.25, 0.7245764750666354),
+     (0.5404323932640759, 0.2838007305615838, 0.06063954824150654)],
+    [(0.31697836243491767, 4.0635581112816354e-197, 0.7333222548408794),
+     (0.0348172705537031, 0.47380695553467345, 9.295501811875426e-130)],
+    [420.3628677379222, 223.85320195403648],
+    [(2.0910882527497004e-276, 1.6223305837483597, 2.6378779117722306), (0.0, 0.0, 5.0),
+     (2.9543496397326656, -2.035285819765649, 2.970923207658556)],
+    [(0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.8831373919597486e-253)],
+    [(0.0, 0.0, 1.0), (0.0, 0.0, 1.0), (0.0, 0.0, 1.0)], [90.0, 1.9, 90.0], [0.0, 0.0, 0.0],
+    [0.0, 2.00001, 0.0])
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(hyp_args())
+@example(TINY_DIRECTION)
 def test_image_and_gradient_finite(args):
     scene = hyp_scene(*args)
     img, grads = image_and_grad(scene)

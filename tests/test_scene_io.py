@@ -927,11 +927,20 @@ def test_error_nan_and_inf():
     )
 
 
+def test_smooth_may_equal_the_cutoff():
+    """The documented range is [0, cutoff]: its end is allowed (a mutation audit)."""
+    scene = loads_scene(light_scene_text(SPOT + "cutoff = 20\nsmooth = 20\n"))
+    assert float(scene.lights.smooth[2]) == 20.0
+
+
 def test_error_render_values():
     fails(
         EXAMPLE.replace('model = "phong"', 'model = "lambert"'),
         '[render] model = "lambert": must be one of "phong", "blinn-phong"',
     )
+    for key, old in (("background", "[0, 0, 0]"), ("global_ambient", "[0.05, 0.05, 0.05]")):
+        fails(EXAMPLE.replace(f"{key} = {old}", f"{key} = [0, -0.1, 0]"),
+              f"[render] {key} = [0, -0.1, 0]: must be >= 0")
     fails(EXAMPLE.replace("samples = 1", "samples = 0"), "[render] samples = 0: must be an integer")
     fails(
         EXAMPLE.replace("clamp = true", "clamp = 1"),

@@ -469,6 +469,25 @@ def eqx_replace_material(scene, *, kd, ks, alpha):
                        (m.kd.at[0].set(kd), m.ks.at[0].set(ks), m.alpha.at[0].set(alpha)))
 
 
+def test_exposure_scales_the_signal_before_the_shot_and_read_noise():
+    """SPEC's order: exposure e, then Poisson(k e x) / k (variance e x / k, values on the
+    1/k lattice), then read noise of variance sigma^2 whatever e (not e^2 x / k, e sigma)."""
+    x, e, k = 0.2, 2.0, 100.0
+    obs, _ = ds.apply_noise(np.full((100, 100, 3), x),
+                            ds.SensorModel(exposure=e, photons=k, read_sigma=0, clip=False,
+                                           bits=0), jax.random.key(3))
+    v = obs.astype(np.float64).ravel()
+    np.testing.assert_allclose(v * k, np.rint(v * k), atol=1e-3)
+    bound = 5 * math.sqrt(2 / (v.size - 1))  # of the sample variance, relative
+    assert abs(v.mean() - e * x) < 5 * math.sqrt(e * x / k / v.size)
+    assert abs(v.var(ddof=1) / (e * x / k) - 1) < bound
+    obs, _ = ds.apply_noise(np.full((100, 100, 3), 0.3),
+                            ds.SensorModel(exposure=3.0, photons=0, read_sigma=0.05, clip=False,
+                                           bits=0), jax.random.key(4))
+    v = obs.astype(np.float64).ravel()
+    assert abs(v.var(ddof=1) / 0.05**2 - 1) < bound
+
+
 def test_noise_is_seeded_exposure_clips_and_quantises(tmp_path):
     img = np.random.default_rng(0).uniform(0, 1, (8, 8, 3))
     sensor = ds.SensorModel(exposure=1.5, photons=100, read_sigma=0.02, bits=8)

@@ -246,10 +246,14 @@ def _cmd_fit(args) -> int:
         images, opts["weights"] = _sensor_inputs(args, images)
         opts["scale_covariance"] = False
     profiled = None
-    if args.profile:
+    if args.profile is not None:
         from fitting._profile import check
 
-        asked = None if args.profile.strip() == "all" else args.profile.split(",")
+        asked = [n.strip() for n in args.profile.split(",") if n.strip()]
+        if not asked:
+            raise CLIError(f"--profile {args.profile!r}: give component or parameter names, "
+                           f"or all")
+        asked = None if asked == ["all"] else asked
         profiled = check(scenes, args.free, asked, level=args.level, **opts)
     print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
           file=sys.stderr)

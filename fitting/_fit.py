@@ -1097,10 +1097,10 @@ def free_specs(scenes, free, boxes=None):
     available = [[p.name for p in ps] for ps in params]
     for sc, ps, avail in zip(scenes, params, available):
         here = [n for n in names if _has(avail, n)]
-        # The boxes of this scene's free parameters (a box names one parameter, free
-        # where a free name is it or a prefix of it).
+        # The boxes of this scene's free parameters (a box names one parameter, or one
+        # component free by itself, free where a free name is it or a prefix of it).
         mine = {k: v for k, v in boxes.items()
-                if k in avail and any(_has([k], n) for n in here)}
+                if split_component(k)[0] in avail and any(_has([k], n) for n in here)}
         found = resolve(sc, here, boxes=mine, available=ps) if here else []
         per_scene.append(found)
         for s in found:

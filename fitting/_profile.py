@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -33,6 +34,10 @@ from ._bounds import component_bounds
 from ._fit import PREPARATION, _setup, absolute_weights, fit, fit_multi, free_specs, preparation
 from ._params import FitError, ParamView, available_params, component, split_component
 from ._result import FitResult, _jsonable
+
+#: How many times a profile that finds a lower loss than the fit's is searched again
+#: from that point.
+RECENTRES = 3
 
 #: The search steps in standard errors (without a finite one: a 20th of a bounded range,
 #: else a 10th of ``|value| + 1``) and stops refining an end when a point's ``delta`` is
@@ -101,7 +106,8 @@ def _components(names: list[str], comp: list[str], components) -> list[str]:
     ``None`` for all) among a fit's parameter ``names`` and component names ``comp``."""
     if components is None:
         return list(comp)
-    asked = [components] if isinstance(components, str) else list(components)
+    asked = components.split(",") if isinstance(components, str) else list(components)
+    asked = [c.strip() for c in asked if isinstance(c, str) and c.strip()] or [components]
     out = []
     for c in asked:
         hits = [n for n in comp if n == c or split_component(n)[0] == c]
@@ -115,9 +121,11 @@ def _components(names: list[str], comp: list[str], components) -> list[str]:
 def check(scenes, free, components=None, *, level=0.95, max_fits=MAX_FITS, **options):
     """The components :func:`profile` would profile, or the :class:`FitError` it would
     raise for its arguments, without fitting (the CLI checks before it fits)."""
-    if not (isinstance(level, float | int) and 0 < level < 1):
+    if not (isinstance(level, numbers.Real) and not isinstance(level, bool)
+            and 0 < level < 1):
         raise FitError(f"level = {level!r}: must be a number in (0, 1)")
-    if not (isinstance(max_fits, int) and max_fits >= 2):
+    if not (isinstance(max_fits, numbers.Integral) and not isinstance(max_fits, bool)
+            and max_fits >= 2):
         raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
     if options.get("noise") == "poisson":
         raise FitError("noise = 'poisson' reweights the residuals from the model, so "
@@ -151,6 +159,8 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
 
     if result is None:
         result = run(scenes, free)
+    elif not isinstance(result, FitResult):
+        raise FitError(f"result = {result!r}: must be the FitResult of a fit of these data")
     prep = preparation(**{k: v for k, v in options.items() if k in PREPARATION})
     absolute = absolute_weights(options.get("scale_covariance"), prep["sigma"])
     view = ParamView(free_specs(scenes, free, options.get("boxes"))[0])
@@ -162,47 +172,69 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
     # (a noise-free fit's variance may be 0: every step then leaves the interval)
     scale = 1.0 if absolute else max(result.loss / dof, np.finfo(np.float64).tiny)
-    estimate = np.concatenate([np.ravel(result.value[n]) for n in result.names])
-    stderr = np.concatenate([np.ravel(result.stderr[n]) for n in result.names])
     comp = view.component_names()
     out = {}
+    boxes = dict(options.pop("boxes", None) or {})
     for name in chosen:
         k = comp.index(name)
         base = split_component(name)[0]
-        rest = [c for c in comp if split_component(c)[0] == base and c != name]
-        rest = [n for n in result.names if n != base] + rest
+        # every other free value: the other parameters, and the profiled one's other
+        # components (a component named as a free value is itself one of the names)
+        rest = [n for n in result.names if n not in (base, name)]
+        rest = list(dict.fromkeys(rest + [c for c in comp if split_component(c)[0] == base
+                                          and c != name]))
 
         def evaluate(v, start, name=name, rest=rest):
             scs = _with_value(start, name, v)
-            if rest:
-                r = run(scs, rest, starts=1)  # from the neighbouring point's fit
+            if rest:  # from the neighbouring point's fit, with the boxes of what it frees
+                r = run(scs, rest, starts=1, boxes=_boxes_of(boxes, rest))
                 return float(r.loss), r.scenes, r.status
-            st = _setup(targets, scs, [name], boxes=options.get("boxes"), **prep)
+            st = _setup(targets, scs, [name], boxes=_boxes_of(boxes, [name]), **prep)
             return float(_rss(st.residual, list(scs), st.args)), scs, "successful"
 
         spec = next(sp for sp, sl in view.slices() if sl.start <= k < sl.stop)
         closed = (spec.bound.kind in ("unit", "box", "nonneg"),
                   spec.bound.kind in ("unit", "box", "scaled"))
-        est = float(estimate[k])
+        est = _component(result, name)
         probe = _Probe(evaluate, result.loss, scale)
         probe.seen[est] = (result.loss, result.scenes)
-
-        def search(name=name, est=est, se=float(stderr[k]), bounds=(float(lo[k]),
-                   float(hi[k])), closed=closed, probe=probe):
-            return _search(name, est, se, bounds, closed, probe, q, level, max_fits)
-
-        prof = search()
-        v, least = probe.least()
-        if least < result.loss - 1e-3 * q * scale:
-            # the fit stopped short of the minimum (at a bound, the reparameterisation
-            # approaches it only in the limit): again, relative to the least loss found
-            probe.reference = least
-            prof = search()
-            prof.warnings.insert(0, f"{name} = {v:.6g} fits better than the fit's {est:.6g} "
-                                    f"(by {(result.loss - least) / scale:.3g} variances): "
-                                    f"the interval is relative to that loss")
+        se0 = _component(result, name, "stderr")
+        prof = _search(name, est, se0, (float(lo[k]), float(hi[k])), closed, probe, q, level,
+                       max_fits)
+        for _ in range(RECENTRES):
+            v, least = probe.least()
+            if least >= probe.reference - 1e-3 * q * scale:
+                break
+            # The fit was not at the least loss along this component (at a bound, where
+            # the reparameterisation reaches it only in the limit; or in another basin):
+            # fit every free value again from the better point, and search from there,
+            # relative to that fit's loss.
+            again = run(probe.seen[v][1], free, starts=1, boxes=boxes)
+            centre = _component(again, name)
+            probe.seen[centre] = (float(again.loss), again.scenes)
+            centre, probe.reference = probe.least()
+            se = _component(again, name, "stderr")
+            prof = _search(name, centre, se if math.isfinite(se) else se0,
+                           (float(lo[k]), float(hi[k])), closed, probe, q, level, max_fits)
+            prof.estimate = est
+            prof.warnings.insert(0, f"{name} = {centre:.6g} fits better than the fit's "
+                                    f"{est:.6g} (by {(result.loss - probe.reference) / scale:.3g}"
+                                    f" variances; found refitting from {name} = {v:.6g}): "
+                                    f"the interval is around it, relative to its loss")
         out[name] = prof
     return out
+
+
+def _component(result: FitResult, name: str, what: str = "value") -> float:
+    """Component ``name``'s fitted value (or ``what = "stderr"``) in ``result``."""
+    values = np.concatenate([np.ravel(getattr(result, what)[n]) for n in result.names])
+    return float(values[result.component_names.index(name)])
+
+
+def _boxes_of(boxes: dict, names: list[str]) -> dict:
+    """The boxes of the parameters ``names`` free (a box of ``p`` serves ``p[x]`` too)."""
+    keys = {n for name in names for n in (name, split_component(name)[0])}
+    return {k: v for k, v in boxes.items() if k in keys}
 
 
 class _Probe:
@@ -269,8 +301,11 @@ def _search(name, est, se, bounds, closed, probe, q, level, max_fits) -> Profile
     warnings = []
     bad = [s for s in probe.statuses if s != "successful"]
     if bad:
-        warnings.append(f"{len(bad)} of {len(probe.statuses)} profile fits ended {bad[0]!r}: "
-                        f"their losses may be above the profile's")
+        warnings.append(f"{len(bad)} of {len(probe.statuses)} profile fits ended {bad[0]!r} "
+                        f"(typically a value creeping toward its bound, which the "
+                        f"reparameterisation reaches only in the limit): a loss not at its "
+                        f"minimum is an upper bound of the profile's, so that end of the "
+                        f"interval may be slightly narrow")
     for side, e in zip(("lower", "upper"), ends):
         if math.isnan(e):
             warnings.append(f"the {side} end of {name}'s interval was not reached within "
@@ -301,4 +336,4 @@ def _refine(a, da, b, db, q, h0, start, probe, budget) -> float:
             b, db = v, d
         else:
             a, da, start = v, d, fitted
-    return a + fraction(da, db) * (b - a)
+    return a + min(max(fraction(da, db), 0.0), 1.0) * (b - a)

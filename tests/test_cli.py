@@ -239,6 +239,7 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
         (["-o", o, "--profile", "materials.red.ks"],
          "cannot profile 'materials.red.ks': not a free component of the fit"),
         (["-o", o, "--profile", "all", "--noise", "poisson"], "noise = 'poisson' reweights"),
+        (["-o", o, "--profile", " , "], "--profile ' , ': give component or parameter names"),
     ]
     for extra, message in cases:
         assert main(fit + extra) == 2, extra

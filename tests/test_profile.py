@@ -99,6 +99,50 @@ def test_profile_intervals_of_a_linear_model(linear_problem):
     assert report["lower"] == 0.0 and report["lower_at_bound"] is True
 
 
+def test_profiles_of_components_named_as_free_values(linear_problem):
+    """Free values named by component (kd[r], kd[g], kd[b]): the profiled one must leave
+    the refits' free set (it had stayed in it, and the profile came back flat, [0, 1])."""
+    y, start, _, ols = linear_problem
+    names = ["materials.red.kd[r]", "materials.red.kd[g]", "materials.red.kd[b]",
+             "materials.red.ks"]
+    split = fitting.fit(y, start, names, sigma=SIGMA)
+    p = fitting.profile(y, start, names, ["materials.red.kd[b]"], result=split,
+                        sigma=SIGMA)["materials.red.kd[b]"]
+    (kd_b, _), (se_b, _) = ols[2]
+    assert p.lower == pytest.approx(kd_b - Z95 * se_b, abs=0.02 * se_b)
+    assert p.upper == pytest.approx(kd_b + Z95 * se_b, abs=0.02 * se_b)
+
+
+def test_a_profile_of_a_fit_short_of_its_minimum_is_searched_from_the_better_point(
+        linear_problem):
+    """A solve cut short after one step: the profile finds lower losses, searches again
+    from the least and, the model being linear, gives the least-squares interval, with a
+    warning (its second search had started where the loss was already past the
+    threshold, and its ends came out reversed and outside the bounds)."""
+    y, start, _, ols = linear_problem
+    capped = fitting.fit(y, start, FREE, sigma=SIGMA, max_steps=1)
+    p = fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=capped,
+                        sigma=SIGMA)["materials.red.kd[b]"]
+    (kd_b, _), (se_b, _) = ols[2]
+    assert p.lower == pytest.approx(kd_b - Z95 * se_b, abs=0.05 * se_b)
+    assert p.upper == pytest.approx(kd_b + Z95 * se_b, abs=0.05 * se_b)
+    assert "fits better than the fit's" in p.warnings[0]
+    assert p.estimate == pytest.approx(capped.value["materials.red.kd"][2])
+
+
+def test_a_boxed_parameter_is_profiled_within_its_box(linear_problem):
+    """The refits of the other values had been given the profiled parameter's box too,
+    which they do not free: a FitError."""
+    y, start, _, _ = linear_problem
+    free = ["materials.red.kd", "materials.red.alpha"]
+    boxes = {"materials.red.alpha": (1.0, 100.0)}
+    result = fitting.fit(y, start, free, sigma=SIGMA, boxes=boxes)
+    p = fitting.profile(y, start, free, ["materials.red.alpha"], result=result, sigma=SIGMA,
+                        boxes=boxes)["materials.red.alpha"]
+    assert 1.0 <= p.lower < result.value["materials.red.alpha"][0]
+    assert p.upper <= 100.0
+
+
 def test_profile_of_a_single_free_value_follows_the_loss(linear_problem):
     """With nothing else free, each profile point is the loss itself: checked against the
     weighted sum of squares of the render, in numpy."""
@@ -163,3 +207,9 @@ def test_profile_options_are_checked(linear_problem):
             fitting.profile(y, start, FREE, result=result, **kwargs)
     with pytest.raises(fitting.FitError, match="cannot profile 'lights.0.position'"):
         fitting.profile(y, start, FREE, ["lights.0.position"], result=result)
+    with pytest.raises(fitting.FitError, match="result = 5: must be the FitResult"):
+        fitting.profile(y, start, FREE, result=5)
+    # numpy numbers are numbers, and a comma-separated string names several
+    assert fitting._profile.check([start], FREE, "materials.red.kd[r], materials.red.ks[g]",
+                                  level=np.float32(0.9), max_fits=np.int64(3)) == [
+        "materials.red.kd[r]", "materials.red.ks[g]"]

@@ -185,6 +185,19 @@ def test_single_components_are_free_values_of_their_own(linear_problem):
     assert kd[1] != 0.5
 
 
+def test_boxes_apply_to_a_component_free_by_itself():
+    """A box keyed by the component, or by its parameter (a box keyed by a component had
+    been dropped without a word, and the fit left it)."""
+    from fitting._fit import free_specs
+
+    scene = helpers.example_scene(8, 8)
+    for key in ("lights.0.position[x]", "lights.0.position"):
+        (spec,), _ = free_specs([scene], ["lights.0.position[x]"], {key: (2.0, 2.8)})
+        assert (spec.bound.kind, spec.bound.lo, spec.bound.hi) == ("box", 2.0, 2.8)
+    with pytest.raises(fitting.FitError, match="box given for parameters that are not free"):
+        free_specs([scene], ["lights.0.position"], {"lights.0.position[x]": (2.0, 2.8)})
+
+
 @pytest.mark.parametrize("names, message", [
     (["materials.red.kd[q]"], "unknown component 'materials.red.kd[q]': materials.red.kd "
                               "has the components r, g, b"),

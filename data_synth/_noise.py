@@ -154,10 +154,7 @@ class SensorModel:
     def fit_inputs(self, observed) -> tuple[np.ndarray, np.ndarray]:
         """``(target, weights)`` for fitting a render to ``observed``: the observed image
         divided by the exposure (it is ``exposure`` times the render) and the
-        :meth:`weights` rescaled to match (``exposure / sigma``)."""
-        if not self.exposure > 0:
-            raise ValueError(f"exposure = {self.exposure}: an image taken at zero exposure "
-                             "holds no signal to fit")
+        :meth:`weights` rescaled to match (``exposure / sigma``; the exposure is > 0)."""
         obs = np.asarray(observed, dtype=np.float64)
         return obs / self.exposure, self.weights(obs) * self.exposure
 

@@ -62,7 +62,7 @@ PROGRESS_DIR = "progress"
 HEADER = "header.json"
 ROLES = ("clean", "observed", "scene", "noise")
 
-_SAMPLE_FILE = re.compile(r"^\d+_(clean|observed|scene|noise)\.[a-z]+$")
+_SAMPLE_FILE = re.compile(r"^(\d+)_(clean|observed|scene|noise)\.[a-z]+$")
 
 
 def is_temp_file(name: str) -> bool:
@@ -173,8 +173,8 @@ class GenerateResult:
 
 def _is_sample_file(name: str, n: int) -> bool:
     """Whether ``name`` is a sample file of a dataset of ``n`` samples (its index digits)."""
-    m = re.match(rf"^(\d{{{index_digits(n)}}})_(clean|observed|scene|noise)\.[a-z]+$", name)
-    return m is not None and int(m.group(1)) < n
+    m = _SAMPLE_FILE.match(name)
+    return m is not None and len(m.group(1)) == index_digits(n) and int(m.group(1)) < n
 
 
 def _clear(out: Path, n: int) -> None:

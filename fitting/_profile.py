@@ -32,7 +32,7 @@ from diffphong import Scene
 
 from ._bounds import component_bounds
 from ._fit import PREPARATION, _setup, absolute_weights, fit, fit_multi, free_specs, preparation
-from ._params import FitError, ParamView, available_params, component, split_component
+from ._params import FitError, ParamView, available_params, resolve, split_component
 from ._result import FitResult, _jsonable
 
 #: How many times a profile that finds a lower loss than the fit's is searched again
@@ -90,13 +90,13 @@ def _rss(residual, scenes, args):
 def _with_value(scenes: Sequence[Scene], name: str, v: float) -> list[Scene]:
     """``scenes`` with free component ``name`` (a scalar parameter, or ``param[label]``)
     set to ``v`` in each scene that has it."""
-    base, label = split_component(name)
+    base = split_component(name)[0]
     out = []
     for sc in scenes:
-        spec = next((s for s in available_params(sc) if s.name == base), None)
-        if spec is not None:
-            sc = (component(spec, label) if label is not None else spec).set(
-                sc, jnp.asarray([v]))
+        avail = available_params(sc)
+        if any(s.name == base for s in avail):
+            (spec,) = resolve(sc, [name], available=avail)
+            sc = spec.set(sc, jnp.asarray([v]))
         out.append(sc)
     return out
 
@@ -121,6 +121,11 @@ def _components(names: list[str], comp: list[str], components) -> list[str]:
 def check(scenes, free, components=None, *, level=0.95, max_fits=MAX_FITS, **options):
     """The components :func:`profile` would profile, or the :class:`FitError` it would
     raise for its arguments, without fitting (the CLI checks before it fits)."""
+    return _checked(scenes, free, components, level, max_fits, options)[1]
+
+
+def _checked(scenes, free, components, level, max_fits, options):
+    """:func:`check`'s work: ``(view of the free values, components to profile)``."""
     if not (isinstance(level, numbers.Real) and not isinstance(level, bool)
             and 0 < level < 1):
         raise FitError(f"level = {level!r}: must be a number in (0, 1)")
@@ -132,7 +137,7 @@ def check(scenes, free, components=None, *, level=0.95, max_fits=MAX_FITS, **opt
                        "profile losses at different values are not comparable: profile a "
                        "fit with fixed weights (weights = 1 / sigma per value)")
     view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
-    return _components(view.names, view.component_names(), components)
+    return view, _components(view.names, view.component_names(), components)
 
 
 def profile(target, scene, free, components=None, *, result: FitResult | None = None,
@@ -150,7 +155,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     many = isinstance(target, list | tuple)
     targets = list(target) if many else [target]
     scenes = list(scene) if many else [scene]
-    chosen = check(scenes, free, components, level=level, max_fits=max_fits, **options)
+    view, chosen = _checked(scenes, free, components, level, max_fits, options)
 
     def run(scs, fr, **more):
         opts = {**options, **more}
@@ -163,7 +168,6 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         raise FitError(f"result = {result!r}: must be the FitResult of a fit of these data")
     prep = preparation(**{k: v for k, v in options.items() if k in PREPARATION})
     absolute = absolute_weights(options.get("scale_covariance"), prep["sigma"])
-    view = ParamView(free_specs(scenes, free, options.get("boxes"))[0])
     if result.component_names != view.component_names():
         raise FitError(f"result is a fit of {', '.join(result.names)}, not of the free set "
                        f"{', '.join(view.names)}")

@@ -255,6 +255,11 @@ def _cmd_fit(args) -> int:
                            f"or all")
         asked = None if asked == ["all"] else asked
         profiled = check(scenes, args.free, asked, level=args.level, **opts)
+        if not profiled:  # (only 'all' can come back empty)
+            raise CLIError("--profile all: every free value is a direction or plane equation "
+                           "free as a whole, whose components have flat profiles (their "
+                           "lengths are not identifiable); the fit's table gives their "
+                           "angles' standard errors: leave out --profile")
     print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
           file=sys.stderr)
     if len(images) == 1:

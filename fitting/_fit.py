@@ -39,7 +39,7 @@ from ._bounds import (
 from ._bounds import _forward as bound_forward
 from ._params import FitError, ParamSpec, ParamView, available_params, resolve, split_component
 from ._result import FitResult
-from ._uncertainty import analyse_gram
+from ._uncertainty import analyse_gram, scale_free_summary
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
 #: Parameter groups (first name component) whose values move the primary rays' hits.
@@ -1178,10 +1178,16 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
     bounded = np.isfinite(hi - lo)
     name, msg = _result_message(int(codes[best]))
     # (a solve cut short is not at a minimum: its chi^2 says nothing about the noise)
+    scale_free = [(s, sl) for s, sl in view.slices() if s.scale_free]
+    gauges = []
+    for _, sl in scale_free:
+        g = np.zeros(theta.size)
+        g[sl] = theta[sl]
+        gauges.append(g)
     unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
                        scale_by_residuals=not absolute,
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
-                       check_chi2=name == "successful")
+                       check_chi2=name == "successful", gauges=gauges)
     warnings = list(setup.notes) + list(unc.warnings)
     width = np.where(bounded, hi - lo, 1.0)
     finite = np.isfinite(unc.stderr)
@@ -1245,6 +1251,8 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         starts=spread,
         scenes=list(fitted_scenes),
         n_residuals=setup.n_used,
+        scale_free={s.name: scale_free_summary(theta[sl], unc.covariance[sl, sl])
+                    for s, sl in scale_free},
     )
 
 

@@ -72,6 +72,9 @@ class ParamSpec:
     labels: tuple[str, ...]
     bound: Bound
     per_channel: bool = False  # component "r"/"g"/"b" reaches only that colour channel
+    #: the images depend on the value only up to a positive scale (a light's direction, a
+    #: plane equation): its length is a gauge, held in the uncertainty analysis
+    scale_free: bool = False
 
     @property
     def size(self) -> int:
@@ -114,7 +117,8 @@ def available_params(scene: Scene) -> list[ParamSpec]:
         if kind in ("point", "spot"):
             add(ParamSpec(f"{p}.position", lambda s: s.lights.position, (i,), XYZ, FREE))
         if kind in ("directional", "spot"):
-            add(ParamSpec(f"{p}.direction", lambda s: s.lights.direction, (i,), XYZ, FREE))
+            add(ParamSpec(f"{p}.direction", lambda s: s.lights.direction, (i,), XYZ, FREE,
+                          scale_free=True))
         add(ParamSpec(f"{p}.ambient", lambda s: s.lights.ambient, (i,), RGB, NONNEG, True))
         if kind != "ambient":
             add(ParamSpec(f"{p}.diffuse", lambda s: s.lights.diffuse, (i,), RGB, NONNEG,
@@ -133,7 +137,7 @@ def available_params(scene: Scene) -> list[ParamSpec]:
         add(ParamSpec(f"spheres.{i}.radius", lambda s: s.spheres.radius, (i,), ("",), POSITIVE))
     for i in range(len(scene.planes)):
         add(ParamSpec(f"planes.{i}.equation", lambda s: s.planes.equation, (i,),
-                      ("a", "b", "c", "d"), FREE))
+                      ("a", "b", "c", "d"), FREE, scale_free=True))
     add(ParamSpec("camera.eye", lambda s: s.camera.eye, (), XYZ, FREE))
     add(ParamSpec("camera.target", lambda s: s.camera.target, (), XYZ, FREE))
     add(ParamSpec("camera.fov_y", lambda s: s.camera.fov_y, (), ("",),
@@ -157,7 +161,7 @@ def component(spec: ParamSpec, label: str) -> ParamSpec:
     other components stay as the scene has them)."""
     i = spec.labels.index(label)
     return dataclasses.replace(spec, name=f"{spec.name}[{label}]", index=spec.index + (i,),
-                               labels=(label,))
+                               labels=(label,), scale_free=False)
 
 
 def _component_hits(n: str, avail: list[ParamSpec]) -> list[ParamSpec]:

@@ -101,11 +101,14 @@ def _with_value(scenes: Sequence[Scene], name: str, v: float) -> list[Scene]:
     return out
 
 
-def _components(names: list[str], comp: list[str], components) -> list[str]:
+def _components(names: list[str], comp: list[str], components, gauged=()) -> list[str]:
     """The free components to profile: ``components`` (component or parameter names, or
-    ``None`` for all) among a fit's parameter ``names`` and component names ``comp``."""
+    ``None`` for all) among a fit's parameter ``names`` and component names ``comp``.
+    ``gauged``: the scale-free parameters free as a whole, whose components have flat
+    profiles (the others rescale to make up for one held): left out of ``None``, an error
+    when asked for."""
     if components is None:
-        return list(comp)
+        return [c for c in comp if split_component(c)[0] not in gauged]
     asked = components.split(",") if isinstance(components, str) else list(components)
     asked = [c.strip() for c in asked if isinstance(c, str) and c.strip()] or [components]
     out = []
@@ -114,6 +117,14 @@ def _components(names: list[str], comp: list[str], components) -> list[str]:
         if not hits:
             raise FitError(f"cannot profile {c!r}: not a free component of the fit (free: "
                            f"{', '.join(comp)})")
+        flat = sorted({split_component(h)[0] for h in hits} & set(gauged))
+        if flat:
+            raise FitError(
+                f"cannot profile {c!r}: {flat[0]} is free as a whole, and the images depend "
+                f"on it only up to its length, so holding one component while the others "
+                f"are fitted leaves the loss flat; its uncertainty is the fit's angle (the "
+                f"table's '{flat[0]}: angle' row, the report's scale_free), or free single "
+                f"components ({flat[0]}[...]) to profile them")
         out += [h for h in hits if h not in out]
     return out
 
@@ -137,7 +148,8 @@ def _checked(scenes, free, components, level, max_fits, options):
                        "profile losses at different values are not comparable: profile a "
                        "fit with fixed weights (weights = 1 / sigma per value)")
     view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
-    return view, _components(view.names, view.component_names(), components)
+    gauged = [sp.name for sp in view.specs if sp.scale_free]
+    return view, _components(view.names, view.component_names(), components, gauged)
 
 
 def profile(target, scene, free, components=None, *, result: FitResult | None = None,

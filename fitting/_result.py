@@ -40,7 +40,12 @@ class FitResult:
     natural-unit arrays (length 3 for RGB or xyz values, 1 for scalars).
 
     ``stderr`` is ``inf`` for parameters in an unidentifiable direction (listed in
-    ``warnings``); in JSON, non-finite numbers are written as ``null``.
+    ``warnings``); in JSON, non-finite numbers are written as ``null``. A scale-free
+    value (a light's direction, a plane equation, free as a whole) has its length held:
+    its ``stderr`` and ``covariance`` are those of a change perpendicular to it, and
+    ``scale_free`` holds by name what they mean (``fitting._uncertainty.scale_free_summary``:
+    the unit vector and its angle's standard error in degrees; a plane's normal and
+    offset).
     """
 
     names: list[str]
@@ -68,6 +73,9 @@ class FitResult:
     #: profile-likelihood intervals (``fitting.profile``'s ``Profile.to_dict()`` by
     #: component), when they were asked for (the CLI's ``--profile``)
     profiles: dict = dataclasses.field(default_factory=dict)
+    #: by name, for each scale-free value free as a whole: its unit vector (a plane's
+    #: normal and offset) with standard errors, and the angle's standard error in degrees
+    scale_free: dict = dataclasses.field(default_factory=dict)
 
     @property
     def scene(self) -> Scene:
@@ -88,9 +96,43 @@ class FitResult:
             tr = "" if tru is None else f"{tru[k]:>10.5g}"
             se_s = "   (unidentifiable)" if not np.isfinite(se[k]) else f" +- {se[k]:<10.3g}"
             rows.append(f"{label:<32}{tr}{ini[k]:>12.5g}{val[k]:>12.5g}{se_s}")
+        for name, info in self.scale_free.items():
+            rows += self._scale_free_rows(name, info, truth)
         head = f"{'parameter':<32}{'true':>10}" if truth is not None else f"{'parameter':<32}"
         head += f"{'initial':>12}{'fitted':>12}    std. error"
-        return "\n".join([head, "-" * len(head)] + rows)
+        foot = (["(angle: degrees from the fitted direction or plane normal; its error is "
+                 "the rms angle. A direction's and a plane equation's length is not "
+                 "identifiable: their components' errors are of changes perpendicular to "
+                 "them)"] if self.scale_free else [])
+        return "\n".join([head, "-" * len(head)] + rows + foot)
+
+    def _scale_free_rows(self, name: str, info: dict, truth) -> list[str]:
+        """A scale-free value's table rows: the angle's standard error (between the true
+        and the fitted direction or normal, where the truth is given), and a plane's
+        offset."""
+        def angle(a, b):
+            a, b = np.asarray(a, float)[:3], np.asarray(b, float)[:3]
+            c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+            return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+        def row(label, tr, ini, val, se):
+            tr_s = "" if truth is None else f"{tr:>10.5g}"
+            se_s = "   (unidentifiable)" if not np.isfinite(se) else f" +- {se:<10.3g}"
+            return f"{label:<32}{tr_s}{ini:>12.5g}{val:>12.5g}{se_s}"
+
+        plane = "offset" in info
+        ini, val = self.initial[name], self.value[name]
+        tru = None if truth is None else truth[name]
+        # the angle rows: from the fitted direction (0 there), so the true and initial
+        # columns say how far those are from it
+        rows = [row(f"{name}: angle", angle(tru, val) if tru is not None else 0,
+                    angle(ini, val), 0.0,
+                    info["normal_angle_stderr_deg" if plane else "angle_stderr_deg"])]
+        if plane:
+            off = lambda e: float(e[3] / np.linalg.norm(e[:3]))  # noqa: E731
+            rows.append(row(f"{name}: offset", off(tru) if tru is not None else 0,
+                            off(ini), info["offset"], info["offset_stderr"]))
+        return rows
 
     def to_dict(self) -> dict:
         params = {
@@ -121,6 +163,7 @@ class FitResult:
             "time_s": self.time_s,
             "starts": self.starts,
             **({"profiles": self.profiles} if self.profiles else {}),
+            **({"scale_free": self.scale_free} if self.scale_free else {}),
         })
 
     def to_json(self, path: str | os.PathLike | None = None, overwrite: bool = False) -> str:

@@ -10,6 +10,13 @@ to be propagated afterwards). With ``s^2 = RSS / (n - p)`` the residual variance
 Identifiability is judged on the column-scaled Jacobian ``J D^-1`` (``D`` = column norms),
 whose singular values are unit-free: a singular value below ``rcond`` times the largest
 is a direction the data do not constrain, reported in parameter names.
+
+A scale-free value (a light's direction, a plane equation: the images depend on it only
+up to a positive factor) has an exact null direction, its own change in length: a gauge,
+not a failure to measure it. With ``gauges`` the analysis is done in the complement of
+those directions, and the covariance is given in the gauge that holds each such value's
+length (changes perpendicular to it: ``Pi Cov Pi`` with ``Pi = I - g g^T``), from which
+:func:`scale_free_summary` gives the angle and the plane offset.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ class Uncertainty:
     dof: int
     null_directions: list[np.ndarray]
     warnings: list[str]
+    #: the scale-free values' length directions taken out (natural units, unit length)
+    gauges: list[np.ndarray] = dataclasses.field(default_factory=list)
 
     @property
     def identifiable(self) -> bool:
@@ -68,7 +77,7 @@ def _single(names: list[str], dead: bool, effect: float) -> str:
 
 def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: list[str],
             n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True,
-            spans: np.ndarray | None = None) -> Uncertainty:
+            spans: np.ndarray | None = None, gauges=()) -> Uncertainty:
     """Covariance, standard errors, correlations and unconstrained directions.
 
     ``jac``: ``(n, p)`` weighted Jacobian in natural units; ``residuals``: ``(n,)``;
@@ -78,12 +87,13 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
     J = np.asarray(jac, dtype=np.float64)
     r = np.asarray(residuals, dtype=np.float64)
     return analyse_gram(J.T @ J, float(r @ r), names, bases, n_used, rcond=rcond,
-                        scale_by_residuals=scale_by_residuals, spans=spans)
+                        scale_by_residuals=scale_by_residuals, spans=spans, gauges=gauges)
 
 
 def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str],
                  n_used: int, rcond: float = 1e-5, scale_by_residuals: bool = True,
-                 spans: np.ndarray | None = None, check_chi2: bool = True) -> Uncertainty:
+                 spans: np.ndarray | None = None, check_chi2: bool = True,
+                 gauges=()) -> Uncertainty:
     """:func:`analyse` from the Gram matrix ``J^T J`` ``(p, p)`` (float64) and the residual
     sum of squares: everything needed, without the tall Jacobian.
 
@@ -93,7 +103,9 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     reported like one they do not depend on (column scaling alone hides it: a tiny column
     that is not collinear with the others keeps a scaled singular value near 1).
     ``check_chi2``: warn when chi^2 / dof of absolute weights is far from 1 (not for a
-    solve that stopped short of a minimum)."""
+    solve that stopped short of a minimum). ``gauges``: natural-unit vectors ``(p,)``, each
+    a scale-free value's own value on its components and 0 elsewhere (module docstring);
+    one whose components the images do not depend on is left to the rule for those."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
     dof = max(n_used - p, 1)
@@ -108,10 +120,17 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     dead = col <= 1e-150
     col_safe = np.where(dead, 1.0, col)
     Gs = G / np.outer(col_safe, col_safe)
-    ev, vecs = np.linalg.eigh(Gs)
+    gauges = [np.asarray(g, np.float64) / np.linalg.norm(g) for g in gauges
+              if np.linalg.norm(g) > 0 and not np.any(dead[np.asarray(g) != 0])]
+    # the complement of the gauges' directions in scaled coordinates (D g), orthonormal
+    basis = np.eye(p)
+    if gauges:
+        q, _ = np.linalg.qr(np.stack([g * col for g in gauges], axis=1), mode="complete")
+        basis = q[:, len(gauges):]
+    ev, vecs = np.linalg.eigh(basis.T @ Gs @ basis)
     order = np.argsort(ev)[::-1]
     sv = np.sqrt(np.maximum(ev[order], 0.0))
-    vt = vecs[:, order].T
+    vt = (basis @ vecs[:, order]).T  # right singular vectors, in scaled coordinates
     smax = sv[0] if sv.size and sv[0] > 0 else 1.0
     null = [vt[k] for k in range(len(sv)) if sv[k] <= rcond * smax]
     effect = col * (np.ones(p) if spans is None else np.asarray(spans, np.float64))
@@ -127,7 +146,10 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # Pseudo-inverse of J^T J in scaled coordinates, then unscaled: D^-1 (Js^T Js)^+ D^-1.
     inv_s2 = np.where(sv > rcond * smax, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
     cov_s = (vt.T * inv_s2) @ vt
-    cov = s2 * cov_s / np.outer(col_safe, col_safe)
+    # in natural units, each gauged value's length held (a change perpendicular to it)
+    hold = np.eye(p) - sum((np.outer(g, g) for g in gauges), np.zeros((p, p)))
+    cov_s = hold @ (cov_s / np.outer(col_safe, col_safe)) @ hold
+    cov = s2 * cov_s
     var = np.diag(cov).copy()
     unconstrained = np.zeros(p, bool)
     for v in null:
@@ -139,9 +161,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     cov[:, unconstrained] = np.nan
     # Correlations do not depend on s^2 (which is 0 for a perfect fit): use the unscaled
     # covariance.
-    cov_u = cov_s / np.outer(col_safe, col_safe)
-    d = np.sqrt(np.where(np.diag(cov_u) > 0, np.diag(cov_u), 1.0))
-    corr = cov_u / np.outer(d, d)
+    d = np.sqrt(np.where(np.diag(cov_s) > 0, np.diag(cov_s), 1.0))
+    corr = cov_s / np.outer(d, d)
     corr[unconstrained, :] = np.nan
     corr[:, unconstrained] = np.nan
 
@@ -152,7 +173,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             f"chi^2 / dof = {variance:.3g} with the given noise sigmas, far from 1: the noise "
             f"level or the model is wrong, and the standard errors are "
             f"{'too small' if variance > 1 else 'too large'} by "
-            f"~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x "
+            f"~{max(np.sqrt(variance), 1 / np.sqrt(max(variance, 1e-300))):.3g}x "
             f"(leave sigma out to scale them by the residuals)")
     # one warning per set of parameters involved, listing every direction (per-channel
     # degeneracies give one per colour channel); components alone get their own
@@ -176,4 +197,42 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     if stray:
         warnings.append(f"{', '.join(stray)}: also in a direction the data do not constrain "
                         f"(with a small share), so the standard error is infinite")
-    return Uncertainty(cov, stderr, corr, sv, variance, dof, null, warnings)
+    # (the gauges' singular values are exact zeros: last)
+    sv = np.concatenate([sv, np.zeros(len(gauges))])
+    return Uncertainty(cov, stderr, corr, sv, variance, dof, null, warnings, gauges)
+
+
+def scale_free_summary(value: np.ndarray, cov: np.ndarray) -> dict:
+    """What a scale-free value's covariance (``cov``, in the gauge holding its length)
+    says, to first order (the delta method; gauge-invariant functions only):
+
+    - a direction ``d`` (3 values): ``unit = d / |d|``, its components' standard errors,
+      and ``angle_stderr_deg``, the root mean square angle between the estimate and the
+      truth, ``sqrt(trace Cov(unit))`` in degrees;
+    - a plane equation ``[a, b, c, d]``: the unit ``normal``, its standard errors and
+      ``normal_angle_stderr_deg`` likewise, and ``offset = d / |(a, b, c)|`` (the plane is
+      ``normal . x + offset = 0``) with ``offset_stderr``.
+
+    Non-finite where the data do not constrain the value beyond its length."""
+    v = np.asarray(value, np.float64)
+    C = np.asarray(cov, np.float64)
+    n = v[:3]
+    m = float(np.linalg.norm(n))
+    u = n / m
+    jac = np.zeros((v.size, v.size))
+    jac[:3, :3] = (np.eye(3) - np.outer(u, u)) / m  # d unit / d n
+    if v.size == 4:
+        h = v[3] / m
+        jac[3, :3] = -h * u / m
+        jac[3, 3] = 1.0 / m
+    if np.all(np.isfinite(C)):
+        cu = jac @ C @ jac.T
+        var = np.maximum(np.diag(cu), 0.0)
+        angle = float(np.degrees(np.sqrt(max(np.trace(cu[:3, :3]), 0.0))))
+    else:
+        var, angle = np.full(v.size, np.inf), np.inf
+    if v.size == 3:
+        return {"unit": u, "unit_stderr": np.sqrt(var), "angle_stderr_deg": angle}
+    return {"normal": u, "normal_stderr": np.sqrt(var[:3]),
+            "normal_angle_stderr_deg": angle, "offset": float(h),
+            "offset_stderr": float(np.sqrt(var[3]))}

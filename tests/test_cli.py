@@ -245,8 +245,17 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
         assert main(fit + extra) == 2, extra
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, (extra, err)
+    # nothing to profile: a direction free as a whole has flat component profiles
+    lit = tmp_path / "distant.toml"
+    lit.write_text(SCENE.replace('type = "point"\nposition = [3, 4, 3]',
+                                 'type = "directional"\ndirection = [-1, -1, -0.5]'))
+    direction = ["fit", str(target), "--scene", str(lit), "--free", "lights.0.direction"]
+    assert main(direction + ["-o", o, "--profile", "all"]) == 2
+    assert capsys.readouterr().err.startswith(
+        "diffphong fit: error: --profile all: every free value is a direction or plane "
+        "equation free as a whole")
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "scene.toml", "sensor.json", "t.exr", "taken.toml"]  # nothing was written
+        "distant.toml", "scene.toml", "sensor.json", "t.exr", "taken.toml"]  # nothing written
     for flag, value, message in (("--seed", "-1", "--seed '-1': must be in [0, 2**32)"),
                                  ("--sigma", "inf", "--sigma 'inf': must be finite and > 0"),
                                  ("--level", "1", "--level '1': must be a number in (0, 1)")):

@@ -149,13 +149,15 @@ def test_noise_free_recovery(group, solver, scene_a, target_a, spot_scene, mater
     assert res.success, (res.status, res.message)
     assert res.loss < 1e-16
     if group == "spot_direction":
-        # The spot factor sees only direction / |direction|: the length is free, so compare
-        # unit vectors, and expect the length to be reported as unconstrained.
+        # The spot factor sees only direction / |direction|: the length is a gauge, so
+        # compare unit vectors; it is held in the uncertainty (no warning about it).
         got = res.value["lights.0.direction"]
         want = np.asarray(truth.lights.direction[0])
         assert np.allclose(got / np.linalg.norm(got), want / np.linalg.norm(want), atol=1e-6)
-        assert not res.identifiable
-        assert any("lights.0.direction" in w for w in res.warnings)
+        assert np.allclose(res.scale_free["lights.0.direction"]["unit"],
+                           want / np.linalg.norm(want), atol=1e-6)
+        assert res.identifiable and not res.warnings
+        assert np.all(np.isfinite(res.stderr["lights.0.direction"]))
     else:
         assert rel_err(res, truth, names) < RECOVERY_RTOL
         assert res.identifiable and not res.warnings
@@ -1097,6 +1099,100 @@ def test_a_scale_free_parameter_is_named_with_the_direction_it_cannot_tell():
                            "+1 dir[y], +0.5 dir[z]"],
                           ["dir is identifiable only up to a change along -1 dir[x], "
                            "-1 dir[y], -0.5 dir[z]"])
+
+
+def test_a_gauge_is_held_in_the_covariance_and_is_not_a_warning():
+    """With the length direction given as a gauge: no warning, and the covariance is the
+    Moore-Penrose pseudo-inverse (range perpendicular to d), whatever the columns' scales
+    (numpy's pinv of a Gram matrix with null vector d, scales 1e-3 to 1e3); another
+    parameter's standard error is that of the full-rank problem."""
+    d = np.array([2.0, -1.0, 0.5, 0.0])  # three components scale-free, the 4th another
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((4, 4)) * np.array([1e-3, 1.0, 1e3, 2.0])
+    h = a @ a.T + np.diag([1e-6, 1.0, 1e6, 4.0])
+    u = np.where(np.arange(4) < 3, d, 0.0) / np.linalg.norm(d)
+    proj = np.eye(4) - np.outer(u, u)
+    gram = proj @ h @ proj  # gram @ u = 0 exactly
+    names = ["dir[x]", "dir[y]", "dir[z]", "k"]
+    got = fitting.analyse_gram(gram, 1.0, names, ["dir"] * 3 + ["k"], 50,
+                               scale_by_residuals=False, check_chi2=False,
+                               gauges=[np.where(np.arange(4) < 3, d, 0.0)])
+    assert got.identifiable and not got.warnings
+    np.testing.assert_allclose(got.covariance, np.linalg.pinv(gram, rcond=1e-12),
+                               rtol=1e-7, atol=1e-9 * np.abs(np.linalg.pinv(gram)).max())
+    assert got.singular_values[-1] == 0.0 and np.all(got.singular_values[:-1] > 0)
+    # without the gauge: the length is reported, and the three are unconstrained
+    plain = fitting.analyse_gram(gram, 1.0, names, ["dir"] * 3 + ["k"], 50,
+                                 scale_by_residuals=False, check_chi2=False)
+    assert np.all(np.isinf(plain.stderr[:3])) and len(plain.warnings) == 1
+
+
+def test_angle_and_offset_errors_of_a_free_direction_and_plane(scene_a, target_a):
+    """A directional light's direction and the floor's equation, free as a whole, with a
+    known sigma: the angle's and the offset's standard errors against a Gauss-Newton
+    covariance computed independently, from central finite differences of renders in
+    tangent coordinates (u = normalise(u0 + s e1 + t e2), so that the rms angle is
+    sqrt(var s + var t) to first order) and the plane's offset h."""
+    sigma = 0.01
+    free = ["lights.1.direction", "planes.0.equation"]
+    start = with_leaves(scene_a, **{"lights.direction": np.array([[0, 0, 0],
+                                                                 [-0.8, -1.2, -0.3]]),
+                                    "planes.equation": np.array([[0.05, 1.1, -0.05, 0.6]])})
+    res = fitting.fit(target_a, start, free, sigma=sigma)
+    assert res.success and res.identifiable
+    assert [w for w in res.warnings if not w.startswith("chi^2 / dof")] == []
+    assert np.all(np.isfinite(res.stderr["lights.1.direction"]))
+
+    def tangent(u0):
+        e1 = np.cross(u0, [0.3, 0.5, 0.7])
+        e1 /= np.linalg.norm(e1)
+        return np.stack([e1, np.cross(u0, e1)])
+
+    u0 = np.array([-1.0, -1.0, -0.5]) / 1.5
+    n0, h0 = np.array([0.0, 1.0, 0.0]), 0.5
+    e_dir, e_n = tangent(u0), tangent(n0)
+
+    def image(x):
+        u = u0 + x[:2] @ e_dir
+        n = n0 + x[2:4] @ e_n
+        n = n / np.linalg.norm(n)
+        return render(with_leaves(scene_a, **{
+            "lights.direction": np.array([[0, 0, 0], u / np.linalg.norm(u)]),
+            "planes.equation": np.concatenate([n, [h0 + x[4]]])[None]})).ravel()
+
+    eps = 1e-6
+    jac = np.stack([(image(e) - image(-e)) / (2 * eps) for e in eps * np.eye(5)], axis=1)
+    cov = np.linalg.inv(jac.T @ jac / sigma**2)
+    info = res.scale_free
+    np.testing.assert_allclose(info["lights.1.direction"]["angle_stderr_deg"],
+                               np.degrees(np.sqrt(cov[0, 0] + cov[1, 1])), rtol=1e-4)
+    np.testing.assert_allclose(info["lights.1.direction"]["unit_stderr"],
+                               np.sqrt(np.diag(e_dir.T @ cov[:2, :2] @ e_dir)), rtol=1e-4,
+                               atol=1e-9)
+    np.testing.assert_allclose(info["planes.0.equation"]["normal_angle_stderr_deg"],
+                               np.degrees(np.sqrt(cov[2, 2] + cov[3, 3])), rtol=1e-4)
+    np.testing.assert_allclose(info["planes.0.equation"]["offset_stderr"], np.sqrt(cov[4, 4]),
+                               rtol=1e-4)
+    np.testing.assert_allclose(info["planes.0.equation"]["offset"], h0, atol=1e-7)
+    np.testing.assert_allclose(info["lights.1.direction"]["unit"], u0, atol=1e-7)
+    # a component's error is the unit vector's times the fitted length (the length held)
+    d = res.value["lights.1.direction"]
+    np.testing.assert_allclose(res.stderr["lights.1.direction"],
+                               np.linalg.norm(d) * info["lights.1.direction"]["unit_stderr"],
+                               rtol=1e-6)
+    # the table: angle rows (degrees from the fitted direction, the start's 13.3 by hand)
+    # and the offset; the report holds the same numbers
+    start_dir = np.array([-0.8, -1.2, -0.3])
+    by_hand = np.degrees(np.arccos(start_dir @ u0 / np.linalg.norm(start_dir)))
+    row = next(r for r in res.table().splitlines() if r.startswith("lights.1.direction: angle"))
+    assert row.split()[2:5] == [f"{by_hand:.5g}", "0", "+-"]
+    assert float(row.split()[5]) == pytest.approx(
+        info["lights.1.direction"]["angle_stderr_deg"], rel=2e-3)
+    off = next(r for r in res.table().splitlines() if r.startswith("planes.0.equation: offset"))
+    assert off.split()[2:4] == [f"{0.6 / np.linalg.norm([0.05, 1.1, -0.05]):.5g}", "0.5"]
+    report = res.to_dict()["scale_free"]
+    assert report["planes.0.equation"]["offset_stderr"] == pytest.approx(np.sqrt(cov[4, 4]),
+                                                                         rel=1e-4)
 
 
 def test_every_direction_of_a_per_channel_degeneracy_is_listed():

@@ -226,3 +226,20 @@ def test_profile_options_are_checked(linear_problem):
     assert fitting._profile.check([start], FREE, "materials.red.kd[r], materials.red.ks[g]",
                                   level=np.float32(0.9), max_fits=np.int64(3)) == [
         "materials.red.kd[r]", "materials.red.ks[g]"]
+
+
+def test_a_direction_free_as_a_whole_is_not_profiled_by_component():
+    """Holding one component of a free direction while the others are fitted leaves the
+    loss flat (the others rescale): asked for, it is an error that says where its
+    uncertainty is; 'all' leaves it out. A component freed by itself is profiled."""
+    scene = helpers.example_scene(8, 8)
+    free = ["materials.red.kd", "lights.1.direction"]
+    with pytest.raises(fitting.FitError,
+                       match=r"cannot profile 'lights.1.direction\[y\]': lights.1.direction is "
+                             r"free as a whole.*'lights.1.direction: angle' row"):
+        fitting._profile.check([scene], free, ["lights.1.direction[y]"])
+    with pytest.raises(fitting.FitError, match="cannot profile 'lights.1.direction'"):
+        fitting._profile.check([scene], free, "lights.1.direction")
+    assert fitting._profile.check([scene], free) == [f"materials.red.kd[{c}]" for c in "rgb"]
+    assert fitting._profile.check([scene], ["lights.1.direction[y]"]) == [
+        "lights.1.direction[y]"]

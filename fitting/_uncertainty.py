@@ -45,17 +45,19 @@ class Uncertainty:
 
 
 def _describe_direction(v: np.ndarray, col: np.ndarray, names: list[str],
-                        bases: list[str]) -> tuple[str, str, list[int]]:
+                        bases: list[str], hold: np.ndarray) -> tuple[str, str, list[int]]:
     """``(what, along, big)``: which parameters a null direction ``v`` of the
     column-scaled problem involves (``big``: its components above a tenth of the largest,
     a unit-free measure), as the start of a warning, and the direction in natural units
-    (column norms ``col``)."""
+    (column norms ``col``; ``hold``: the projection that holds gauged lengths, so that a
+    direction's part is shown perpendicular to it)."""
     order = np.argsort(-np.abs(v))
     big = [i for i in order if abs(v[i]) > 0.1 * abs(v[order[0]])]
     involved = sorted({bases[i] for i in big}, key=lambda b: bases.index(b))
-    natural = v / col
+    natural = hold @ (v / col)
     natural = natural / np.abs(natural[big]).max()
-    terms = ", ".join(f"{natural[i]:+.3g} {names[i]}" for i in big)
+    # (a share that the projection removes, along a gauged length, is not shown)
+    terms = ", ".join(f"{natural[i]:+.3g} {names[i]}" for i in big if abs(natural[i]) >= 1e-3)
     if len(involved) >= 2:
         return (f"{' and '.join(involved)} are identifiable only in combination; the images "
                 f"stay the same along", terms, big)
@@ -183,7 +185,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         k = int(np.argmax(np.abs(v)))
         if k in alone and abs(v[k]) > 0.99:
             continue
-        what, along, big = _describe_direction(v, col_safe, names, bases)
+        what, along, big = _describe_direction(v, col_safe, names, bases, hold)
         grouped.setdefault(what, []).append(along)
         named.update(big)
     warnings += [f"{what} {' and along '.join(alongs)}" for what, alongs in grouped.items()]

@@ -1195,6 +1195,26 @@ def test_angle_and_offset_errors_of_a_free_direction_and_plane(scene_a, target_a
                                                                          rel=1e-4)
 
 
+def test_a_direction_seen_only_through_a_lambertian_plane_is_named_with_its_free_rotation(
+        scene_a):
+    """A directional light over the floor alone (the sphere moved out of view, no
+    specular): every floor pixel sees only n . u, so the rotation of u about the floor's
+    normal n is free beyond the gauged length: the warning names that direction, n x d =
+    (-0.5, 0, 1) for d = (-1, -1, -0.5) by hand, perpendicular to d; the angle's error is
+    infinite."""
+    s = with_leaves(scene_a, **{"spheres.center": np.array([[0.0, 50.0, -500.0]]),
+                                "lights.diffuse": np.array([[0.0] * 3, [0.3, 0.3, 0.4]]),
+                                "lights.specular": np.zeros((2, 3))})
+    res = fitting.fit(render(s), s, ["lights.1.direction"])
+    assert not res.identifiable
+    assert res.warnings in (
+        ["lights.1.direction is identifiable only up to a change along +1 "
+         "lights.1.direction[z], -0.5 lights.1.direction[x]"],
+        ["lights.1.direction is identifiable only up to a change along -1 "
+         "lights.1.direction[z], +0.5 lights.1.direction[x]"])
+    assert res.scale_free["lights.1.direction"]["angle_stderr_deg"] == np.inf
+
+
 def test_every_direction_of_a_per_channel_degeneracy_is_listed():
     """ka x light ambient per channel: three null directions, one warning listing all
     three (it had shown one channel); a component with a small share in a null direction

@@ -180,6 +180,16 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     With noisy targets the floor is far below the loss (float64 alike), and the Cauchy test
     ends the solve as before.
 
+    Trust region: optimistix's update (size x 3.5 after a step that gains more than
+    ``high_cutoff`` of its predicted reduction, x 0.25 after a rejected one), with
+    MINPACK's ``high_cutoff = 0.75`` instead of optimistix's 0.99. Toward a closed bound
+    the reparameterisation is exponential (``ks = sigmoid(z)``, ``~e^z``), so a step
+    gains a little less than its linear prediction: with 0.99 the trust region stopped
+    growing once steps were a few per cent of ``ks``, and a fit whose least-squares ks
+    lies below 0 crept toward it for all 256 steps (``nonlinear_max_steps_reached``, ks
+    still 1e-6, every profile fit beside it likewise); with 0.75 the same fit ends
+    successful after 52 steps at a lower loss.
+
     ``keep_jacobian`` (with ``options["jacobian"]``, as :func:`least_squares` passes it):
     every trial point is evaluated with its Jacobian, in one fused program (the residuals
     come with the forward-mode Jacobian), taken in natural units and scaled by the
@@ -200,7 +210,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     atol: float
     norm: Callable = optx.max_norm
     low_cutoff: float = 0.01
-    high_cutoff: float = 0.99
+    #: a step that gains more than this share of its predicted reduction enlarges the
+    #: trust region: MINPACK's 0.75 (Moré 1978); optimistix's 0.99 let a value creeping to a
+    #: bound through the sigmoid stall at 2-4 % per step (its gains fall short of the linear
+    #: prediction by just over 1 %), for hundreds of steps
+    high_cutoff: float = 0.75
     high_constant: float = 3.5
     low_constant: float = 0.25
     initial_damping: float | None = None

@@ -314,8 +314,9 @@ def test_levenberg_marquardt_takes_optimistix_lm_iterates(y0):
     from fitting._fit import LevenbergMarquardt
 
     ref = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.Normal(lx.Cholesky()))
-    # optimistix's start and its damping lam * I
-    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12, initial_damping=1.0, scaling="identity")
+    # optimistix's start, its damping lam * I and its trust-region rule
+    ours = LevenbergMarquardt(rtol=1e-10, atol=1e-12, initial_damping=1.0, scaling="identity",
+                              high_cutoff=0.99)
     y0 = jnp.asarray(y0)
     rejected = 0
     for k in (3, 8, 20, 200):

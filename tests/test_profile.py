@@ -61,6 +61,22 @@ def test_the_least_squares_ks_of_red_is_outside_its_bound(linear_problem):
     assert len(near) == 1 and near[0].startswith("materials.red.ks[b] = 0.00769")
 
 
+def test_a_value_whose_least_squares_estimate_is_below_its_bound_converges_to_it(
+        linear_problem):
+    """The constrained optimum of the linear model (red's least-squares ks < 0): ks = 0 and
+    kd the least squares with ks held at 0, from basis images. The fit had crept toward
+    ks = 0 through the sigmoid for all 256 steps (ks still 1e-6, status
+    nonlinear_max_steps_reached) under optimistix's trust-region rule."""
+    y, start, result, _ = linear_problem
+    scene = start
+    r0 = np.asarray(dp.render(with_red(scene, [0] * 3, [0] * 3)))[..., 0].ravel()
+    rd = np.asarray(dp.render(with_red(scene, [1] * 3, [0] * 3)))[..., 0].ravel() - r0
+    kd_at_bound = rd @ (y[..., 0].ravel() - r0) / (rd @ rd)
+    assert result.status == "successful" and result.iterations < 100
+    assert result.value["materials.red.ks"][0] < 1e-9
+    assert result.value["materials.red.kd"][0] == pytest.approx(kd_at_bound, rel=1e-9)
+
+
 def test_a_solve_cut_short_does_not_blame_the_noise_model(linear_problem):
     """chi^2 / dof of a solve stopped by max_steps says nothing about the noise."""
     y, start, _, _ = linear_problem

@@ -1265,7 +1265,9 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         starts=spread,
         scenes=list(fitted_scenes),
         n_residuals=setup.n_used,
-        scale_free={s.name: scale_free_summary(theta[sl], unc.covariance[sl, sl])
+        dof=unc.dof,
+        scale_free={s.name: scale_free_summary(theta[sl], unc.estimable[sl, sl],
+                                               [r[sl] for r in unc.free_directions])
                     for s, sl in scale_free},
     )
 

@@ -184,7 +184,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         raise FitError(f"result is a fit of {', '.join(result.names)}, not of the free set "
                        f"{', '.join(view.names)}")
     lo, hi = component_bounds(view)
-    dof = max(result.n_residuals - view.size, 1)
+    dof = result.dof
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
     # (a noise-free fit's variance may be 0: every step then leaves the interval)
     scale = 1.0 if absolute else max(result.loss / dof, np.finfo(np.float64).tiny)

@@ -73,6 +73,8 @@ class FitResult:
     #: profile-likelihood intervals (``fitting.profile``'s ``Profile.to_dict()`` by
     #: component), when they were asked for (the CLI's ``--profile``)
     profiles: dict = dataclasses.field(default_factory=dict)
+    #: the residuals' degrees of freedom, ``n - p + g`` (``g`` scale-free values)
+    dof: int = 0
     #: by name, for each scale-free value free as a whole: its unit vector (a plane's
     #: normal and offset) with standard errors, and the angle's standard error in degrees
     scale_free: dict = dataclasses.field(default_factory=dict)
@@ -159,6 +161,7 @@ class FitResult:
             "final_loss": self.loss,
             "rms_residual": self.rms,
             "residual_variance": self.residual_variance,
+            "dof": self.dof,
             "n_residuals": self.n_residuals,
             "time_s": self.time_s,
             "starts": self.starts,

@@ -13,10 +13,13 @@ is a direction the data do not constrain, reported in parameter names.
 
 A scale-free value (a light's direction, a plane equation: the images depend on it only
 up to a positive factor) has an exact null direction, its own change in length: a gauge,
-not a failure to measure it. With ``gauges`` the analysis is done in the complement of
-those directions, and the covariance is given in the gauge that holds each such value's
-length (changes perpendicular to it: ``Pi Cov Pi`` with ``Pi = I - g g^T``), from which
-:func:`scale_free_summary` gives the angle and the plane offset.
+not a failure to measure it. With ``gauges`` each such value's components are first
+rotated (in natural units) into its own direction and an orthonormal basis perpendicular
+to it, and the length coordinate is left out: everything above is done on the reduced
+problem, and the covariance comes back in the gauge that holds each length (changes
+perpendicular to the value), from which :func:`scale_free_summary` gives the angle and
+the plane offset. (Column-scaling first would not do: a value along an axis, ``d = (0,
+-1, 0)``, has a zero or rounding-level column for ``d[y]``, which scaling blows up.)
 """
 
 from __future__ import annotations
@@ -36,27 +39,32 @@ class Uncertainty:
     dof: int
     null_directions: list[np.ndarray]
     warnings: list[str]
-    #: the scale-free values' length directions taken out (natural units, unit length)
+    #: the scale-free values' length directions taken out (natural units, unit length);
+    #: ``null_directions`` are in column-scaled units (unit length)
     gauges: list[np.ndarray] = dataclasses.field(default_factory=list)
+    #: the covariance of what the data determine (finite everywhere: the pseudo-inverse,
+    #: before unconstrained entries are set to NaN), and the unconstrained directions in
+    #: natural units, in the gauge that holds the lengths (unit length): a function of the
+    #: values is determined to first order where its gradient is orthogonal to them all
+    estimable: np.ndarray | None = None
+    free_directions: list[np.ndarray] = dataclasses.field(default_factory=list)
 
     @property
     def identifiable(self) -> bool:
         return not self.null_directions
 
 
-def _describe_direction(v: np.ndarray, col: np.ndarray, names: list[str],
-                        bases: list[str], hold: np.ndarray) -> tuple[str, str, list[int]]:
-    """``(what, along, big)``: which parameters a null direction ``v`` of the
-    column-scaled problem involves (``big``: its components above a tenth of the largest,
-    a unit-free measure), as the start of a warning, and the direction in natural units
-    (column norms ``col``; ``hold``: the projection that holds gauged lengths, so that a
-    direction's part is shown perpendicular to it)."""
-    order = np.argsort(-np.abs(v))
-    big = [i for i in order if abs(v[i]) > 0.1 * abs(v[order[0]])]
+def _describe_direction(n: np.ndarray, scale: np.ndarray, names: list[str],
+                        bases: list[str]) -> tuple[str, str, list[int]]:
+    """``(what, along, big)``: which parameters a null direction ``n`` (natural units)
+    involves (``big``: its components whose share ``scale * n``, in column-scaled units,
+    is above a tenth of the largest), as the start of a warning, and the direction in
+    natural units."""
+    w = scale * n
+    order = np.argsort(-np.abs(w))
+    big = [i for i in order if abs(w[i]) > 0.1 * abs(w[order[0]])]
     involved = sorted({bases[i] for i in big}, key=lambda b: bases.index(b))
-    natural = hold @ (v / col)
-    natural = natural / np.abs(natural[big]).max()
-    # (a share that the projection removes, along a gauged length, is not shown)
+    natural = n / np.abs(n[big]).max()
     terms = ", ".join(f"{natural[i]:+.3g} {names[i]}" for i in big if abs(natural[i]) >= 1e-3)
     if len(involved) >= 2:
         return (f"{' and '.join(involved)} are identifiable only in combination; the images "
@@ -107,85 +115,135 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     ``check_chi2``: warn when chi^2 / dof of absolute weights is far from 1 (not for a
     solve that stopped short of a minimum). ``gauges``: natural-unit vectors ``(p,)``, each
     a scale-free value's own value on its components and 0 elsewhere (module docstring);
-    one whose components the images do not depend on is left to the rule for those."""
+    its components are judged together (the one along the value itself has a zero
+    column), and one whose every component the images do not measurably depend on is left
+    to the rules for those. ``dof`` is ``n_used - p + len(gauges)``."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
-    dof = max(n_used - p, 1)
+    col = np.sqrt(np.maximum(np.diag(G), 0.0))
+    dead = col <= 1e-150
+    effect = col * (np.ones(p) if spans is None else np.asarray(spans, np.float64))
+    weak = ~dead & (effect < rcond * effect.max(initial=0.0))
+    # A gauged value's components are judged together (one along the value itself has a
+    # zero or rounding-level column: d[y] of d = (0, -1, 0)); a value whose every component
+    # the images do not (measurably) depend on is left to the rules for single ones.
+    kept, gauged = [], np.zeros(p, bool)
+    for g in gauges:
+        g = np.asarray(g, np.float64)
+        on = g != 0
+        block = np.isin(bases, [bases[k] for k in np.flatnonzero(on)])  # its components
+        if on.any() and not np.all((dead | weak)[block]):
+            kept.append((g / np.linalg.norm(g), block))
+            gauged |= block
+    dead, weak = dead & ~gauged, weak & ~gauged
+    dof = max(n_used - p + len(kept), 1)  # the gauges are not values the data fit
     variance = float(rss) / dof  # chi^2 / dof when the residuals are in noise sigmas
     s2 = variance if scale_by_residuals else 1.0
 
-    # Everything below needs only the p x p Gram matrix (in float64): its eigen-
-    # decomposition gives the singular values and right singular vectors of J D^-1
+    # Coordinates: the other components as they are, and for each gauged value an
+    # orthonormal basis (natural units) perpendicular to it; its length is left out.
+    axes, where = [], {}
+    for k in np.flatnonzero(~gauged):
+        where[int(k)] = len(axes)
+        axes.append(np.eye(p)[k])
+    tangents = []
+    for g, block in kept:
+        idx = np.flatnonzero(block)
+        q = np.linalg.qr(g[idx][:, None], mode="complete")[0]
+        first = len(axes)
+        for j in range(1, idx.size):
+            t = np.zeros(p)
+            t[idx] = q[:, j]
+            axes.append(t)
+        tangents.append((block, slice(first, len(axes))))
+    T = np.stack(axes, axis=1) if axes else np.zeros((p, 0))
+    Gr = T.T @ G @ T
+
+    # Everything below needs only this Gram matrix (in float64): its eigen-decomposition
+    # gives the singular values and right singular vectors of the column-scaled Jacobian
     # (squared singular values are resolved to ~1e-16 relative, far below rcond**2), at a
     # fraction of the cost of an SVD of the tall n x p Jacobian.
-    col = np.sqrt(np.maximum(np.diag(G), 0.0))
-    dead = col <= 1e-150
-    col_safe = np.where(dead, 1.0, col)
-    Gs = G / np.outer(col_safe, col_safe)
-    gauges = [np.asarray(g, np.float64) / np.linalg.norm(g) for g in gauges
-              if np.linalg.norm(g) > 0 and not np.any(dead[np.asarray(g) != 0])]
-    # the complement of the gauges' directions in scaled coordinates (D g), orthonormal
-    basis = np.eye(p)
-    if gauges:
-        q, _ = np.linalg.qr(np.stack([g * col for g in gauges], axis=1), mode="complete")
-        basis = q[:, len(gauges):]
-    ev, vecs = np.linalg.eigh(basis.T @ Gs @ basis)
+    colr = np.sqrt(np.maximum(np.diag(Gr), 0.0))
+    colr_safe = np.where(colr <= 1e-150, 1.0, colr)
+    ev, vecs = np.linalg.eigh(Gr / np.outer(colr_safe, colr_safe))
     order = np.argsort(ev)[::-1]
     sv = np.sqrt(np.maximum(ev[order], 0.0))
-    vt = (basis @ vecs[:, order]).T  # right singular vectors, in scaled coordinates
+    vt = vecs[:, order].T  # rows: right singular vectors, in scaled reduced coordinates
     smax = sv[0] if sv.size and sv[0] > 0 else 1.0
     null = [vt[k] for k in range(len(sv)) if sv[k] <= rcond * smax]
-    effect = col * (np.ones(p) if spans is None else np.asarray(spans, np.float64))
-    weak = ~dead & (effect < rcond * effect.max(initial=0.0))
     alone = {}  # components unidentifiable by themselves: whether their column is zero
     for k in np.flatnonzero(dead | weak):
-        e = np.zeros(p)
-        e[k] = 1.0
-        if not any(abs(v[k]) > 0.99 for v in null):
+        e = np.zeros(len(axes))
+        e[where[int(k)]] = 1.0
+        if not any(abs(v[where[int(k)]]) > 0.99 for v in null):
             null.append(e)
         alone[int(k)] = bool(dead[k])
+    # a rotation of a gauged value too weak to measure (by the same rule, with the value's
+    # largest span) is a free direction, named as one
+    span = np.ones(p) if spans is None else np.asarray(spans, np.float64)
+    for block, sl in tangents:
+        for j in range(sl.start, sl.stop):
+            if 0 < colr[j] * span[block].max() < rcond * effect.max(initial=0.0):
+                e = np.zeros(len(axes))
+                e[j] = 1.0
+                if not any(abs(v[j]) > 0.99 for v in null):
+                    null.append(e)
 
-    # Pseudo-inverse of J^T J in scaled coordinates, then unscaled: D^-1 (Js^T Js)^+ D^-1.
+    # Pseudo-inverse of the reduced Gram matrix in scaled coordinates, unscaled, and back
+    # to the components: T D^-1 (Gs)^+ D^-1 T^T, each gauged value's length held.
     inv_s2 = np.where(sv > rcond * smax, 1.0 / np.where(sv > 0, sv, 1.0) ** 2, 0.0)
-    cov_s = (vt.T * inv_s2) @ vt
-    # in natural units, each gauged value's length held (a change perpendicular to it)
-    hold = np.eye(p) - sum((np.outer(g, g) for g in gauges), np.zeros((p, p)))
-    cov_s = hold @ (cov_s / np.outer(col_safe, col_safe)) @ hold
-    cov = s2 * cov_s
-    var = np.diag(cov).copy()
+    cov_r = ((vt.T * inv_s2) @ vt) / np.outer(colr_safe, colr_safe)
+    cov_u = T @ cov_r @ T.T  # unscaled by s^2
+    cov = s2 * cov_u
+    estimable = cov.copy()
+    # the units in which components are compared: column norms, and a gauged value's
+    # largest perpendicular column for all its components (their natural units agree)
+    scale = np.where(dead, 1.0, col)
+    for block, sl in tangents:
+        scale[block] = max(colr[sl].max(initial=0.0), 1e-300)
+    free_directions, null_directions = [], []
     unconstrained = np.zeros(p, bool)
     for v in null:
-        unconstrained |= np.abs(v) > 1e-3
+        n = T @ (v / colr_safe)  # natural units, perpendicular to every gauge
+        n = n / max(np.linalg.norm(n), 1e-300)
+        w = scale * n
+        w = w / max(np.linalg.norm(w), 1e-300)
+        free_directions.append(n)
+        null_directions.append(w)
+        unconstrained |= np.abs(w) > 1e-3
+    var = np.diag(cov).copy()
     var[unconstrained] = np.inf
     stderr = np.sqrt(np.maximum(var, 0.0))
     # (a covariance of unconstrained values is not one: NaN there, as their correlations)
     cov[unconstrained, :] = np.nan
     cov[:, unconstrained] = np.nan
     # Correlations do not depend on s^2 (which is 0 for a perfect fit): use the unscaled
-    # covariance.
-    d = np.sqrt(np.where(np.diag(cov_s) > 0, np.diag(cov_s), 1.0))
-    corr = cov_s / np.outer(d, d)
-    corr[unconstrained, :] = np.nan
-    corr[:, unconstrained] = np.nan
+    # covariance; none of a value that does not vary (a gauged component along its value).
+    d = np.sqrt(np.where(np.diag(cov_u) > 0, np.diag(cov_u), 1.0))
+    corr = cov_u / np.outer(d, d)
+    undefined = unconstrained | (np.diag(cov_u) <= 0)
+    corr[undefined, :] = np.nan
+    corr[:, undefined] = np.nan
 
     warnings = []
     # With absolute weights chi^2 / dof is ~1 +- sqrt(2 / dof) when the noise model holds.
     if check_chi2 and not scale_by_residuals and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
+        off = (f"by ~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x" if variance > 0
+               else "without bound (the residuals are all 0: a noise-free target?)")
         warnings.append(
             f"chi^2 / dof = {variance:.3g} with the given noise sigmas, far from 1: the noise "
             f"level or the model is wrong, and the standard errors are "
-            f"{'too small' if variance > 1 else 'too large'} by "
-            f"~{max(np.sqrt(variance), 1 / np.sqrt(max(variance, 1e-300))):.3g}x "
+            f"{'too small' if variance > 1 else 'too large'} {off} "
             f"(leave sigma out to scale them by the residuals)")
     # one warning per set of parameters involved, listing every direction (per-channel
     # degeneracies give one per colour channel); components alone get their own
     grouped: dict[str, list[str]] = {}
     named = set(alone)
-    for v in null:
-        k = int(np.argmax(np.abs(v)))
-        if k in alone and abs(v[k]) > 0.99:
+    for n, w in zip(free_directions, null_directions):
+        k = int(np.argmax(np.abs(w)))
+        if k in alone and abs(w[k]) > 0.99:
             continue
-        what, along, big = _describe_direction(v, col_safe, names, bases, hold)
+        what, along, big = _describe_direction(n, scale, names, bases)
         grouped.setdefault(what, []).append(along)
         named.update(big)
     warnings += [f"{what} {' and along '.join(alongs)}" for what, alongs in grouped.items()]
@@ -200,13 +258,15 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         warnings.append(f"{', '.join(stray)}: also in a direction the data do not constrain "
                         f"(with a small share), so the standard error is infinite")
     # (the gauges' singular values are exact zeros: last)
-    sv = np.concatenate([sv, np.zeros(len(gauges))])
-    return Uncertainty(cov, stderr, corr, sv, variance, dof, null, warnings, gauges)
+    sv = np.concatenate([sv, np.zeros(len(kept))])
+    return Uncertainty(cov, stderr, corr, sv, variance, dof, null_directions, warnings,
+                       [g for g, _ in kept], estimable, free_directions)
 
 
-def scale_free_summary(value: np.ndarray, cov: np.ndarray) -> dict:
-    """What a scale-free value's covariance (``cov``, in the gauge holding its length)
-    says, to first order (the delta method; gauge-invariant functions only):
+def scale_free_summary(value: np.ndarray, cov: np.ndarray, free=()) -> dict:
+    """What a scale-free value's covariance (``cov``, in the gauge holding its length: the
+    estimable part, :attr:`Uncertainty.estimable`) says, to first order (the delta method;
+    gauge-invariant functions only):
 
     - a direction ``d`` (3 values): ``unit = d / |d|``, its components' standard errors,
       and ``angle_stderr_deg``, the root mean square angle between the estimate and the
@@ -215,24 +275,29 @@ def scale_free_summary(value: np.ndarray, cov: np.ndarray) -> dict:
       ``normal_angle_stderr_deg`` likewise, and ``offset = d / |(a, b, c)|`` (the plane is
       ``normal . x + offset = 0``) with ``offset_stderr``.
 
-    Non-finite where the data do not constrain the value beyond its length."""
+    ``free``: the unconstrained directions' parts on this value's components
+    (:attr:`Uncertainty.free_directions`); what changes along one of them has an infinite
+    error (a rotation about the floor's normal leaves that component of the unit vector
+    determined). A zero direction or normal gives NaN and infinite errors."""
     v = np.asarray(value, np.float64)
-    C = np.asarray(cov, np.float64)
     n = v[:3]
     m = float(np.linalg.norm(n))
-    u = n / m
-    jac = np.zeros((v.size, v.size))
-    jac[:3, :3] = (np.eye(3) - np.outer(u, u)) / m  # d unit / d n
-    if v.size == 4:
-        h = v[3] / m
-        jac[3, :3] = -h * u / m
-        jac[3, 3] = 1.0 / m
-    if np.all(np.isfinite(C)):
-        cu = jac @ C @ jac.T
-        var = np.maximum(np.diag(cu), 0.0)
-        angle = float(np.degrees(np.sqrt(max(np.trace(cu[:3, :3]), 0.0))))
-    else:
+    if not m > 0:
+        u, h = np.full(3, np.nan), np.nan
         var, angle = np.full(v.size, np.inf), np.inf
+    else:
+        u = n / m
+        jac = np.zeros((v.size, v.size))
+        jac[:3, :3] = (np.eye(3) - np.outer(u, u)) / m  # d unit / d n
+        if v.size == 4:
+            h = v[3] / m
+            jac[3, :3] = -h * u / m
+            jac[3, 3] = 1.0 / m
+        var = np.maximum(np.diag(jac @ np.asarray(cov, np.float64) @ jac.T), 0.0)
+        for r in free:
+            moved = jac @ np.asarray(r, np.float64)
+            var[np.abs(moved) > 1e-6 * np.linalg.norm(r) / m] = np.inf
+        angle = float(np.degrees(np.sqrt(var[:3].sum())))
     if v.size == 3:
         return {"unit": u, "unit_stderr": np.sqrt(var), "angle_stderr_deg": angle}
     return {"normal": u, "normal_stderr": np.sqrt(var[:3]),

@@ -1128,41 +1128,62 @@ def test_a_gauge_is_held_in_the_covariance_and_is_not_a_warning():
     assert np.all(np.isinf(plain.stderr[:3])) and len(plain.warnings) == 1
 
 
-def test_angle_and_offset_errors_of_a_free_direction_and_plane(scene_a, target_a):
+SCALE_FREE_CASES = {
+    # (true direction, true floor, start direction, start floor)
+    "oblique": ([-1.0, -1.0, -0.5], [0.0, 1.0, 0.0, 0.5], [-0.8, -1.2, -0.3],
+                [0.05, 1.1, -0.05, 0.6]),
+    # along the axes: d[y] and the floor's b change only the lengths (zero columns)
+    "axes": ([0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.1, -1.1, 0.05],
+             [0.05, 1.1, -0.05, 0.1]),
+}
+
+
+@pytest.mark.parametrize("case", list(SCALE_FREE_CASES))
+def test_angle_and_offset_errors_of_a_free_direction_and_plane(case, scene_a):
     """A directional light's direction and the floor's equation, free as a whole, with a
-    known sigma: the angle's and the offset's standard errors against a Gauss-Newton
-    covariance computed independently, from central finite differences of renders in
-    tangent coordinates (u = normalise(u0 + s e1 + t e2), so that the rms angle is
-    sqrt(var s + var t) to first order) and the plane's offset h."""
+    known sigma: the angle's and the offset's standard errors, and the two values'
+    covariance blocks, against a Gauss-Newton covariance computed independently, from
+    central finite differences of renders in tangent coordinates (u = normalise(u0 + s e1 +
+    t e2), so that the rms angle is sqrt(var s + var t) to first order) and the plane's
+    offset h, mapped to the fitted values by finite differences of d(x) = |d| u(x) and
+    e(x) = |e| (n(x), h(x)) / |(n(x), h(x))| (their lengths held). Also along the axes,
+    where d[y] and the floor's b have zero columns (they had been reported unidentifiable)."""
+    d_true, e_true, d_start, e_start = (np.array(v) for v in SCALE_FREE_CASES[case])
     sigma = 0.01
     free = ["lights.1.direction", "planes.0.equation"]
-    start = with_leaves(scene_a, **{"lights.direction": np.array([[0, 0, 0],
-                                                                 [-0.8, -1.2, -0.3]]),
-                                    "planes.equation": np.array([[0.05, 1.1, -0.05, 0.6]])})
-    res = fitting.fit(target_a, start, free, sigma=sigma)
+    truth = with_leaves(scene_a, **{"lights.direction": np.array([[0, 0, 0], d_true]),
+                                    "planes.equation": e_true[None]})
+    start = with_leaves(scene_a, **{"lights.direction": np.array([[0, 0, 0], d_start]),
+                                    "planes.equation": e_start[None]})
+    res = fitting.fit(render(truth), start, free, sigma=sigma)
     assert res.success and res.identifiable
     assert [w for w in res.warnings if not w.startswith("chi^2 / dof")] == []
     assert np.all(np.isfinite(res.stderr["lights.1.direction"]))
+    assert res.dof == H * W * 3 - 7 + 2  # two lengths are not fitted
 
     def tangent(u0):
         e1 = np.cross(u0, [0.3, 0.5, 0.7])
         e1 /= np.linalg.norm(e1)
         return np.stack([e1, np.cross(u0, e1)])
 
-    u0 = np.array([-1.0, -1.0, -0.5]) / 1.5
-    n0, h0 = np.array([0.0, 1.0, 0.0]), 0.5
+    u0 = d_true / np.linalg.norm(d_true)
+    n0, h0 = e_true[:3], e_true[3]
     e_dir, e_n = tangent(u0), tangent(n0)
 
-    def image(x):
+    def values(x):
         u = u0 + x[:2] @ e_dir
         n = n0 + x[2:4] @ e_n
         n = n / np.linalg.norm(n)
-        return render(with_leaves(scene_a, **{
-            "lights.direction": np.array([[0, 0, 0], u / np.linalg.norm(u)]),
-            "planes.equation": np.concatenate([n, [h0 + x[4]]])[None]})).ravel()
+        return u / np.linalg.norm(u), np.concatenate([n, [h0 + x[4]]])
+
+    def image(x):
+        u, e = values(x)
+        return render(with_leaves(scene_a, **{"lights.direction": np.array([[0, 0, 0], u]),
+                                              "planes.equation": e[None]})).ravel()
 
     eps = 1e-6
-    jac = np.stack([(image(e) - image(-e)) / (2 * eps) for e in eps * np.eye(5)], axis=1)
+    steps = eps * np.eye(5)
+    jac = np.stack([(image(e) - image(-e)) / (2 * eps) for e in steps], axis=1)
     cov = np.linalg.inv(jac.T @ jac / sigma**2)
     info = res.scale_free
     np.testing.assert_allclose(info["lights.1.direction"]["angle_stderr_deg"],
@@ -1176,15 +1197,28 @@ def test_angle_and_offset_errors_of_a_free_direction_and_plane(scene_a, target_a
                                rtol=1e-4)
     np.testing.assert_allclose(info["planes.0.equation"]["offset"], h0, atol=1e-7)
     np.testing.assert_allclose(info["lights.1.direction"]["unit"], u0, atol=1e-7)
-    # a component's error is the unit vector's times the fitted length (the length held)
-    d = res.value["lights.1.direction"]
-    np.testing.assert_allclose(res.stderr["lights.1.direction"],
-                               np.linalg.norm(d) * info["lights.1.direction"]["unit_stderr"],
-                               rtol=1e-6)
+    # the covariance of the fitted values themselves, their lengths held
+    d_len = np.linalg.norm(res.value["lights.1.direction"])
+    e_len = np.linalg.norm(res.value["planes.0.equation"])
+
+    def fitted_values(x):
+        u, e = values(x)
+        return np.concatenate([d_len * u, e_len * e / np.linalg.norm(e)])
+
+    to_values = np.stack([(fitted_values(e) - fitted_values(-e)) / (2 * eps) for e in steps],
+                         axis=1)
+    want = to_values @ cov @ to_values.T
+    np.testing.assert_allclose(res.covariance, want, rtol=1e-4, atol=1e-8 * np.abs(want).max())
+    if case != "oblique":
+        # d[y] and the floor's b hardly vary with the lengths held (to first order, not
+        # at all on the axis itself)
+        assert res.stderr["lights.1.direction"][1] < 1e-12
+        assert res.stderr["planes.0.equation"][1] < 1e-12
+        return
+    assert np.allclose(np.diag(res.correlation), 1.0)
     # the table: angle rows (degrees from the fitted direction, the start's 13.3 by hand)
     # and the offset; the report holds the same numbers
-    start_dir = np.array([-0.8, -1.2, -0.3])
-    by_hand = np.degrees(np.arccos(start_dir @ u0 / np.linalg.norm(start_dir)))
+    by_hand = np.degrees(np.arccos(d_start @ u0 / np.linalg.norm(d_start)))
     row = next(r for r in res.table().splitlines() if r.startswith("lights.1.direction: angle"))
     assert row.split()[2:5] == [f"{by_hand:.5g}", "0", "+-"]
     assert float(row.split()[5]) == pytest.approx(
@@ -1214,6 +1248,77 @@ def test_a_direction_seen_only_through_a_lambertian_plane_is_named_with_its_free
         ["lights.1.direction is identifiable only up to a change along -1 "
          "lights.1.direction[z], +0.5 lights.1.direction[x]"])
     assert res.scale_free["lights.1.direction"]["angle_stderr_deg"] == np.inf
+    # the rotation does not move d[y] (nor the unit vector's y): those stay determined
+    se, unit_se = res.stderr["lights.1.direction"], res.scale_free["lights.1.direction"]
+    assert np.isinf(se[[0, 2]]).all() and np.isfinite(se[1])
+    assert np.isinf(unit_se["unit_stderr"][[0, 2]]).all()
+    assert np.isfinite(unit_se["unit_stderr"][1])
+
+
+def test_a_direction_the_images_do_not_depend_on_is_left_to_the_dead_rule(scene_a):
+    """The directional light's diffuse and specular at 0: its direction changes nothing.
+    It is named as such, and the red kd free beside it keeps the standard errors of a
+    fit of kd alone (the gauge must not take a direction out of kd's coordinates)."""
+    s = with_leaves(scene_a, **{"lights.diffuse": np.array([[20.0] * 3, [0.0] * 3]),
+                                "lights.specular": np.array([[20.0] * 3, [0.0] * 3])})
+    y = render(s) + 0.01 * np.random.default_rng(4).standard_normal((H, W, 3))
+    both = fitting.fit(y, s, ["materials.red.kd", "lights.1.direction"], sigma=0.01)
+    alone = fitting.fit(y, s, ["materials.red.kd"], sigma=0.01)
+    assert both.warnings[-1].startswith(
+        "lights.1.direction[x], lights.1.direction[y], lights.1.direction[z] are not "
+        "identifiable from these data: the images do not change with them at any pixel")
+    np.testing.assert_allclose(both.stderr["materials.red.kd"],
+                               alone.stderr["materials.red.kd"], rtol=1e-6)
+    assert both.scale_free["lights.1.direction"]["angle_stderr_deg"] == np.inf
+
+
+def test_one_component_of_a_direction_is_an_ordinary_value(scene_a, target_a):
+    """lights.1.direction[x] free by itself changes the direction: no gauge, a finite
+    standard error, no scale-free summary (it had crashed on the summary's shapes)."""
+    res = fitting.fit(target_a, scene_a, ["lights.1.direction[x]"], sigma=0.01)
+    assert res.scale_free == {} and np.isfinite(res.stderr["lights.1.direction[x]"]).all()
+    assert res.identifiable
+
+
+def test_gauges_count_against_the_parameters_in_the_degrees_of_freedom():
+    """n = 40 residuals, p = 4 values of which one gauge: dof = 40 - 4 + 1 = 37, so
+    s^2 = RSS / 37 (by hand), and the covariance scales with it."""
+    d = np.array([1.0, 2.0, 2.0]) / 3.0
+    proj = np.eye(3) - np.outer(d, d)
+    gram = np.zeros((4, 4))
+    gram[:3, :3] = proj
+    gram[3, 3] = 2.0
+    u = fitting.analyse_gram(gram, 7.4, ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"], 40,
+                             gauges=[np.r_[d, 0.0]])
+    assert u.dof == 37 and u.residual_variance == pytest.approx(7.4 / 37)
+    assert u.stderr[3] == pytest.approx(np.sqrt(0.2 / 2.0))
+    np.testing.assert_allclose(u.covariance[:3, :3], 0.2 * proj, atol=1e-15)
+    # along an axis, d = (1, 0, 0): d[x]'s column is zero and it does not vary with the
+    # length held (variance 0, no correlation), the others are measured
+    along = fitting.analyse_gram(np.diag([0.0, 4.0, 1.0]), 1.0, ["d[x]", "d[y]", "d[z]"],
+                                 ["d"] * 3, 40, scale_by_residuals=False, check_chi2=False,
+                                 gauges=[np.array([2.0, 0.0, 0.0])])
+    assert along.identifiable and not along.warnings
+    np.testing.assert_allclose(along.stderr, [0.0, 0.5, 1.0])
+    assert np.isnan(along.correlation[0]).all() and along.correlation[1, 1] == 1.0
+    # a rotation measured 1e-7 as well as the other (below rcond, like a weak component)
+    weak = fitting.analyse_gram(np.diag([1.0, 1e-14, 0.0, 1.0]), 1.0,
+                                ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"], 40,
+                                scale_by_residuals=False, check_chi2=False,
+                                gauges=[np.array([0.0, 0.0, 1.0, 0.0])])
+    assert weak.warnings == ["d is identifiable only up to a change along +1 d[y]"]
+    np.testing.assert_allclose(weak.stderr, [1.0, np.inf, 0.0, 1.0])
+
+
+def test_a_zero_direction_or_normal_has_no_summary_but_no_error():
+    """A zero plane normal renders (it hits nothing); the summary is NaN and infinite
+    instead of a division by zero."""
+    got = fitting._uncertainty.scale_free_summary(np.array([0.0, 0.0, 0.0, 0.5]),
+                                                  np.zeros((4, 4)))
+    assert np.isnan(got["normal"]).all() and np.isnan(got["offset"])
+    assert got["normal_angle_stderr_deg"] == np.inf and got["offset_stderr"] == np.inf
+    got = fitting._uncertainty.scale_free_summary(np.zeros(3), np.zeros((3, 3)))
+    assert np.isnan(got["unit"]).all() and got["angle_stderr_deg"] == np.inf
 
 
 def test_every_direction_of_a_per_channel_degeneracy_is_listed():

@@ -29,6 +29,13 @@ def _jsonable(x: Any):
     return x
 
 
+def _row(label: str, true: float | None, initial: float, fitted: float, se: float) -> str:
+    """One row of :meth:`FitResult.table` (``true`` ``None``: no truth column)."""
+    tr = "" if true is None else f"{true:>10.5g}"
+    se_s = "   (unidentifiable)" if not np.isfinite(se) else f" +- {se:<10.3g}"
+    return f"{label:<32}{tr}{initial:>12.5g}{fitted:>12.5g}{se_s}"
+
+
 def _scalar_or_list(v: np.ndarray):
     v = np.asarray(v, dtype=float)
     return float(v[0]) if v.size == 1 else v.tolist()
@@ -93,11 +100,8 @@ class FitResult:
         flat = lambda d: np.concatenate([np.ravel(d[n]) for n in self.names])  # noqa: E731
         ini, val, se = flat(self.initial), flat(self.value), flat(self.stderr)
         tru = flat(truth) if truth is not None else None
-        rows = []
-        for k, label in enumerate(self.component_names):
-            tr = "" if tru is None else f"{tru[k]:>10.5g}"
-            se_s = "   (unidentifiable)" if not np.isfinite(se[k]) else f" +- {se[k]:<10.3g}"
-            rows.append(f"{label:<32}{tr}{ini[k]:>12.5g}{val[k]:>12.5g}{se_s}")
+        rows = [_row(label, None if tru is None else tru[k], ini[k], val[k], se[k])
+                for k, label in enumerate(self.component_names)]
         for name, info in self.scale_free.items():
             rows += self._scale_free_rows(name, info, truth)
         head = f"{'parameter':<32}{'true':>10}" if truth is not None else f"{'parameter':<32}"
@@ -117,23 +121,18 @@ class FitResult:
             c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
             return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
-        def row(label, tr, ini, val, se):
-            tr_s = "" if truth is None else f"{tr:>10.5g}"
-            se_s = "   (unidentifiable)" if not np.isfinite(se) else f" +- {se:<10.3g}"
-            return f"{label:<32}{tr_s}{ini:>12.5g}{val:>12.5g}{se_s}"
-
         plane = "offset" in info
         ini, val = self.initial[name], self.value[name]
         tru = None if truth is None else truth[name]
         # the angle rows: from the fitted direction (0 there), so the true and initial
         # columns say how far those are from it
-        rows = [row(f"{name}: angle", angle(tru, val) if tru is not None else 0,
-                    angle(ini, val), 0.0,
-                    info["normal_angle_stderr_deg" if plane else "angle_stderr_deg"])]
+        rows = [_row(f"{name}: angle", None if tru is None else angle(tru, val),
+                     angle(ini, val), 0.0,
+                     info["normal_angle_stderr_deg" if plane else "angle_stderr_deg"])]
         if plane:
             off = lambda e: float(e[3] / np.linalg.norm(e[:3]))  # noqa: E731
-            rows.append(row(f"{name}: offset", off(tru) if tru is not None else 0,
-                            off(ini), info["offset"], info["offset_stderr"]))
+            rows.append(_row(f"{name}: offset", None if tru is None else off(tru), off(ini),
+                             info["offset"], info["offset_stderr"]))
         return rows
 
     def to_dict(self) -> dict:

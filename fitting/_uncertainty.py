@@ -117,7 +117,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     a scale-free value's own value on its components and 0 elsewhere (module docstring);
     its components are judged together (the one along the value itself has a zero
     column), and one whose every component the images do not measurably depend on is left
-    to the rules for those. ``dof`` is ``n_used - p + len(gauges)``."""
+    to the rules for those. ``dof`` is ``n_used - p`` plus the number of gauges kept."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
     col = np.sqrt(np.maximum(np.diag(G), 0.0))
@@ -127,11 +127,16 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # A gauged value's components are judged together (one along the value itself has a
     # zero or rounding-level column: d[y] of d = (0, -1, 0)); a value whose every component
     # the images do not (measurably) depend on is left to the rules for single ones.
-    kept, gauged = [], np.zeros(p, bool)
+    kept, gauged, seen = [], np.zeros(p, bool), set()
     for g in gauges:
         g = np.asarray(g, np.float64)
         on = g != 0
-        block = np.isin(bases, [bases[k] for k in np.flatnonzero(on)])  # its components
+        owners = {bases[k] for k in np.flatnonzero(on)}
+        if len(owners) > 1 or owners & seen:
+            raise ValueError(f"gauges: each must lie on one value's components, once "
+                             f"(this one is on {', '.join(sorted(owners))})")
+        seen |= owners
+        block = np.isin(bases, list(owners))  # its value's components
         if on.any() and not np.all((dead | weak)[block]):
             kept.append((g / np.linalg.norm(g), block))
             gauged |= block
@@ -149,9 +154,12 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     tangents = []
     for g, block in kept:
         idx = np.flatnonzero(block)
-        q = np.linalg.qr(g[idx][:, None], mode="complete")[0]
+        q = np.linalg.qr(g[idx][:, None], mode="complete")[0][:, 1:]
+        # the perpendicular basis along the eigenvectors of its own Gram matrix, so that a
+        # rotation too weak to measure is one of its axes whatever the QR's choice
+        q = q @ np.linalg.eigh(q.T @ G[np.ix_(idx, idx)] @ q)[1]
         first = len(axes)
-        for j in range(1, idx.size):
+        for j in range(q.shape[1]):
             t = np.zeros(p)
             t[idx] = q[:, j]
             axes.append(t)
@@ -206,6 +214,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     for v in null:
         n = T @ (v / colr_safe)  # natural units, perpendicular to every gauge
         n = n / max(np.linalg.norm(n), 1e-300)
+        if any(abs(n @ m) > 0.99 for m in free_directions):
+            continue  # (a weak rotation that the singular values found as well)
         w = scale * n
         w = w / max(np.linalg.norm(w), 1e-300)
         free_directions.append(n)

@@ -1319,6 +1319,30 @@ def test_a_zero_direction_or_normal_has_no_summary_but_no_error():
     assert got["normal_angle_stderr_deg"] == np.inf and got["offset_stderr"] == np.inf
     got = fitting._uncertainty.scale_free_summary(np.zeros(3), np.zeros((3, 3)))
     assert np.isnan(got["unit"]).all() and got["angle_stderr_deg"] == np.inf
+    # a free rotation (0, 1, 0.01) of d = (1, 0, 0) moves the unit vector's y and z (by
+    # hand: (I - u u^T) r = r), not its x
+    got = fitting._uncertainty.scale_free_summary(np.array([1.0, 0.0, 0.0]),
+                                                  1e-4 * np.diag([0.0, 1.0, 1.0]),
+                                                  [np.array([0.0, 1.0, 0.01])])
+    assert got["unit_stderr"].tolist() == [0.0, np.inf, np.inf]
+
+
+def test_a_weak_rotation_is_found_whatever_its_axes_and_gauges_are_checked():
+    """d = e_z with its rotations measured 1 and 1e-7 along axes at 1e-3 rad from x and y
+    (audit: found at 0, 0.1 and pi / 4, missed at 1e-3, where the QR's axes left the weak
+    one mixed); a gauge on two values or twice is an error."""
+    c, s_ = np.cos(1e-3), np.sin(1e-3)
+    rot = np.array([[c, -s_], [s_, c]])
+    gram = np.zeros((3, 3))
+    gram[:2, :2] = rot @ np.diag([1.0, 1e-14]) @ rot.T
+    u = fitting.analyse_gram(gram, 1.0, ["d[x]", "d[y]", "d[z]"], ["d"] * 3, 40,
+                             scale_by_residuals=False, check_chi2=False,
+                             gauges=[np.array([0.0, 0.0, 1.0])])
+    assert not u.identifiable and np.isinf(u.stderr[1]) and len(u.warnings) == 1
+    names, bases = ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"]
+    for gauges in ([np.array([1.0, 0, 0, 1.0])], [np.array([1.0, 0, 0, 0])] * 2):
+        with pytest.raises(ValueError, match="gauges: each must lie on one value's"):
+            fitting.analyse_gram(np.eye(4), 1.0, names, bases, 40, gauges=gauges)
 
 
 def test_every_direction_of_a_per_channel_degeneracy_is_listed():

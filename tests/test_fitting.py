@@ -1105,8 +1105,8 @@ def test_a_scale_free_parameter_is_named_with_the_direction_it_cannot_tell():
 def test_a_gauge_is_held_in_the_covariance_and_is_not_a_warning():
     """With the length direction given as a gauge: no warning, and the covariance is the
     Moore-Penrose pseudo-inverse (range perpendicular to d), whatever the columns' scales
-    (numpy's pinv of a Gram matrix with null vector d, scales 1e-3 to 1e3); another
-    parameter's standard error is that of the full-rank problem."""
+    (numpy's pinv of a Gram matrix with null vector d, scales 1e-3 to 1e3), for the
+    other parameter k as well."""
     d = np.array([2.0, -1.0, 0.5, 0.0])  # three components scale-free, the 4th another
     rng = np.random.default_rng(3)
     a = rng.standard_normal((4, 4)) * np.array([1e-3, 1.0, 1e3, 2.0])

@@ -1339,6 +1339,15 @@ def test_a_weak_rotation_is_found_whatever_its_axes_and_gauges_are_checked():
                              scale_by_residuals=False, check_chi2=False,
                              gauges=[np.array([0.0, 0.0, 1.0])])
     assert not u.identifiable and np.isinf(u.stderr[1]) and len(u.warnings) == 1
+    # the same rotation over a value that may move 1e4 (its largest span): 1e-7 x 1e4 is
+    # above rcond (1e-5) of the best measured, so it is measured, with a stderr of 1e7
+    wide = fitting.analyse_gram(np.diag([1.0, 1e-14, 0.0, 1.0]), 1.0,
+                                ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"], 40,
+                                scale_by_residuals=False, check_chi2=False,
+                                spans=np.array([1.0, 1.0, 1e4, 1.0]),
+                                gauges=[np.array([0.0, 0.0, 1.0, 0.0])])
+    assert wide.identifiable and not wide.warnings
+    np.testing.assert_allclose(wide.stderr, [1.0, 1e7, 0.0, 1.0])
     names, bases = ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"]
     for gauges in ([np.array([1.0, 0, 0, 1.0])], [np.array([1.0, 0, 0, 0])] * 2):
         with pytest.raises(ValueError, match="gauges: each must lie on one value's"):

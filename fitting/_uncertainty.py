@@ -122,7 +122,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     p = G.shape[0]
     col = np.sqrt(np.maximum(np.diag(G), 0.0))
     dead = col <= 1e-150
-    effect = col * (np.ones(p) if spans is None else np.asarray(spans, np.float64))
+    span = np.ones(p) if spans is None else np.asarray(spans, np.float64)
+    effect = col * span
     weak = ~dead & (effect < rcond * effect.max(initial=0.0))
     # A gauged value's components are judged together (one along the value itself has a
     # zero or rounding-level column: d[y] of d = (0, -1, 0)); a value whose every component
@@ -179,23 +180,22 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     vt = vecs[:, order].T  # rows: right singular vectors, in scaled reduced coordinates
     smax = sv[0] if sv.size and sv[0] > 0 else 1.0
     null = [vt[k] for k in range(len(sv)) if sv[k] <= rcond * smax]
+
+    def free_axis(j):
+        """Reduced coordinate ``j`` is free by itself (unless a null direction is it)."""
+        if not any(abs(v[j]) > 0.99 for v in null):
+            null.append(np.eye(len(axes))[j])
+
     alone = {}  # components unidentifiable by themselves: whether their column is zero
     for k in np.flatnonzero(dead | weak):
-        e = np.zeros(len(axes))
-        e[where[int(k)]] = 1.0
-        if not any(abs(v[where[int(k)]]) > 0.99 for v in null):
-            null.append(e)
+        free_axis(where[int(k)])
         alone[int(k)] = bool(dead[k])
     # a rotation of a gauged value too weak to measure (by the same rule, with the value's
     # largest span) is a free direction, named as one
-    span = np.ones(p) if spans is None else np.asarray(spans, np.float64)
     for block, sl in tangents:
         for j in range(sl.start, sl.stop):
             if 0 < colr[j] * span[block].max() < rcond * effect.max(initial=0.0):
-                e = np.zeros(len(axes))
-                e[j] = 1.0
-                if not any(abs(v[j]) > 0.99 for v in null):
-                    null.append(e)
+                free_axis(j)
 
     # Pseudo-inverse of the reduced Gram matrix in scaled coordinates, unscaled, and back
     # to the components: T D^-1 (Gs)^+ D^-1 T^T, each gauged value's length held.
@@ -214,10 +214,10 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     for v in null:
         n = T @ (v / colr_safe)  # natural units, perpendicular to every gauge
         n = n / max(np.linalg.norm(n), 1e-300)
-        if any(abs(n @ m) > 0.99 for m in free_directions):
-            continue  # (a weak rotation that the singular values found as well)
         w = scale * n
         w = w / max(np.linalg.norm(w), 1e-300)
+        if any(abs(w @ m) > 0.99 for m in null_directions):
+            continue  # (a weak rotation that the singular values found as well)
         free_directions.append(n)
         null_directions.append(w)
         unconstrained |= np.abs(w) > 1e-3

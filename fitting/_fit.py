@@ -172,13 +172,14 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     diagonal as well): a parameter with a small column takes correspondingly large steps.
 
     Termination: optimistix's Cauchy test, and, when ``options["loss_floor"]`` is given
-    (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss), an
-    accepted step whose predicted reduction was below it: the loss cannot resolve what the
-    next, smaller step could gain. In float32 a noise-free fit reaches that floor long
-    before the Cauchy test passes (the parameters keep moving by rounding noise): the
-    benchmark fits end after 6-12 steps instead of 11-23, at a rounding-level error.
-    With noisy targets the floor is far below the loss (float64 alike), and the Cauchy test
-    ends the solve as before.
+    (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss at
+    zero residuals), a step (accepted or rejected) whose predicted reduction was below it
+    or below eps times the current loss: the loss cannot resolve what the next, smaller
+    step could gain. In float32 a noise-free fit reaches that floor long before the Cauchy
+    test passes (the parameters keep moving by rounding noise): the benchmark fits end
+    after 6-12 steps instead of 11-23, at a rounding-level error. A noisy float32 fit
+    whose last resolvable step does not pass the Cauchy test ends at the next one instead
+    of trying ever smaller steps that rounding rejects (5 steps instead of 18 in a test).
 
     Trust region: optimistix's update (size x 3.5 after a step that gains more than
     ``high_cutoff`` of its predicted reduction, x 0.25 after a rejected one), with
@@ -335,9 +336,17 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                                           r_eval, f_diff)
         floor = (options or {}).get("loss_floor")
         if floor is not None:
-            # The step just taken was predicted to gain less than the loss can resolve
-            # (its rounding level): the next, smaller one cannot gain anything either.
-            done = done | (accept & (-predicted < floor))
+            # The step just tried was predicted to gain less than the loss can resolve: its
+            # rounding level at zero residuals (``floor``) or the current loss's own
+            # resolution (eps times it, for a noisy fit). Accepted or not, the next,
+            # smaller steps cannot gain anything either. (With accepted steps and the
+            # floor only, on an AVX-512 machine: a noise-free float32 fit whose last
+            # resolvable step was predicted just above the floor tried 20 ever smaller
+            # steps, each rejected by rounding, until one predicted exactly 0, 26 steps
+            # against 6; a noisy one 18 against 5, each a Jacobian evaluation.)
+            loss = 0.5 * _tree_sum_squares(state.residual)
+            level = jnp.maximum(floor, jnp.finfo(loss.dtype).eps * loss)
+            done = done | (~hold & (-predicted < level))
         return accept, done, step_size
 
     def step(self, fn, y, args, options, state, tags):

@@ -54,13 +54,12 @@ class Uncertainty:
         return not self.null_directions
 
 
-def _describe_direction(n: np.ndarray, scale: np.ndarray, names: list[str],
+def _describe_direction(n: np.ndarray, w: np.ndarray, names: list[str],
                         bases: list[str]) -> tuple[str, str, list[int]]:
     """``(what, along, big)``: which parameters a null direction ``n`` (natural units)
-    involves (``big``: its components whose share ``scale * n``, in column-scaled units,
-    is above a tenth of the largest), as the start of a warning, and the direction in
-    natural units."""
-    w = scale * n
+    involves (``big``: its components whose share ``w``, in column-scaled units, is above
+    a tenth of the largest), as the start of a warning, and the direction in natural
+    units."""
     order = np.argsort(-np.abs(w))
     big = [i for i in order if abs(w[i]) > 0.1 * abs(w[order[0]])]
     involved = sorted({bases[i] for i in big}, key=lambda b: bases.index(b))
@@ -204,17 +203,23 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     cov_u = T @ cov_r @ T.T  # unscaled by s^2
     cov = s2 * cov_u
     estimable = cov.copy()
-    # the units in which components are compared: column norms, and a gauged value's
-    # largest perpendicular column for all its components (their natural units agree)
-    scale = np.where(dead, 1.0, col)
-    for block, sl in tangents:
-        scale[block] = max(colr[sl].max(initial=0.0), 1e-300)
     free_directions, null_directions = [], []
     unconstrained = np.zeros(p, bool)
     for v in null:
         n = T @ (v / colr_safe)  # natural units, perpendicular to every gauge
         n = n / max(np.linalg.norm(n), 1e-300)
-        w = scale * n
+        # its components' shares in column-scaled units: an ordinary component's scaled
+        # coordinate, and for a gauged value the direction's own scaled size on the value's
+        # rotation axes (Gram-orthogonal), spread over its components in natural units
+        # (which they share); not one scale per value, which lets a well-measured axis
+        # shrink a weak one's share (audit M3: k collinear with a weak rotation was finite)
+        w = np.zeros(p)
+        for k, j in where.items():
+            w[k] = v[j]
+        for block, sl in tangents:
+            nb = np.linalg.norm(n[block])
+            if nb > 0:
+                w[block] = n[block] * (np.linalg.norm(v[sl]) / nb)
         w = w / max(np.linalg.norm(w), 1e-300)
         if any(abs(w @ m) > 0.99 for m in null_directions):
             continue  # (a weak rotation that the singular values found as well)
@@ -253,7 +258,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         k = int(np.argmax(np.abs(w)))
         if k in alone and abs(w[k]) > 0.99:
             continue
-        what, along, big = _describe_direction(n, scale, names, bases)
+        what, along, big = _describe_direction(n, w, names, bases)
         grouped.setdefault(what, []).append(along)
         named.update(big)
     warnings += [f"{what} {' and along '.join(alongs)}" for what, alongs in grouped.items()]

@@ -531,10 +531,14 @@ def test_jacobian_rows_are_the_nonzero_rows_of_the_dense_jacobian(scene_a, spot_
 
 
 def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
-    # With options["loss_floor"] (as fitting passes it) LM also stops after an accepted
-    # step predicted to gain less than the loss's rounding level: a noise-free float32
-    # fit ends sooner at the same accuracy; a noisy one, whose loss is far above that
-    # level, takes exactly the same steps. One compiled solve with and one without.
+    # With options["loss_floor"] (as fitting passes it) LM also stops after a step
+    # (accepted or rejected) predicted to gain less than the loss can resolve: its
+    # rounding level at zero residuals, or eps times the current loss. A noise-free
+    # float32 fit ends sooner at the same accuracy; a noisy one (loss ~1500: its float32
+    # resolution ~2e-4) no later, at the same values (the steps it leaves out are
+    # rejected). One compiled solve with and one without. (On an AVX-512 machine, with
+    # accepted steps and the floor only, the noise-free solves both took 26 steps, the
+    # last 20 rejected by rounding.)
     import optimistix as optx
 
     from fitting._bounds import to_natural, to_unconstrained
@@ -570,8 +574,8 @@ def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
         assert np.max(np.abs(theta - truth) / np.abs(truth)) < 1e-4
     a, steps_a = solve(noisy, SIGMA, True)
     b, steps_b = solve(noisy, SIGMA, False)
-    assert steps_a == steps_b
-    np.testing.assert_array_equal(a, b)
+    assert steps_a <= steps_b  # (fewer here; an AVX2 machine's Cauchy test ended both)
+    np.testing.assert_allclose(a, b, rtol=1e-5)  # the solver's rtol
 
 
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
@@ -1325,6 +1329,27 @@ def test_a_zero_direction_or_normal_has_no_summary_but_no_error():
                                                   1e-4 * np.diag([0.0, 1.0, 1.0]),
                                                   [np.array([0.0, 1.0, 0.01])])
     assert got["unit_stderr"].tolist() == [0.0, np.inf, np.inf]
+
+
+def test_a_value_collinear_with_one_rotation_is_unconstrained_whatever_the_other_axis():
+    """d = e_z (a gauge) and k, with k's image column equal to d[y]'s up to a factor: the
+    images stay the same along (0, c_k, 0, -c_y) (by hand), so d[y] and k both have
+    infinite standard errors and one warning names both, whether d's other rotation (d[x])
+    is measured far better or far worse than d[y]. (Audit M3: one scale per gauged value,
+    its best-measured axis, made k's share 1e-3 and its standard error finite.)"""
+    names, bases = ["d[x]", "d[y]", "d[z]", "k"], ["d"] * 3 + ["k"]
+    for cx, cy, ck in ((1e3, 1.0, 1.0), (1e-2, 1.0, 1e3)):
+        jac = np.zeros((3, 4))
+        jac[0, 0] = cx
+        jac[1, 1], jac[1, 3] = cy, ck
+        u = fitting.analyse_gram(jac.T @ jac, 1.0, names, bases, 40,
+                                 scale_by_residuals=False, check_chi2=False,
+                                 gauges=[np.array([0.0, 0.0, 1.0, 0.0])])
+        np.testing.assert_allclose(u.stderr, [1.0 / cx, np.inf, 0.0, np.inf])
+        y, k = ck / max(cy, ck), -cy / max(cy, ck)  # cy dy + ck dk = 0, largest entry 1
+        along = [f"{y:+.3g} d[y], {k:+.3g} k", f"{-y:+.3g} d[y], {-k:+.3g} k"]
+        assert u.warnings in [[f"d and k are identifiable only in combination; the images "
+                               f"stay the same along {a}"] for a in along]
 
 
 def test_a_weak_rotation_is_found_whatever_its_axes_and_gauges_are_checked():

@@ -24,8 +24,9 @@ Schema (every key not listed is an error that lists the allowed keys):
     ``global_ambient`` (RGB >= 0, default 0), ``ambient_attenuation`` (default false).
 ``[materials.<name>]``
     ``ka``, ``kd``, ``ks`` (RGB in [0, 1], required), ``alpha`` (> 0, required), ``ke``
-    (RGB >= 0, default 0). Names must not contain "." (they appear in parameter names such
-    as ``materials.red.kd``). Materials are kept in file order, used or not.
+    (RGB >= 0, default 0). Names must not contain ".", ",", "[" or "]" nor start or end
+    with white space (they appear in parameter names such as ``materials.red.kd[r]``,
+    listed with commas). Materials are kept in file order, used or not.
 ``[[spheres]]``
     ``center`` (3-vector), ``radius`` (> 0), ``material`` (a material name).
 ``[[planes]]``
@@ -42,7 +43,11 @@ Schema (every key not listed is an error that lists the allowed keys):
     [0, cutoff], default 0), ``attenuation`` as for "point".
 
 "RGB" means a number (broadcast to the three channels) or a list of three numbers. Integers
-are accepted wherever a float is expected; booleans, NaN and infinities are not.
+are accepted wherever a float is expected; booleans, NaN and infinities are not. Values are
+checked as the working float type holds them (float32, or float64 with ``jax_enable_x64``):
+within its range, and a value that must be > 0 (``alpha``, ``radius``, ``fov_y``,
+``cutoff``, one ``attenuation`` coefficient) at least its smallest normal number (float32:
+1.2e-38), which is 0 in its arithmetic otherwise. A UTF-8 byte-order mark is skipped.
 
 Fields a light type does not use get the defaults of :class:`~diffphong.Lights` (zero
 position and direction, attenuation [0, 0, 1], cutoff 90, exponent 0, smooth 0).
@@ -57,6 +62,7 @@ each light is written with only the keys its type uses, and ``[render]`` is writ
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import numbers
@@ -84,6 +90,7 @@ from ._scene import (
     RenderOptions,
     Scene,
     Spheres,
+    require_scene,
 )
 
 __all__ = [
@@ -165,6 +172,7 @@ PARALLEL_EPS = 64
 
 
 _DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
+_NAME_STOPS = ".,[]"  # characters a material name may not hold (parameter-name syntax)
 _DEFAULT_CUTOFF = 90.0
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -241,6 +249,8 @@ def _fmt_full(v: Any) -> str:
         return "[" + ", ".join(_fmt_full(x) for x in v) + "]"
     if isinstance(v, Mapping):
         return "{" + ", ".join(f"{_key(k)} = {_fmt_full(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, datetime.date | datetime.time):  # (datetime is a date)
+        return v.isoformat()
     return repr(v)
 
 
@@ -273,12 +283,35 @@ def _p_number(v) -> float:
         raise _Bad("must be a number, not a boolean")
     if not isinstance(v, numbers.Real):
         raise _Bad(f"must be a number, not {_type_name(v)}")
-    f = float(v)
+    f = _to_float(v)
     if not math.isfinite(f):
         raise _Bad("must be a finite number")
     if not _in_range(f):
         raise _Bad(f"must lie {_range_note()}")
     return f
+
+
+def _to_float(v, reason: str | None = None) -> float:
+    """``float(v)``; an integer beyond any float (TOML integers have no limit) is out of
+    range rather than an OverflowError."""
+    try:
+        return float(v)
+    except OverflowError:
+        raise _Bad(reason or f"must lie {_range_note()}") from None
+
+
+def _positive(x: float) -> bool:
+    """``x > 0`` once rounded to the working float type, as at least its smallest normal
+    number (float32: 1.2e-38; smaller values are 0 there, or flushed to 0 in arithmetic)."""
+    return _rounded([x])[0] >= _smallest()
+
+
+def _positive_note(x: float) -> str:
+    """Why ``x`` fails :func:`_positive`."""
+    if x > 0:
+        return (f"must be > 0 as a {_working().name} (at least {_smallest():.3g}; this value "
+                f"is 0 there)")
+    return "must be > 0"
 
 
 def _p_int(v) -> int:
@@ -322,7 +355,7 @@ def _p_vec(n: int) -> Callable[[Any], tuple[float, ...]]:
         for x in items:
             if _is_bool(x) or not isinstance(x, numbers.Real):
                 raise _Bad(f"{what} (found {_type_name(x)} {_fmt(x)})")
-            f = float(x)
+            f = _to_float(x, f"{what}, all {_range_note()}")
             if not math.isfinite(f):
                 raise _Bad(f"{what}, all finite")
             if not _in_range(f):
@@ -377,10 +410,13 @@ def _p_points3(v) -> tuple[tuple[float, ...], ...]:
     items = _as_list(v)
     if items is None or len(items) != 3:
         raise _Bad(what)
-    try:
-        return tuple(_p_vec3(p) for p in items)
-    except _Bad:
-        raise _Bad(what) from None
+    out = []
+    for i, p in enumerate(items):
+        try:
+            out.append(_p_vec3(p))
+        except _Bad as e:
+            raise _Bad(f"{what}; point {i} {e.args[0]}") from None
+    return tuple(out)
 
 
 def _type_name(v) -> str:
@@ -570,6 +606,7 @@ class _Reader:
             f"must be non-zero and not parallel to target - eye = {_fmt(forward)}",
         )
         self.check(t, c, "fov_y", 0.0 < fov_y < 180.0, "must be in (0, 180)")
+        self.check(t, c, "fov_y", _positive(fov_y), _positive_note(fov_y))
         for key, n in (("width", width), ("height", height)):
             self.check(t, c, key, n >= 1, "must be a positive integer")
             self.check(t, c, key, n <= MAX_SIZE, TOO_LARGE)
@@ -620,11 +657,12 @@ class _Reader:
                     f"{_key(name)} = {_fmt(m)}: must be a table ([materials.{_key(name)}])",
                     key=name,
                 )
-            if not name or "." in name:
+            if not name or any(c in name for c in _NAME_STOPS) or name != name.strip():
                 raise self.error(
                     f"[materials.{_key(name)}]",
-                    'invalid material name: it must be non-empty and must not contain "." '
-                    "(names appear in parameter names such as materials.<name>.kd)",
+                    'invalid material name: it must be non-empty, must not contain ".", ",", '
+                    '"[" or "]" and must not start or end with white space (names appear in '
+                    "parameter names such as materials.<name>.kd[r], listed with commas)",
                 )
             t = f"[materials.{_key(name)}]"
             self.check_keys(t, m, MATERIAL_KEYS, MATERIAL_REQUIRED)
@@ -633,7 +671,7 @@ class _Reader:
                 self.in_unit(t, m, key, rgb)
                 rows[key].append(rgb)
             alpha = self.get(t, m, "alpha", _p_number)
-            self.check(t, m, "alpha", alpha > 0.0, "must be > 0")
+            self.check(t, m, "alpha", _positive(alpha), _positive_note(alpha))
             rows["alpha"].append(alpha)
             ke = self.get(t, m, "ke", _p_rgb, _ZERO3)
             if "ke" in m:
@@ -664,7 +702,7 @@ class _Reader:
             self.check_keys(t, s, SPHERE_KEYS, SPHERE_KEYS)
             centers.append(self.get(t, s, "center", _coordinates(_p_vec3)))
             radius = self.get(t, s, "radius", _coordinates(_p_number))
-            self.check(t, s, "radius", radius > 0.0, "must be > 0")
+            self.check(t, s, "radius", _positive(radius), _positive_note(radius))
             radii.append(radius)
             mats.append(self.material_ref(t, s, names))
         n = len(mats)
@@ -779,10 +817,14 @@ class _Reader:
             if "attenuation" in d:
                 self.nonneg(t, d, "attenuation", att)
                 self.check(t, d, "attenuation", any(x != 0.0 for x in att), "must not be all zero")
+                self.check(t, d, "attenuation", any(_positive(x) for x in att),
+                           f"must not be all zero as {_working().name} (one at least "
+                           f"{_smallest():.3g})")
             cols["attenuation"].append(att)
             cutoff = self.get(t, d, "cutoff", _p_number, _DEFAULT_CUTOFF)
             if "cutoff" in d:
                 self.check(t, d, "cutoff", 0.0 < cutoff <= 90.0, "must be in (0, 90]")
+                self.check(t, d, "cutoff", _positive(cutoff), _positive_note(cutoff))
             cols["cutoff"].append(cutoff)
             exponent = self.get(t, d, "exponent", _p_number, 0.0)
             if "exponent" in d:
@@ -824,10 +866,20 @@ def scene_from_dict(data: Mapping, source: str = "<dict>") -> Scene:
 
 def loads_scene(text: str, source: str = "<string>") -> Scene:
     """Parse a scene from TOML text; ``source`` names it in error messages."""
+    if not isinstance(text, str):
+        raise TypeError(f"loads_scene takes TOML text (a str), not {type(text).__name__} "
+                        f"(load_scene reads a file)")
+    if text.startswith("\ufeff"):  # a byte-order mark (some editors write one)
+        text = text[1:]
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: TOML syntax error: {e}", source=source) from e
+    except ValueError as e:  # an integer of more than Python's 4300 digits
+        raise SceneError(f"{source}: TOML value not readable: {e}", source=source) from e
+    except RecursionError:
+        raise SceneError(f"{source}: TOML arrays or tables nested too deeply to read",
+                         source=source) from None
     return scene_from_dict(data, source=source)
 
 
@@ -881,6 +933,7 @@ def scene_to_dict(scene: Scene) -> dict:
     channels become a scalar; each light gets only the keys its type uses; ``[render]`` is
     complete; ``ke`` is omitted where it is zero; empty object lists are omitted.
     """
+    require_scene(scene)
     cam = scene.camera
     opts = scene.options
     out: dict[str, Any] = {

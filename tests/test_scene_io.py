@@ -844,7 +844,11 @@ for old, new in [("radius = 1.0", "radius = 1e39"),
                  ("eye = [0, 1.5, 5]", "eye = [0, 0.5, 1e-46]"),
                  ("direction = [-1, -1, -0.5]", "direction = [0, -1e-40, 0]"),
                  ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-46, 0, 0.5]"),
-                 ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-30, 0, 0.5]")]:
+                 ("equation = [0, 1, 0, 0.5]", "equation = [0, 1e-30, 0, 0.5]"),
+                 ("alpha = 32", "alpha = 1e-50"),
+                 ("radius = 1.0", "radius = 1e-40"),
+                 ("attenuation = [0, 0, 1]", "attenuation = [1e-50, 0, 0]"),
+                 ("fov_y = 45", "fov_y = 1e-39")]:
     try:
         loads_scene(text.replace(old, new))
         print("accepted")
@@ -875,6 +879,15 @@ def test_float32_limits_in_a_float32_process():
     assert "direction = [0, -1e-40, 0]: is zero in float32" in lines[4]  # subnormal
     assert "equation = [0, 1e-46, 0, 0.5]: (a, b, c) is zero in float32" in lines[5]
     assert lines[6] == "accepted"  # the plane y = -5e29, normalised by the renderer
+    # > 0 in float64 but 0 (1e-50) or subnormal (1e-40, 1e-39: flushed to 0 in XLA's
+    # arithmetic) in float32: rejected, the smallest normal float32 named (audit: alpha =
+    # 1e-50 was stored as 0 and failed later as "outside its bounds (0, 1000]")
+    positive = f"must be > 0 as a float32 (at least {float(f32.tiny):.3g}; this value is 0"
+    assert "[materials.red] alpha = 1e-50: " + positive in lines[7]
+    assert "[[spheres]] #0 radius = 1e-40: " + positive in lines[8]
+    assert ("attenuation = [1e-50, 0, 0]: must not be all zero as float32 (one at least "
+            f"{float(f32.tiny):.3g})") in lines[9]
+    assert "[camera] fov_y = 1e-39: " + positive in lines[10]
 
 
 def test_error_camera_fov_and_size():
@@ -949,10 +962,40 @@ def test_error_render_values():
 
 
 def test_error_bad_material_name():
-    fails(
-        CAMERA + '[materials."a.b"]\nka = 0\nkd = 0\nks = 0\nalpha = 1\n',
-        '[materials."a.b"] invalid material name',
-    )
+    # each of these would break a parameter name (materials.<name>.kd[r]) or a
+    # comma-separated list of them (audit: "a,b" loaded, then --free could not name it)
+    for name in ("a.b", "a,b", "a[r]", "b]", " a", "a "):
+        fails(
+            CAMERA + f'[materials."{name}"]\nka = 0\nkd = 0\nks = 0\nalpha = 1\n',
+            f'[materials."{name}"] invalid material name',
+        )
+    assert loads_scene(CAMERA + '[materials."a b-2"]\nka = 0\nkd = 0\nks = 0\nalpha = 1\n'
+                       ).materials.names == ("a b-2",)
+
+
+def test_error_values_python_cannot_read_as_floats_or_toml_cannot_parse():
+    """A TOML integer has no size limit: one beyond any float is out of range (it had been
+    an OverflowError traceback), as is one of more digits than Python converts; arrays
+    nested too deeply for the parser, datetimes and non-finite points get messages too; a
+    UTF-8 byte-order mark is skipped."""
+    big = "1" + "0" * 400
+    msg = fails(EXAMPLE.replace("fov_y = 45", f"fov_y = {big}"), "[camera] fov_y = 1000")
+    assert msg.endswith(f"must lie within float64's range (|x| <= "
+                        f"{float(np.finfo(np.float64).max):.4g})")
+    fails(EXAMPLE.replace("eye = [0, 1.5, 5]", f"eye = [0, {big}, 5]"),
+          "must be a list of 3 numbers, all within float64's range")
+    fails(EXAMPLE.replace("alpha = 32", f"alpha = {big}"), "[materials.red] alpha = 1000")
+    fails(EXAMPLE.replace("fov_y = 45", "fov_y = " + "9" * 5000),
+          "scene.toml: TOML value not readable: Exceeds the limit (4300 digits)")
+    fails(EXAMPLE.replace("eye = [0, 1.5, 5]", "eye = " + "[" * 3000 + "]" * 3000),
+          "scene.toml: TOML arrays or tables nested too deeply to read")
+    fails(EXAMPLE.replace("fov_y = 45", "fov_y = 1979-05-27T07:32:00Z"),
+          "[camera] fov_y = 1979-05-27T07:32:00+00:00: must be a number, not a datetime")
+    fails(EXAMPLE.replace("equation = [0, 1, 0, 0.5]",
+                          "points = [[0, 0, 0], [1, nan, 0], [0, 0, 1]]"),
+          "points = [[0, 0, 0], [1, nan, 0], [0, 0, 1]]: must be a list of 3 points, each a "
+          "list of 3 numbers; point 1 must be a list of 3 numbers, all finite")
+    assert loads_scene("\ufeff" + EXAMPLE).camera.width == 160
 
 
 def test_error_source_names():

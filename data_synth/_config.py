@@ -92,10 +92,20 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
+def _float(where, key, v, x) -> float:
+    """``float(x)`` (an element of the value ``v``); a TOML integer beyond any float is an
+    error naming the key, not an OverflowError."""
+    try:
+        return float(x)
+    except OverflowError:
+        raise _fail(where, key, v, f"must lie within +-{LARGEST:.3g} (datasets render in "
+                                   f"float32)") from None
+
+
 def _num(where, key, v, lo=None, hi=None, lo_open=False) -> float:
     if not _is_number(v):
         raise _fail(where, key, v, "must be a number")
-    x = float(v)
+    x = _float(where, key, v, v)
     if not math.isfinite(x):
         raise _fail(where, key, v, "must be finite")
     _magnitude(where, key, v, [x])
@@ -134,7 +144,7 @@ def _vec3(where, key, v, lo=None, scalar_ok=False) -> Vec3:
     if not isinstance(v, list | tuple) or len(v) != 3 or not all(map(_is_number, v)):
         what = "a number or a list of three numbers" if scalar_ok else "a list of three numbers"
         raise _fail(where, key, v, f"must be {what}")
-    out = tuple(float(x) for x in v)
+    out = tuple(_float(where, key, v, x) for x in v)
     if not all(map(math.isfinite, out)):
         raise _fail(where, key, v, "must be finite")
     _magnitude(where, key, v, out)
@@ -156,7 +166,7 @@ def _range(where, key, v, lo=None, hi=None, lo_open=False) -> Range:
         v = [v, v]
     if not isinstance(v, list | tuple) or len(v) != 2 or not all(map(_is_number, v)):
         raise _fail(where, key, v, "must be a range [lo, hi] or a number")
-    a, b = float(v[0]), float(v[1])
+    a, b = _float(where, key, v, v[0]), _float(where, key, v, v[1])
     if not (math.isfinite(a) and math.isfinite(b)):
         raise _fail(where, key, v, "must be finite")
     _magnitude(where, key, v, (a, b))
@@ -495,10 +505,16 @@ class SynthConfig:
 
 def loads_config(text: str, source: str = "<string>") -> SynthConfig:
     """Parse TOML text; errors are :class:`ConfigError` prefixed with ``source``."""
+    if text.startswith("\ufeff"):  # a byte-order mark (some editors write one)
+        text = text[1:]
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    except ValueError as exc:  # an integer of more than Python's 4300 digits
+        raise ConfigError(f"{source}: TOML value not readable: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: TOML arrays or tables nested too deeply to read") from None
     try:
         return SynthConfig.from_dict(data)
     except ConfigError as exc:
@@ -510,8 +526,12 @@ def load_config(path: str | os.PathLike | None = None) -> SynthConfig:
     if path is None:
         return SynthConfig()
     try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+        with open(path, "rb") as fh:
+            raw = fh.read()
     except OSError as exc:
         raise ConfigError(f"{os.fspath(path)}: cannot read configuration: {exc.strerror}")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{os.fspath(path)}: not UTF-8 text ({exc})") from None
     return loads_config(text, source=os.fspath(path))

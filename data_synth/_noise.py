@@ -37,8 +37,11 @@ def _number(section: str, key: str, value: Any, *, minimum: float = 0.0,
     """A finite number ``>= minimum`` (``> minimum`` with ``above``) within +-``LARGEST``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{section}.{key} = {show(value)}: must be a number")
-    x = float(value)
-    if not math.isfinite(x):
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond any float (JSON and TOML have no limit)
+        x = math.inf if value > 0 else -math.inf
+    if not math.isfinite(x) and not isinstance(value, numbers.Integral):
         raise ConfigError(f"{section}.{key} = {show(value)}: must be finite")
     if x < minimum or (above and x == minimum):
         raise ConfigError(f"{section}.{key} = {show(value)}: must be {'>' if above else '>='} "

@@ -111,6 +111,11 @@ def leaves_equal(a, b) -> bool:
         ("[spheres\n", "not valid TOML"),
         ("[camera]\nup = [0, 0, 0]", "camera.up = [0, 0, 0]: must be non-zero and not parallel"),
         ("[camera]\nup = [0, 2, 10]", "camera.up = [0, 2, 10]: must be non-zero and not parallel"),
+        # a TOML integer beyond any float (had been an OverflowError traceback)
+        ("[camera]\nfov_y = 1" + "0" * 400, "camera.fov_y = 1000"),
+        ("[camera]\nup = [0, 1" + "0" * 400 + ", 0]", "must lie within +-"),
+        ("[camera]\nfov_y = " + "9" * 5000, "TOML value not readable"),
+        ("[camera]\nup = " + "[" * 3000 + "]" * 3000, "nested too deeply"),
     ],
 )
 def test_bad_configuration_is_named(text, message):
@@ -127,10 +132,17 @@ def test_config_file_errors_name_the_file(tmp_path):
         ds.load_config(path)
     with pytest.raises(ds.ConfigError, match="cannot read"):
         ds.load_config(tmp_path / "missing.toml")
+    path.write_bytes(b"# caf\xe9\n[noise]\nread_sigma = 2\n")  # Latin-1, not UTF-8
+    with pytest.raises(ds.ConfigError, match=r"bad\.toml: not UTF-8 text"):
+        ds.load_config(path)
+    path.write_bytes("\ufeff[noise]\nread_sigma = 2\n".encode())  # a byte-order mark
+    assert ds.load_config(path).noise.read_sigma == 2.0
     with pytest.raises(ds.ConfigError, match="noise.read_sigma"):
         ds.SensorModel(read_sigma=-1.0)
     with pytest.raises(ds.ConfigError, match="must be >= 0"):
         ds.SensorModel(photons=-1.0)
+    with pytest.raises(ds.ConfigError, match=r"noise\.photons = 1000.*: must be <= 4\.61e\+18"):
+        ds.SensorModel(photons=10**400)  # a JSON integer beyond any float (OverflowError)
 
 
 def test_config_defaults_round_trip_and_example_file():

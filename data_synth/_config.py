@@ -64,7 +64,7 @@ from typing import Any
 import tomli_w
 
 from diffphong._scene import LIGHT_KINDS, MAX_SIZE, SHADING_MODELS
-from diffphong._scene_io import _parallel
+from diffphong._scene_io import SMALLEST_RADIUS, _parallel
 
 from ._errors import LARGEST, ConfigError, show
 from ._noise import SensorModel
@@ -270,7 +270,9 @@ class SpheresConfig:
     def __post_init__(self):
         w = "spheres"
         _set(self, "count", _int(w, "count", self.count, lo=1))
-        _set(self, "radius", _range(w, "radius", self.radius, lo=0.0, lo_open=True))
+        # (every ray misses a sphere of radius <= 1e-6: diffphong._scene_io.SMALLEST_RADIUS)
+        _set(self, "radius", _range(w, "radius", self.radius, lo=SMALLEST_RADIUS,
+                                    lo_open=True))
         _set(self, "x", _range(w, "x", self.x))
         _set(self, "z", _range(w, "z", self.z))
         _set(self, "lift", _range(w, "lift", self.lift, lo=0.0))

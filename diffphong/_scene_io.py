@@ -28,7 +28,8 @@ Schema (every key not listed is an error that lists the allowed keys):
     with white space (they appear in parameter names such as ``materials.red.kd[r]``,
     listed with commas). Materials are kept in file order, used or not.
 ``[[spheres]]``
-    ``center`` (3-vector), ``radius`` (> 0), ``material`` (a material name).
+    ``center`` (3-vector), ``radius`` (> 1e-6: every ray misses a smaller sphere, see
+    ``diffphong._geometry.DISC_EPSILON``), ``material`` (a material name).
 ``[[planes]]``
     ``material`` and exactly one of: ``equation = [a, b, c, d]`` ((a, b, c) not all zero);
     ``points = [p0, p1, p2]`` (not collinear; stored as ``n = cross(p1 - p0, p2 - p0)``,
@@ -78,6 +79,7 @@ import numpy as np
 import tomli_w
 
 from ._files import write_atomic
+from ._geometry import DISC_EPSILON
 from ._scene import (
     LIGHT_KINDS,
     MAX_SIZE,
@@ -172,6 +174,8 @@ PARALLEL_EPS = 64
 
 
 _DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
+#: Every ray misses a sphere of at most this radius (its discriminant is at most r^2).
+SMALLEST_RADIUS = math.sqrt(DISC_EPSILON)
 _NAME_STOPS = ".,[]"  # characters a material name may not hold (parameter-name syntax)
 _DEFAULT_CUTOFF = 90.0
 _ZERO3 = (0.0, 0.0, 0.0)
@@ -703,6 +707,10 @@ class _Reader:
             centers.append(self.get(t, s, "center", _coordinates(_p_vec3)))
             radius = self.get(t, s, "radius", _coordinates(_p_number))
             self.check(t, s, "radius", _positive(radius), _positive_note(radius))
+            self.check(t, s, "radius", radius > SMALLEST_RADIUS,
+                       f"must be > {SMALLEST_RADIUS:g}: every ray misses a smaller sphere (a "
+                       f"discriminant r^2 below {DISC_EPSILON:g} counts as grazing); scale "
+                       f"the scene up")
             radii.append(radius)
             mats.append(self.material_ref(t, s, names))
         n = len(mats)

@@ -462,7 +462,7 @@ coordinate = st.floats(-1e153, 1e153)
     ka=st.tuples(unit, unit, unit),
     alpha=positive,
     center=st.tuples(coordinate, coordinate, coordinate),
-    radius=st.floats(min_value=1e-300, max_value=1e153),
+    radius=st.floats(min_value=1.000001e-6, max_value=1e153),  # files refuse <= 1e-6
     eq=st.tuples(st.floats(0.5, 2.0), finite, finite, finite),
     position=st.tuples(coordinate, coordinate, coordinate),
     att=st.tuples(positive, unit, unit),
@@ -959,6 +959,15 @@ def test_error_render_values():
         EXAMPLE.replace("clamp = true", "clamp = 1"),
         "[render] clamp = 1: must be true or false, not an integer",
     )
+
+
+def test_a_sphere_every_ray_would_miss_is_an_error():
+    """A discriminant of at most r^2 below 1e-12 is a grazing miss: r = 1e-6 (by hand:
+    1e-12, not above it) rendered nothing, silently (audit); just above it loads."""
+    fails(EXAMPLE.replace("radius = 1.0", "radius = 1e-6"),
+          "[[spheres]] #0 radius = 1e-06: must be > 1e-06: every ray misses a smaller sphere")
+    assert float(loads_scene(EXAMPLE.replace("radius = 1.0", "radius = 1.1e-6"))
+                 .spheres.radius[0]) == 1.1e-6
 
 
 def test_error_bad_material_name():

@@ -248,6 +248,9 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown:
         raise ValueError(f"unknown section(s) {unknown}: choose from {', '.join(SECTIONS)}")
+    from diffphong._files import check_output_dir
+
+    check_output_dir(out_dir)
     path = os.path.join(out_dir, "results.json")
     outputs = [path, os.path.join(out_dir, "report.md")] + [
         os.path.join(out_dir, name) for name in _report.PLOTS.values()]
@@ -322,7 +325,9 @@ def add_arguments(parser) -> None:
                         help="overwrite the outputs of an earlier run in DIR")
     parser.add_argument("--sections", metavar="NAMES", type=_section_list,
                         help=f"comma-separated subset of {','.join(SECTIONS)} (default all)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random problems")
+    from diffphong.cli import _seed
+
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the random problems")
 
 
 def run(args) -> int:

@@ -34,6 +34,18 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     return path
 
 
+def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> None:
+    """An output directory ``path`` can be made (``os.makedirs``) or is there.
+
+    Raises:
+        NotADirectoryError: ``path`` or a parent exists and is not a directory.
+    """
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists() and not p.is_dir():
+            raise NotADirectoryError(f"{flag} {path}: {p} is a file, not a directory")
+
+
 def write_atomic(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> None:
     """Write ``data`` to ``path`` atomically (a temporary file next to it, then
     :func:`os.replace`): a reader never sees a partial file and a failure leaves none.

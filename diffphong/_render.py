@@ -13,7 +13,7 @@ from ._camera import primary_rays
 from ._compile import jit
 from ._geometry import _public, _split, nearest_distance, nearest_hit
 from ._safe import V3, materialise, unit_direction, where3
-from ._scene import Scene
+from ._scene import Scene, require_scene
 from ._shading import shade_v3
 
 
@@ -203,6 +203,7 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
     caller may store them once, outside its JVPs, and pass them as ``hits``
     (:func:`primary_hits` of a scene with this camera and geometry).
     """
+    require_scene(scene)
     image = _image(scene, stored=False)
     if image is not None:
         return image[..., 0], image[..., 1], image[..., 2]
@@ -234,20 +235,31 @@ def _render(scene: Scene, aux: bool, stored: bool = True):
 
 
 @jit(arrays_only=True)
+def _render_jit(scene: Scene):
+    return _render(scene, aux=False)
+
+
+@jit(arrays_only=True)
+def _render_aux_jit(scene: Scene):
+    return _render(scene, aux=True)
+
+
 def render(scene: Scene) -> Float[Array, "h w 3"]:
     """Render ``scene`` to a linear RGB image of shape ``(height, width, 3)`` (jit-compiled).
 
     Differentiable with respect to every float leaf of the scene.
     """
-    return _render(scene, aux=False)
+    require_scene(scene)  # (not a JAX error about an "abstract array" from inside the jit)
+    return _render_jit(scene)
 
 
-@jit(arrays_only=True)
 def render_aux(scene: Scene) -> RenderOutput:
     """Like :func:`render`, plus depth, normal, object id and hit-mask buffers."""
-    return _render(scene, aux=True)
+    require_scene(scene)
+    return _render_aux_jit(scene)
 
 
 def render_nojit(scene: Scene, aux: bool = False):
     """The same computation as :func:`render` without ``jit`` (for checks and debugging)."""
+    require_scene(scene)
     return _render(scene, aux=aux)

@@ -9,6 +9,7 @@ array of plane equations, so that one scene structure always traces to one progr
 
 from __future__ import annotations
 
+import os
 from typing import Literal
 
 import equinox as eqx
@@ -298,3 +299,18 @@ class Scene(eqx.Module):
         return jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self
         )
+
+
+def require_scene(value, what: str = "scene") -> None:
+    """A ``TypeError`` naming ``what`` and the type given, unless ``value`` is a
+    :class:`Scene` (a scene file's path, for one, is read by ``load_scene``)."""
+    if not isinstance(value, Scene):
+        hint = (" (diffphong.load_scene reads a scene file)"
+                if isinstance(value, str | bytes | os.PathLike) else "")
+        raise TypeError(f"{what} must be a diffphong.Scene, not {type(value).__name__} "
+                        f"{_short_repr(value)}{hint}")
+
+
+def _short_repr(value) -> str:
+    r = repr(value)
+    return r if len(r) <= 60 else r[:57] + "..."

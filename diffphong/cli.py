@@ -45,16 +45,23 @@ def _seed(text):
     return v
 
 
-def _positive_int(name, most: int | None = None):
+def _positive_int(name, most: int | str | None = None):
+    """An integer >= 1 (and <= ``most``: a number, or the name of a limit in
+    ``fitting._fit``, read when the flag is given)."""
     def parse(text):
+        top = most
+        if isinstance(top, str):
+            import fitting._fit
+
+            top = getattr(fitting._fit, top)
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} {text!r}: must be an integer") from None
         if v < 1:
             raise argparse.ArgumentTypeError(f"{name} {text!r}: must be >= 1")
-        if most is not None and v > most:
-            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be at most {most}")
+        if top is not None and v > top:
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be at most {top}")
         return v
 
     return parse
@@ -92,6 +99,8 @@ def _add_render(sub):
 
 
 def _cmd_render(args) -> int:
+    import numpy as np
+
     from ._image_io import SUPPORTED_EXTENSIONS, format_problem, save_image
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
@@ -115,6 +124,15 @@ def _cmd_render(args) -> int:
     image = render(scene)
     image.block_until_ready()
     dt = time.perf_counter() - t0
+    bad = int((~np.isfinite(np.asarray(image))).any(axis=-1).sum())
+    if bad:
+        import jax.numpy as jnp
+
+        dtype = jnp.result_type(float)
+        raise CLIError(f"{args.scene}: the render has {bad} non-finite pixel(s) of "
+                       f"{image.shape[0] * image.shape[1]}: its values (emission, light "
+                       f"colours, global ambient with clamp = false) overflow {dtype.name}"
+                       + ("; try --x64" if dtype == jnp.float32 else "") + "; nothing written")
     o = scene.options
     settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "
                 f"ambient_attenuation={o.ambient_attenuation}")
@@ -148,7 +166,7 @@ def _add_fit(sub):
     p.add_argument("--plot", metavar="FIT.png", help="target, fit and residual side by side "
                    "(several targets: FIT.png, FIT.1.png, ...)")
     p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
-    p.add_argument("--starts", type=_positive_int("--starts"), default=1,
+    p.add_argument("--starts", type=_positive_int("--starts", "MAX_STARTS"), default=1,
                    help="number of starts (the first is the initial scene; others random "
                    "within bounds)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the random starts")
@@ -167,7 +185,7 @@ def _add_fit(sub):
                    help="compare linear values or sRGB-encoded values")
     p.add_argument("--nan", default="error", choices=("error", "mask"),
                    help="what to do with NaN/inf target pixels")
-    p.add_argument("--max-steps", type=_positive_int("--max-steps"))
+    p.add_argument("--max-steps", type=_positive_int("--max-steps", "MAX_STEPS"))
     p.add_argument("--profile", metavar="NAMES",
                    help="profile-likelihood intervals of these free components or "
                    "parameters (comma-separated; 'all': every free component), printed and "
@@ -176,6 +194,19 @@ def _add_fit(sub):
                    help="confidence level of the --profile intervals (default 0.95)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.set_defaults(func=_cmd_fit)
+
+
+def _named_targets(message: str, targets: list[str]) -> str:
+    """A fit's error about its target (``target image ...``, ``targets[k]: ...``) with
+    the target's file named."""
+    import re
+
+    m = re.match(r"targets\[(\d+)\]: (.*)", message, re.S)
+    if m and int(m[1]) < len(targets):
+        return f"{targets[int(m[1])]}: {m[2]}"
+    if len(targets) == 1 and message.startswith("target image"):
+        return f"{targets[0]}: {message}"
+    return message
 
 
 def _level(text: str) -> float:
@@ -215,6 +246,9 @@ def _cmd_fit(args) -> int:
     targets = ([args.target] if args.target else []) + args.targets
     if not targets:
         raise CLIError("no target image: give TARGET_IMAGE or --target T")
+    if args.sigma is not None and args.noise != "gaussian":
+        raise CLIError(f"--sigma {args.sigma:g} is a Gaussian noise level: it does not go "
+                       f"with --noise {args.noise}")
     if len(targets) != len(args.scenes):
         raise CLIError(f"{len(targets)} target image(s) but {len(args.scenes)} --scene "
                        f"file(s): give one --scene per target")
@@ -262,10 +296,13 @@ def _cmd_fit(args) -> int:
                            "angles' standard errors: leave out --profile")
     print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
           file=sys.stderr)
-    if len(images) == 1:
-        result = fitting.fit(images[0], scenes[0], args.free, **opts)
-    else:
-        result = fitting.fit_multi(images, scenes, args.free, **opts)
+    try:
+        if len(images) == 1:
+            result = fitting.fit(images[0], scenes[0], args.free, **opts)
+        else:
+            result = fitting.fit_multi(images, scenes, args.free, **opts)
+    except fitting.FitError as exc:
+        raise CLIError(_named_targets(str(exc), targets)) from None
     print(result.table())
     absolute = " (in noise sigmas: ~1 when the noise model fits)" \
         if opts.get("scale_covariance") is False else ""
@@ -485,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         first = str(exc).strip().splitlines()[0]
         print(f"{PROG} {args.command}: error: out of memory ({first}); try a smaller "
-              "image or fewer samples", file=sys.stderr)
+              "image, fewer samples or fewer objects", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)

@@ -10,6 +10,7 @@ CPU: see BATCH_MODES).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -27,6 +28,7 @@ from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
+from diffphong._scene import require_scene
 
 from ._bounds import (
     NUDGE,
@@ -551,6 +553,12 @@ def step_capped(solver, cap):
     return cls(solver, np.asarray(cap, np.int32))
 
 
+#: The most steps a solve may be given (its step counter is an int32) and the most starts
+#: of a multi-start fit (each start is a fit of its own).
+MAX_STEPS = 10**8
+MAX_STARTS = 10**5
+
+
 def default_max_steps(solver: str) -> int:
     """The step limit of :func:`fit` when none is given (also the compiled loop bound)."""
     return 5000 if solver == "adam" else 256
@@ -998,13 +1006,17 @@ def _load_mask(mask, shape) -> np.ndarray:
             m = m.mean(axis=-1)
         m = m > 0.5 if m.dtype != bool else m
     if m.shape != tuple(shape[:2]):
-        raise FitError(f"mask shape {m.shape} does not match the target image {shape[:2]}")
+        where = f"mask {mask}: " if isinstance(mask, str) else "mask "
+        raise FitError(f"{where}shape {m.shape} does not match the target image {shape[:2]}")
     return m
 
 
 def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aware, clip,
              space, nan_policy, poisson_floor):
     """Validate one target and build its (comparison-space target, weights, saturated)."""
+    if isinstance(target, str | bytes | os.PathLike):
+        raise FitError(f"target image = {target!r}: must be an image array "
+                       f"(diffphong.load_image reads an image file)")
     y = np.asarray(target)
     if not np.issubdtype(y.dtype, np.floating):
         # 8- or 16-bit codes (an image read by PIL or imageio) taken as linear values
@@ -1041,7 +1053,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
         if negative.any():
             raise FitError(f"target image has {int(negative.sum())} negative value(s) "
                            f"(the lowest {float(y[negative].min()):.4g}): Poisson noise has "
-                           f"none; clip the image at 0 or use noise='gaussian'")
+                           f"none; clip the image at 0 or use noise='gaussian' (--noise gaussian)")
         w = w / np.sqrt(np.maximum(y, poisson_floor))
     if weights is not None:
         wu = np.asarray(weights, dtype=np.float64)
@@ -1061,11 +1073,37 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
     dt = np.dtype(scene.camera.eye.dtype)  # host arrays: one transfer per batch, in _run
+    _check_weighted_range(y, w, dt, sigma)
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
     plain = everywhere and weights is None and noise != "poisson"
     n_used = y.size if plain else int((w > 0).sum())
     return y.astype(dt), w.astype(dt), np.asarray(sat), n_used
+
+
+def _check_weighted_range(y, w, dt, sigma) -> None:
+    """A :class:`FitError` where the weighted residuals cannot be held in ``dt``: weights
+    that round to 0 there (``sigma`` so large that ``1 / sigma`` underflows: the fit would
+    see no data and report success), or residuals whose squares, summed, overflow it (a
+    tiny ``sigma`` or huge target values: the loss would be inf from the first step)."""
+    info = np.finfo(dt)
+    used = w > 0
+    if not used.any():
+        return
+    what = f"sigma = {sigma!r} (weights 1 / sigma)" if sigma is not None else "the weights"
+    if np.any(used & (np.abs(w) < info.tiny)):
+        raise FitError(f"{what}: weights down to {float(w[used].min()):.3g} are 0 in "
+                       f"{info.dtype} (below {float(info.tiny):.3g}): give a smaller sigma, "
+                       f"or targets in other units")
+    # a residual is at most ~|y| + 1 (predictions are of the target's order); its weighted
+    # square summed over every residual must stay below the dtype's largest number
+    scale = float(np.max((np.abs(y) + 1.0) * w))
+    if scale * scale * int(used.sum()) > float(info.max) / 4:
+        big = float(np.max(np.abs(y[used])))
+        raise FitError(f"the weighted residuals (up to ~{scale:.3g}: target values up to "
+                       f"{big:.3g}, {what} up to {float(w[used].max()):.3g}) overflow "
+                       f"{info.dtype} when squared and summed over {int(used.sum())} "
+                       f"values: rescale the target, or give a larger sigma")
 
 
 def _has(available: list[str], name: str) -> bool:
@@ -1144,7 +1182,11 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                        f"per target")
     if not targets:
         raise FitError("no target image given")
-    for sc in scenes:
+    for k, sc in enumerate(scenes):
+        try:
+            require_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]")
+        except TypeError as e:
+            raise FitError(str(e)) from None
         for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
             if not np.all(np.isfinite(np.asarray(leaf))):
                 raise FitError(f"the initial scene's {jax.tree_util.keystr(path)[1:]} = "
@@ -1171,8 +1213,13 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     ys, ws, sats, n_used = [], [], [], 0
     per_target = _weights_each(prep.get("weights"), len(targets), f"{len(targets)} targets",
                                "target")
-    for t, sc, wt in zip(targets, scenes, per_target):
-        y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt})
+    for i, (t, sc, wt) in enumerate(zip(targets, scenes, per_target)):
+        try:
+            y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt})
+        except FitError as e:
+            if len(targets) == 1:
+                raise
+            raise FitError(f"targets[{i}]: {e}") from None
         ys.append(y)
         ws.append(w)
         sats.append(sat)
@@ -1367,8 +1414,8 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
     def bad(name, value, what):
         raise FitError(f"{name} = {value!r}: must be {what}")
 
-    if not (_number(starts) and float(starts).is_integer() and starts >= 1):
-        bad("starts", starts, "an integer >= 1")
+    if not (_number(starts) and float(starts).is_integer() and 1 <= starts <= MAX_STARTS):
+        bad("starts", starts, f"an integer in [1, {MAX_STARTS}]")
     if not (_number(seed) and float(seed).is_integer() and 0 <= seed < 2**32):
         bad("seed", seed, "an integer in [0, 2**32)")
     for name, v in (("rtol", rtol), ("atol", atol)):
@@ -1454,8 +1501,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     if max_steps is None:
         max_steps = bound
     if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) \
-            or max_steps < 1:
-        raise FitError(f"max_steps = {max_steps!r}: must be an integer >= 1")
+            or not 1 <= max_steps <= MAX_STEPS:
+        raise FitError(f"max_steps = {max_steps!r}: must be an integer in [1, {MAX_STEPS}]")
     # The solve's loop bound is static (a new bound compiles a new program); the limit
     # itself is traced, so that any max_steps up to the default reuses one program.
     bound = max(bound, int(max_steps))

@@ -212,6 +212,32 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     assert main(["fit", str(target), "--scene", str(scene_file), "--free",
                  "materials.red.kd", "-o", str(out)]) == 2
     assert "--force" in capsys.readouterr().err and out.read_text() == "mine"
+    # 1 / sigma below float64's smallest normal (2.2e-308): no data left to fit (it had
+    # "succeeded" at the initial values); 1 / sigma = 1e300: the loss overflows
+    fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+           "-o", str(tmp_path / "s.toml")]
+    assert main(fit + ["--sigma", "1e308"]) == 2
+    assert ("error: sigma = 1e+308 (weights 1 / sigma): weights down to 1e-308 are 0 in "
+            "float64" in capsys.readouterr().err)
+    assert main(fit + ["--sigma", "1e-300"]) == 2
+    assert "overflow float64 when squared and summed" in capsys.readouterr().err
+    # a problem of one target's pixels names its file (save_image refuses NaN: OIIO)
+    import OpenImageIO as oiio
+
+    nan = np.zeros((20, 24, 3), np.float32)
+    nan[2, 3, 1] = np.nan
+    out_nan = oiio.ImageOutput.create(str(tmp_path / "nan.exr"))
+    out_nan.open(str(tmp_path / "nan.exr"), oiio.ImageSpec(24, 20, 3, oiio.FLOAT))
+    out_nan.write_image(nan)
+    out_nan.close()
+    for many in ([], ["--target", str(target), "--scene", str(scene_file)]):
+        args = ["fit", "--target", str(target), "--scene", str(scene_file)] if many else \
+            ["fit", str(tmp_path / "nan.exr"), "--scene", str(scene_file)]
+        if many:
+            args += ["--target", str(tmp_path / "nan.exr"), "--scene", str(scene_file)]
+        assert main(args + ["--free", "materials.red.kd", "-o", str(tmp_path / "n.toml")]) == 2
+        assert (f"error: {tmp_path / 'nan.exr'}: target image has 1 pixels with NaN"
+                in capsys.readouterr().err)
 
 
 def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file, capsys):
@@ -240,6 +266,8 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
          "cannot profile 'materials.red.ks': not a free component of the fit"),
         (["-o", o, "--profile", "all", "--noise", "poisson"], "noise = 'poisson' reweights"),
         (["-o", o, "--profile", " , "], "--profile ' , ': give component or parameter names"),
+        (["-o", o, "--sigma", "0.01", "--noise", "poisson"],
+         "--sigma 0.01 is a Gaussian noise level: it does not go with --noise poisson"),
     ]
     for extra, message in cases:
         assert main(fit + extra) == 2, extra
@@ -258,6 +286,10 @@ def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file,
         "distant.toml", "scene.toml", "sensor.json", "t.exr", "taken.toml"]  # nothing written
     for flag, value, message in (("--seed", "-1", "--seed '-1': must be in [0, 2**32)"),
                                  ("--sigma", "inf", "--sigma 'inf': must be finite and > 0"),
+                                 ("--max-steps", "10000000000",
+                                  "--max-steps '10000000000': must be at most 100000000"),
+                                 ("--starts", "1000000000",
+                                  "--starts '1000000000': must be at most 100000"),
                                  ("--level", "1", "--level '1': must be a number in (0, 1)")):
         with pytest.raises(SystemExit) as e:
             main(fit + ["-o", o, flag, value])
@@ -277,8 +309,8 @@ def test_out_of_memory_is_a_one_line_error(tmp_path, scene_file, capsys, monkeyp
     assert main(["render", str(scene_file), "-o", str(tmp_path / "x.exr")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == ("diffphong render: error: out of memory (RESOURCE_EXHAUSTED: Out of "
-                   "memory allocating 120000000000 bytes.); try a smaller image or fewer "
-                   "samples")
+                   "memory allocating 120000000000 bytes.); try a smaller image, fewer "
+                   "samples or fewer objects")
 
 
 def test_render_size_limits(tmp_path, capsys):
@@ -337,3 +369,29 @@ def test_fit_warns_when_the_target_was_rendered_with_other_switches(tmp_path, sc
     plain = tmp_path / "plain.exr"
     dp.save_image(plain, dp.load_image(target))
     assert _settings_mismatch(plain, dp.load_scene(scene_file), scene_file) is None
+
+
+def test_output_directories_that_are_files_and_render_overflow(tmp_path, capsys):
+    """--out naming a file is a one-line error (it was "[Errno 17] File exists"); bench's
+    --seed is checked like fit's (it was a numpy traceback after the run began); a render
+    whose values overflow is refused, naming the scene (clamp = false, ka = 1, emission
+    and global ambient of 1e308 each: their sum, 2e308, is inf even in float64)."""
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    for command in (["demo", "--out", str(afile)],
+                    ["bench", "--tiny", "--out", str(afile / "sub")]):
+        assert main(command) == 2, command
+        err = capsys.readouterr().err
+        assert f"--out {afile}" in err and f"{afile} is a file, not a directory" in err, err
+    assert afile.read_text() == "mine"
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "--tiny", "--out", str(tmp_path / "b"), "--seed", "-1"])
+    assert e.value.code == 2 and "--seed '-1': must be in [0, 2**32)" in capsys.readouterr().err
+    hot = tmp_path / "hot.toml"
+    hot.write_text(SCENE.replace("alpha = 32", "alpha = 32\nke = 1e308")
+                   .replace("ka = 0.1", "ka = 1")
+                   + "\n[render]\nclamp = false\nglobal_ambient = 1e308\n")
+    assert main(["render", str(hot), "-o", str(tmp_path / "hot.exr")]) == 2
+    err = capsys.readouterr().err
+    assert f"{hot}: the render has" in err and "overflow float64; nothing written" in err
+    assert not (tmp_path / "hot.exr").exists()

@@ -927,8 +927,12 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
     scene_nan = with_leaves(scene_a, **{"materials.ks": jnp.asarray(scene_a.materials.ks)
                                         .at[0, 1].set(jnp.nan)})
     cases = [
-        (dict(starts=2.5), "starts = 2.5: must be an integer >= 1"),
-        (dict(starts="3"), "starts = '3': must be an integer >= 1"),
+        (dict(starts=2.5), "starts = 2.5: must be an integer in [1, 100000]"),
+        (dict(starts="3"), "starts = '3': must be an integer in [1, 100000]"),
+        # (1e9 starts ran silently for minutes; 1e10 steps overflowed the int32 counter)
+        (dict(starts=10**9), "starts = 1000000000: must be an integer in [1, 100000]"),
+        (dict(max_steps=10**10), "max_steps = 10000000000: must be an integer in [1, "
+                                 "100000000]"),
         (dict(seed=-1), "seed = -1: must be an integer in [0, 2**32)"),
         (dict(rcond=2.0), "rcond = 2.0: must be a number in (0, 1)"),
         (dict(rtol=float("nan")), "rtol = nan: must be a finite number >= 0"),
@@ -958,6 +962,52 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         fitting.fit_batch([], scene_a, KD)
     with pytest.raises(FitError, match=re.escape("fit_batch needs a batch (B, H, W, 3)")):
         fitting.fit_batch(target_a, scene_a, KD)
+    # a path where an array or a scene belongs (audit: a numpy TypeError, AttributeError)
+    with pytest.raises(FitError, match=re.escape(
+            "the initial scene must be a diffphong.Scene, not str 'base.toml' "
+            "(diffphong.load_scene reads a scene file)")):
+        fitting.fit(target_a, "base.toml", KD)
+    with pytest.raises(FitError, match=re.escape("scenes[1] must be a diffphong.Scene, not "
+                                                 "NoneType None")):
+        fitting.fit_multi([target_a, target_a], [scene_a, None], KD)
+    with pytest.raises(FitError, match=re.escape("target image = 't.exr': must be an image "
+                                                 "array")):
+        fitting.fit("t.exr", scene_a, KD)
+    # which of several targets is wrong
+    bad = np.asarray(target_a).copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(FitError, match=re.escape("targets[1]: target image has 1 pixels "
+                                                 "with NaN")):
+        fitting.fit_multi([target_a, bad], [scene_a, scene_a], KD)
+
+
+def test_weights_the_working_float_cannot_hold_are_an_error():
+    """float32 (by hand): 1 / 1e300 = 1e-300 is 0 there (below 1.18e-38), and the fit saw
+    no data and reported success; sigma = 1e-30 makes residuals ~1e30, whose squares
+    (1e60) overflow 3.4e38, as do target values of 1e30 at weight 1 (the loss was inf from
+    the first step). sigma = 0.01 over values up to 1: ~200^2 x 12, fine."""
+    from fitting._fit import _check_weighted_range
+
+    y = np.full((2, 2, 3), 0.5)
+    ones = np.ones_like(y)
+    tiny = float(np.finfo(np.float32).tiny)
+    with pytest.raises(FitError, match=re.escape(
+            f"sigma = 1e+300 (weights 1 / sigma): weights down to 1e-300 are 0 in float32 "
+            f"(below {tiny:.3g})")):
+        _check_weighted_range(y, ones / 1e300, np.float32, 1e300)
+    with pytest.raises(FitError, match=re.escape(
+            "the weighted residuals (up to ~1.5e+30: target values up to 0.5, sigma = 1e-30 "
+            "(weights 1 / sigma) up to 1e+30) overflow float32 when squared and summed over "
+            "12 values")):
+        _check_weighted_range(y, ones / 1e-30, np.float32, 1e-30)
+    huge = y.copy()
+    huge[0, 0, 0] = 1e30
+    with pytest.raises(FitError, match=re.escape("target values up to 1e+30, the weights up "
+                                                 "to 1")):
+        _check_weighted_range(huge, ones, np.float32, None)
+    _check_weighted_range(y, ones / 0.01, np.float32, 0.01)
+    _check_weighted_range(huge, ones, np.float64, None)  # 1e60 x 12: fine in float64
+    _check_weighted_range(y, np.zeros_like(y), np.float32, None)  # all masked: elsewhere
 
 
 def test_a_known_sigma_gives_absolute_errors_and_checks_chi2(noise_study, scene_a):

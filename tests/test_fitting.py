@@ -620,7 +620,8 @@ def test_max_steps_caps_the_solve_and_reuses_the_compiled_program(scene_a, targe
         assert not res.success and res.loss > full.loss
     assert compiles == []  # the step limit is traced: no new program for a new cap
     for bad in (0, -3, 2.5, True):
-        with pytest.raises(FitError, match=f"max_steps = {bad!r}: must be an integer >= 1"):
+        with pytest.raises(FitError, match=re.escape(f"max_steps = {bad!r}: must be an "
+                                                     f"integer in [1, 100000000]")):
             fitting.fit(target_a, start, MATERIAL, max_steps=bad)
 
 

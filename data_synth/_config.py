@@ -58,13 +58,13 @@ import json
 import math
 import numbers
 import os
-import tomllib
 from typing import Any
 
+import numpy as np
 import tomli_w
 
 from diffphong._scene import LIGHT_KINDS, MAX_SIZE, SHADING_MODELS
-from diffphong._scene_io import SMALLEST_RADIUS, _parallel
+from diffphong._scene_io import SMALLEST_RADIUS, _parallel, float_or_inf, read_toml
 
 from ._errors import LARGEST, ConfigError, show
 from ._noise import SensorModel
@@ -95,11 +95,11 @@ def _is_number(v: Any) -> bool:
 def _float(where, key, v, x) -> float:
     """``float(x)`` (an element of the value ``v``); a TOML integer beyond any float is an
     error naming the key, not an OverflowError."""
-    try:
-        return float(x)
-    except OverflowError:
+    f = float_or_inf(x)
+    if math.isinf(f) and isinstance(x, numbers.Integral):
         raise _fail(where, key, v, f"must lie within +-{LARGEST:.3g} (datasets render in "
-                                   f"float32)") from None
+                                   f"float32)")
+    return f
 
 
 def _num(where, key, v, lo=None, hi=None, lo_open=False) -> float:
@@ -270,9 +270,11 @@ class SpheresConfig:
     def __post_init__(self):
         w = "spheres"
         _set(self, "count", _int(w, "count", self.count, lo=1))
-        # (every ray misses a sphere of radius <= 1e-6: diffphong._scene_io.SMALLEST_RADIUS)
-        _set(self, "radius", _range(w, "radius", self.radius, lo=SMALLEST_RADIUS,
-                                    lo_open=True))
+        _set(self, "radius", _range(w, "radius", self.radius, lo=0.0, lo_open=True))
+        if float(np.float32(self.radius[0])) <= SMALLEST_RADIUS:  # as datasets store it
+            raise _fail(w, "radius", list(self.radius),
+                        f"must lie above {SMALLEST_RADIUS:g} (in float32): every ray misses a "
+                        f"smaller sphere")
         _set(self, "x", _range(w, "x", self.x))
         _set(self, "z", _range(w, "z", self.z))
         _set(self, "lift", _range(w, "lift", self.lift, lo=0.0))
@@ -507,16 +509,10 @@ class SynthConfig:
 
 def loads_config(text: str, source: str = "<string>") -> SynthConfig:
     """Parse TOML text; errors are :class:`ConfigError` prefixed with ``source``."""
-    if text.startswith("\ufeff"):  # a byte-order mark (some editors write one)
-        text = text[1:]
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    except ValueError as exc:  # an integer of more than Python's 4300 digits
-        raise ConfigError(f"{source}: TOML value not readable: {exc}") from None
-    except RecursionError:
-        raise ConfigError(f"{source}: TOML arrays or tables nested too deeply to read") from None
+        data = read_toml(text)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
     try:
         return SynthConfig.from_dict(data)
     except ConfigError as exc:

@@ -14,15 +14,21 @@ LARGEST = math.sqrt(float(np.finfo(np.float32).max)) / 4
 
 
 def show(v: Any) -> str:
-    """``v`` as TOML writes it (``true``, ``"text"``, ``[1, 2]``)."""
+    """``v`` as TOML writes it (``true``, ``"text"``, ``[1, 2]``), shortened to 120
+    characters (a 4000-digit integer is a value, not a message)."""
+    s = _show(v)
+    return s if len(s) <= 120 else s[:117] + "..."
+
+
+def _show(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
         return f'"{v}"'
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(show(x) for x in v) + "]"
+        return "[" + ", ".join(_show(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {show(x)}" for k, x in v.items()) + "}"
+        return "{" + ", ".join(f"{k} = {_show(x)}" for k, x in v.items()) + "}"
     if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
         return str(int(v))
     return repr(v)

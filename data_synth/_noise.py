@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 from diffphong._colour import srgb_decode, srgb_encode
+from diffphong._scene_io import float_or_inf
 
 from ._errors import LARGEST, ConfigError, show
 
@@ -37,10 +38,7 @@ def _number(section: str, key: str, value: Any, *, minimum: float = 0.0,
     """A finite number ``>= minimum`` (``> minimum`` with ``above``) within +-``LARGEST``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{section}.{key} = {show(value)}: must be a number")
-    try:
-        x = float(value)
-    except OverflowError:  # an integer beyond any float (JSON and TOML have no limit)
-        x = math.inf if value > 0 else -math.inf
+    x = float_or_inf(value)  # (+-inf: an integer beyond any float, JSON has no limit)
     if not math.isfinite(x) and not isinstance(value, numbers.Integral):
         raise ConfigError(f"{section}.{key} = {show(value)}: must be finite")
     if x < minimum or (above and x == minimum):

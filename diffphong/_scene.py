@@ -24,6 +24,18 @@ LIGHT_KINDS: tuple[str, ...] = ("ambient", "point", "directional", "spot")
 SHADING_MODELS: tuple[str, ...] = ("phong", "blinn-phong")
 
 
+#: What a material name may not be (it appears in parameter names such as
+#: ``materials.<name>.kd[r]``, which are listed with commas).
+MATERIAL_NAME_RULE = ('must be non-empty, must not contain ".", ",", "[" or "]" and must '
+                      'not start or end with white space (names appear in parameter names '
+                      'such as materials.<name>.kd[r], listed with commas)')
+
+
+def valid_material_name(name: str) -> bool:
+    """Whether ``name`` can be a material's name (:data:`MATERIAL_NAME_RULE`)."""
+    return bool(name) and not any(c in name for c in ".,[]") and name == name.strip()
+
+
 def _f(x, shape=None) -> Array:
     """A float array leaf in JAX's default float dtype (float32 unless x64 is on)."""
     a = jnp.asarray(x, dtype=jnp.result_type(float))
@@ -105,6 +117,8 @@ class Materials(eqx.Module):
         for k, name in enumerate(self.names):
             if not isinstance(name, str):
                 raise ValueError(f"materials.names[{k}] = {name!r}: must be a string")
+            if not valid_material_name(name):
+                raise ValueError(f"materials.names[{k}] = {name!r}: {MATERIAL_NAME_RULE}")
             if name in seen:
                 raise ValueError(f"materials.names[{k}] = {name!r}: named twice")
             seen.add(name)

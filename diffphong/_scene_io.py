@@ -82,6 +82,7 @@ from ._files import write_atomic
 from ._geometry import DISC_EPSILON
 from ._scene import (
     LIGHT_KINDS,
+    MATERIAL_NAME_RULE,
     MAX_SIZE,
     SHADING_MODELS,
     TOO_LARGE,
@@ -93,6 +94,7 @@ from ._scene import (
     Scene,
     Spheres,
     require_scene,
+    valid_material_name,
 )
 
 __all__ = [
@@ -176,7 +178,6 @@ PARALLEL_EPS = 64
 _DEFAULT_ATTENUATION = (0.0, 0.0, 1.0)
 #: Every ray misses a sphere of at most this radius (its discriminant is at most r^2).
 SMALLEST_RADIUS = math.sqrt(DISC_EPSILON)
-_NAME_STOPS = ".,[]"  # characters a material name may not hold (parameter-name syntax)
 _DEFAULT_CUTOFF = 90.0
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -295,19 +296,48 @@ def _p_number(v) -> float:
     return f
 
 
-def _to_float(v, reason: str | None = None) -> float:
-    """``float(v)``; an integer beyond any float (TOML integers have no limit) is out of
-    range rather than an OverflowError."""
+def float_or_inf(v) -> float:
+    """``float(v)``, and +-inf for an integer beyond any float (TOML and JSON integers have
+    no limit; ``float`` raises OverflowError for them)."""
     try:
         return float(v)
     except OverflowError:
-        raise _Bad(reason or f"must lie {_range_note()}") from None
+        return math.inf if v > 0 else -math.inf
+
+
+def read_toml(text: str) -> dict:
+    """``tomllib.loads(text)`` with a UTF-8 byte-order mark skipped (some editors write
+    one); every failure a ``ValueError`` saying why in one line (callers add the source)."""
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"TOML syntax error: {e}") from None
+    except ValueError as e:  # an integer of more than Python's 4300 digits
+        raise ValueError(f"TOML value not readable: {e}") from None
+    except RecursionError:
+        raise ValueError("TOML arrays or tables nested too deeply to read") from None
+
+
+def _to_float(v, reason: str | None = None) -> float:
+    """``float(v)``; an integer beyond any float is out of range (``reason``)."""
+    f = float_or_inf(v)
+    if math.isinf(f) and isinstance(v, numbers.Integral):
+        raise _Bad(reason or f"must lie {_range_note()}")
+    return f
 
 
 def _positive(x: float) -> bool:
     """``x > 0`` once rounded to the working float type, as at least its smallest normal
     number (float32: 1.2e-38; smaller values are 0 there, or flushed to 0 in arithmetic)."""
     return _rounded([x])[0] >= _smallest()
+
+
+def _as_working(x: float) -> str:
+    """`` (VALUE as a float32)`` where rounding to the working type changes ``x``."""
+    r = _rounded([x])[0]
+    return "" if r == x else f" ({r!r} as a {_working().name})"
 
 
 def _positive_note(x: float) -> str:
@@ -661,13 +691,9 @@ class _Reader:
                     f"{_key(name)} = {_fmt(m)}: must be a table ([materials.{_key(name)}])",
                     key=name,
                 )
-            if not name or any(c in name for c in _NAME_STOPS) or name != name.strip():
-                raise self.error(
-                    f"[materials.{_key(name)}]",
-                    'invalid material name: it must be non-empty, must not contain ".", ",", '
-                    '"[" or "]" and must not start or end with white space (names appear in '
-                    "parameter names such as materials.<name>.kd[r], listed with commas)",
-                )
+            if not valid_material_name(name):
+                raise self.error(f"[materials.{_key(name)}]",
+                                 f"invalid material name: it {MATERIAL_NAME_RULE}")
             t = f"[materials.{_key(name)}]"
             self.check_keys(t, m, MATERIAL_KEYS, MATERIAL_REQUIRED)
             for key in ("ka", "kd", "ks"):
@@ -706,11 +732,12 @@ class _Reader:
             self.check_keys(t, s, SPHERE_KEYS, SPHERE_KEYS)
             centers.append(self.get(t, s, "center", _coordinates(_p_vec3)))
             radius = self.get(t, s, "radius", _coordinates(_p_number))
-            self.check(t, s, "radius", _positive(radius), _positive_note(radius))
-            self.check(t, s, "radius", radius > SMALLEST_RADIUS,
-                       f"must be > {SMALLEST_RADIUS:g}: every ray misses a smaller sphere (a "
-                       f"discriminant r^2 below {DISC_EPSILON:g} counts as grazing); scale "
-                       f"the scene up")
+            self.check(t, s, "radius", radius > 0.0, "must be > 0")
+            # (as the working float type holds it: 1.00000001e-6 is 1e-6 in float32)
+            self.check(t, s, "radius", _rounded([radius])[0] > SMALLEST_RADIUS,
+                       f"must be > {SMALLEST_RADIUS:g}{_as_working(radius)}: every ray misses "
+                       f"a smaller sphere (a discriminant r^2 below {DISC_EPSILON:g} counts "
+                       f"as grazing); scale the scene up")
             radii.append(radius)
             mats.append(self.material_ref(t, s, names))
         n = len(mats)
@@ -877,17 +904,10 @@ def loads_scene(text: str, source: str = "<string>") -> Scene:
     if not isinstance(text, str):
         raise TypeError(f"loads_scene takes TOML text (a str), not {type(text).__name__} "
                         f"(load_scene reads a file)")
-    if text.startswith("\ufeff"):  # a byte-order mark (some editors write one)
-        text = text[1:]
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{source}: TOML syntax error: {e}", source=source) from e
-    except ValueError as e:  # an integer of more than Python's 4300 digits
-        raise SceneError(f"{source}: TOML value not readable: {e}", source=source) from e
-    except RecursionError:
-        raise SceneError(f"{source}: TOML arrays or tables nested too deeply to read",
-                         source=source) from None
+        data = read_toml(text)
+    except ValueError as e:
+        raise SceneError(f"{source}: {e}", source=source) from None
     return scene_from_dict(data, source=source)
 
 

@@ -129,9 +129,10 @@ def _cmd_render(args) -> int:
         import jax.numpy as jnp
 
         dtype = jnp.result_type(float)
-        raise CLIError(f"{args.scene}: the render has {bad} non-finite pixel(s) of "
-                       f"{image.shape[0] * image.shape[1]}: its values (emission, light "
-                       f"colours, global ambient with clamp = false) overflow {dtype.name}"
+        raise CLIError(f"{args.scene}: the render has {bad} non-finite pixel(s) (NaN or "
+                       f"inf) of {image.shape[0] * image.shape[1]}: with clamp = false the "
+                       f"scene's values (emission, light colours, global ambient) can "
+                       f"overflow {dtype.name}"
                        + ("; try --x64" if dtype == jnp.float32 else "") + "; nothing written")
     o = scene.options
     settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "

@@ -175,13 +175,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     Termination: optimistix's Cauchy test, and, when ``options["loss_floor"]`` is given
     (:func:`least_squares` passes :func:`loss_floor`, the rounding level of the loss at
-    zero residuals), a step (accepted or rejected) whose predicted reduction was below it
-    or below eps times the current loss: the loss cannot resolve what the next, smaller
-    step could gain. In float32 a noise-free fit reaches that floor long before the Cauchy
-    test passes (the parameters keep moving by rounding noise): the benchmark fits end
-    after 6-12 steps instead of 11-23, at a rounding-level error. A noisy float32 fit
-    whose last resolvable step does not pass the Cauchy test ends at the next one instead
-    of trying ever smaller steps that rounding rejects (5 steps instead of 18 in a test).
+    zero residuals), a step (accepted or rejected) whose predicted reduction was below it,
+    or a rejected one predicted below eps times the current loss: the loss cannot resolve
+    what the next, smaller step could gain. The actual reduction is summed term by term,
+    ``(r' - r)(r' + r)``, so that it resolves gains far below eps times the loss. In
+    float32 a noise-free fit reaches that floor long before the Cauchy test passes (the
+    parameters keep moving by rounding noise): the benchmark fits end after 6-12 steps
+    instead of 11-23, at a rounding-level error. A noisy float32 fit whose last resolvable
+    step does not pass the Cauchy test ends at the next, rejected one instead of trying
+    ever smaller steps that rounding rejects (5 steps instead of 18 in a test).
 
     Trust region: optimistix's update (size x 3.5 after a step that gains more than
     ``high_cutoff`` of its predicted reduction, x 0.25 after a rejected one), with
@@ -328,7 +330,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         """Accept the trial step (never where ``hold``)? Returns ``(accept, converged,
         new trust-region size)``."""
         predicted = grad @ dy + 0.5 * dy @ (gram @ dy)  # < 0 for descent
-        actual = 0.5 * (_tree_sum_squares(r_eval) - _tree_sum_squares(state.residual))
+        # term by term, (a - b)(a + b): resolved far below eps times the loss, which the
+        # difference of the two sums is not (a float32 fit of 2e6 residuals stopped with a
+        # weakly measured value 10 standard errors off: every step's gain was rounding)
+        actual = 0.5 * sum(jnp.sum((a - b) * (a + b)) for a, b in zip(
+            jax.tree_util.tree_leaves(r_eval), jax.tree_util.tree_leaves(state.residual)))
         accept = (actual <= self.low_cutoff * predicted) & ~hold
         good = (actual < self.high_cutoff * predicted) & (predicted < 0)
         mul = jnp.where(accept, jnp.where(good, self.high_constant, 1.0), self.low_constant)
@@ -338,16 +344,20 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                                           r_eval, f_diff)
         floor = (options or {}).get("loss_floor")
         if floor is not None:
-            # The step just tried was predicted to gain less than the loss can resolve: its
-            # rounding level at zero residuals (``floor``) or the current loss's own
-            # resolution (eps times it, for a noisy fit). Accepted or not, the next,
-            # smaller steps cannot gain anything either. (With accepted steps and the
-            # floor only, on an AVX-512 machine: a noise-free float32 fit whose last
-            # resolvable step was predicted just above the floor tried 20 ever smaller
-            # steps, each rejected by rounding, until one predicted exactly 0, 26 steps
-            # against 6; a noisy one 18 against 5, each a Jacobian evaluation.)
+            # A step predicted to gain less than the loss can resolve: its rounding level at
+            # zero residuals (``floor``; a noise-free fit is there), or, for a rejected step,
+            # eps times the current loss (the renders' own rounding moves a noisy loss that
+            # much). After a rejected step the trust region shrinks, so the next steps
+            # predict less still; after an accepted one it may grow, and a heavily damped
+            # step of a weakly measured value predicts little while real progress remains
+            # (so eps times the loss does not end accepted steps). (Accepted steps only:
+            # on an AVX-512 machine a noise-free float32 fit whose last resolvable step was
+            # predicted just above the floor tried 20 ever smaller steps, each rejected by
+            # rounding, until one predicted exactly 0, 26 steps against 6; a noisy one 18
+            # against 5, each a Jacobian evaluation.)
             loss = 0.5 * _tree_sum_squares(state.residual)
-            level = jnp.maximum(floor, jnp.finfo(loss.dtype).eps * loss)
+            level = jnp.where(accept, floor,
+                              jnp.maximum(floor, jnp.finfo(loss.dtype).eps * loss))
             done = done | (~hold & (-predicted < level))
         return accept, done, step_size
 
@@ -1077,33 +1087,44 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
     plain = everywhere and weights is None and noise != "poisson"
+    w = w.astype(dt)  # (weights below its smallest normal number are 0 there: not used)
     n_used = y.size if plain else int((w > 0).sum())
-    return y.astype(dt), w.astype(dt), np.asarray(sat), n_used
+    return y.astype(dt), w, np.asarray(sat), n_used
 
 
 def _check_weighted_range(y, w, dt, sigma) -> None:
     """A :class:`FitError` where the weighted residuals cannot be held in ``dt``: weights
-    that round to 0 there (``sigma`` so large that ``1 / sigma`` underflows: the fit would
-    see no data and report success), or residuals whose squares, summed, overflow it (a
-    tiny ``sigma`` or huge target values: the loss would be inf from the first step)."""
+    that are all 0 there (``sigma`` so large that ``1 / sigma`` underflows) or so small
+    that the residuals' squares underflow (the fit would see no data and report success),
+    or residuals whose squares, summed, overflow it (a tiny ``sigma`` or huge target
+    values: the loss would be inf from the first step). Single weights below the smallest
+    normal number (the tail of a soft weight map) are 0 there, as if masked: allowed.
+    A residual is taken as at most ``|y| + 1`` (predictions of the target's order)."""
     info = np.finfo(dt)
     used = w > 0
     if not used.any():
         return
     what = f"sigma = {sigma!r} (weights 1 / sigma)" if sigma is not None else "the weights"
-    if np.any(used & (np.abs(w) < info.tiny)):
-        raise FitError(f"{what}: weights down to {float(w[used].min()):.3g} are 0 in "
-                       f"{info.dtype} (below {float(info.tiny):.3g}): give a smaller sigma, "
-                       f"or targets in other units")
-    # a residual is at most ~|y| + 1 (predictions are of the target's order); its weighted
-    # square summed over every residual must stay below the dtype's largest number
-    scale = float(np.max((np.abs(y) + 1.0) * w))
-    if scale * scale * int(used.sum()) > float(info.max) / 4:
+    fix = "a smaller sigma" if sigma is not None else "larger weights"
+    if not np.any(w[used] >= info.tiny):
+        raise FitError(f"{what}: every weight (at most {float(w[used].max()):.3g}) is 0 in "
+                       f"{info.dtype} (below {float(info.tiny):.3g}): give {fix}, or targets "
+                       f"in other units")
+    scaled = (np.abs(y) + 1.0) * w
+    top = float(scaled[used].max())
+    if top * float(info.eps) < np.sqrt(float(info.tiny)):
+        raise FitError(f"{what}: the weighted residuals are at most ~{top:.3g}, whose squares "
+                       f"{info.dtype} cannot resolve (below {float(info.tiny):.3g}): the loss "
+                       f"would be 0; give {fix}")
+    with np.errstate(over="ignore"):  # (inf in float64 as well: refused below)
+        total = float(np.sum(np.square(scaled[used])))
+    if total > float(info.max) / 4:
         big = float(np.max(np.abs(y[used])))
-        raise FitError(f"the weighted residuals (up to ~{scale:.3g}: target values up to "
+        more = "a larger sigma" if sigma is not None else "smaller weights"
+        raise FitError(f"the weighted residuals (up to ~{top:.3g}: target values up to "
                        f"{big:.3g}, {what} up to {float(w[used].max()):.3g}) overflow "
-                       f"{info.dtype} when squared and summed over {int(used.sum())} "
-                       f"values: rescale the target, or give a larger sigma")
+                       f"{info.dtype} when squared and summed (~{total:.3g}): rescale the "
+                       f"target, or give {more}")
 
 
 def _has(available: list[str], name: str) -> bool:

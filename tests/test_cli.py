@@ -217,8 +217,8 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
            "-o", str(tmp_path / "s.toml")]
     assert main(fit + ["--sigma", "1e308"]) == 2
-    assert ("error: sigma = 1e+308 (weights 1 / sigma): weights down to 1e-308 are 0 in "
-            "float64" in capsys.readouterr().err)
+    assert ("error: sigma = 1e+308 (weights 1 / sigma): every weight (at most 1e-308) is 0 "
+            "in float64" in capsys.readouterr().err)
     assert main(fit + ["--sigma", "1e-300"]) == 2
     assert "overflow float64 when squared and summed" in capsys.readouterr().err
     # a problem of one target's pixels names its file (save_image refuses NaN: OIIO)
@@ -394,4 +394,5 @@ def test_output_directories_that_are_files_and_render_overflow(tmp_path, capsys)
     assert main(["render", str(hot), "-o", str(tmp_path / "hot.exr")]) == 2
     err = capsys.readouterr().err
     assert f"{hot}: the render has" in err and "overflow float64; nothing written" in err
+    assert "non-finite pixel(s) (NaN or inf)" in err
     assert not (tmp_path / "hot.exr").exists()

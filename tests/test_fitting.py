@@ -578,6 +578,65 @@ def test_lm_stops_at_the_float32_rounding_floor_of_the_loss(scene_a, target_a):
     np.testing.assert_allclose(a, b, rtol=1e-5)  # the solver's rtol
 
 
+def test_lm_stops_below_eps_times_the_loss_only_after_a_rejected_step():
+    """One parameter, residuals r = (30, 40) (loss 1250, eps x loss 1.5e-4 in float32),
+    J^T J = 1, J^T r = 1e-3, a step dy = -1e-4 (by hand: predicted -1e-7 + 5e-9 ~ -9.5e-8,
+    below eps x loss, above the floor 1e-12). Trial residuals 0.5 lower: accepted, not done
+    (the trust region grows, real progress may remain); 0.5 higher: rejected, done (the
+    next steps predict less still). Without the floor option neither is done."""
+    from fitting._fit import LevenbergMarquardt, _LMState
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+    r = (f32([30.0, 40.0]),)
+    state = _LMState(residual=r, gram=f32([[1.0]]), grad=f32([1e-3]), stale=jnp.array(False),
+                     step_size=f32(1.0), aux=None, terminate=jnp.array(False), blocks=None,
+                     trials=jnp.array(0, jnp.int32))
+    dy, y_eval = f32([-1e-4]), f32([0.5])
+    for shift, accepted in ((-0.5, True), (0.5, False)):
+        r_eval = (r[0] + shift,)
+        for opts, stops in (({"loss_floor": f32(1e-12)}, not accepted), ({}, False)):
+            accept, done, _ = lm._judge(opts, state, y_eval, dy, f32(1.0), state.gram,
+                                        state.grad, r_eval, jnp.array(False))
+            assert bool(accept) == accepted and bool(done) == stops, (shift, opts)
+
+
+@pytest.mark.parametrize("weak", [7e-4, 3e-4])
+def test_lm_reaches_a_weakly_measured_value_of_a_large_float32_problem(weak):
+    """A linear float32 least-squares problem of 2e6 noisy residuals (loss ~1e6), a
+    strong column and one `weak` times as strong, started 50 and 8 standard errors off:
+    LM ends within 0.05 standard errors of numpy's float64 optimum. (Review: stopping
+    after an accepted step predicted below eps x loss ended it 8 standard errors off at
+    step 2, and a float32 difference of the two losses, blind below eps x loss, 10 off.)"""
+    import jax
+
+    from fitting._fit import LevenbergMarquardt
+
+    rng = np.random.default_rng(0)
+    n = 2_000_000
+    a = np.stack([rng.normal(size=n), rng.normal(size=n) * weak], axis=1)
+    noise = rng.normal(size=n)
+    h = a.T @ a
+    best = -np.linalg.solve(h, a.T @ noise)  # float64 optimum of |a u + noise|^2
+    sig = np.sqrt(np.diag(np.linalg.inv(h)))
+    a32, n32 = jnp.asarray(a, jnp.float32), jnp.asarray(noise, jnp.float32)
+
+    def fn(u, args):
+        return (a32 @ u + n32,), None
+
+    lm = LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+    opts = {"loss_floor": jnp.float32(0.0)}
+    u = jnp.asarray(best + np.array([50.0, 8.0]) * sig, jnp.float32)
+    state = lm.init(fn, u, None, opts, None, None, frozenset())
+    step = jax.jit(lambda u, st: lm.step(fn, u, None, opts, st, frozenset()))
+    for _ in range(60):
+        u, state, _ = step(u, state)
+        if bool(state.terminate):
+            break
+    assert bool(state.terminate)
+    np.testing.assert_array_less(np.abs(np.asarray(u, np.float64) - best) / sig, 0.05)
+
+
 def test_fused_jacobian_lm_takes_the_plain_lm_iterates(scene_a, target_a):
     # fitting.least_squares hands LM the fused Jacobian through options; optimistix's own
     # path linearises the plain residual (JAX's forward mode). Same iterates (float64).
@@ -984,31 +1043,43 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
 
 def test_weights_the_working_float_cannot_hold_are_an_error():
     """float32 (by hand): 1 / 1e300 = 1e-300 is 0 there (below 1.18e-38), and the fit saw
-    no data and reported success; sigma = 1e-30 makes residuals ~1e30, whose squares
-    (1e60) overflow 3.4e38, as do target values of 1e30 at weight 1 (the loss was inf from
-    the first step). sigma = 0.01 over values up to 1: ~200^2 x 12, fine."""
+    no data and reported success; 1 / 1e20 makes residuals ~1.5e-20, whose squares (2e-40)
+    underflow; sigma = 1e-30 makes them ~1.5e30, whose squares (2e60) overflow 3.4e38, as
+    do target values of 1e30 at weight 1 (the loss was inf from the first step). Allowed:
+    sigma = 0.01 over values up to 1 (~150^2 x 12); the tail of a soft weight map below
+    1.18e-38 (0 in float32, as if masked: review); one HDR value of 1e16 among 3e6
+    (its square 1e32 is the sum)."""
     from fitting._fit import _check_weighted_range
 
     y = np.full((2, 2, 3), 0.5)
     ones = np.ones_like(y)
     tiny = float(np.finfo(np.float32).tiny)
-    with pytest.raises(FitError, match=re.escape(
-            f"sigma = 1e+300 (weights 1 / sigma): weights down to 1e-300 are 0 in float32 "
-            f"(below {tiny:.3g})")):
-        _check_weighted_range(y, ones / 1e300, np.float32, 1e300)
-    with pytest.raises(FitError, match=re.escape(
-            "the weighted residuals (up to ~1.5e+30: target values up to 0.5, sigma = 1e-30 "
-            "(weights 1 / sigma) up to 1e+30) overflow float32 when squared and summed over "
-            "12 values")):
-        _check_weighted_range(y, ones / 1e-30, np.float32, 1e-30)
+    cases = [
+        (ones / 1e300, 1e300, f"sigma = 1e+300 (weights 1 / sigma): every weight (at most "
+                              f"1e-300) is 0 in float32 (below {tiny:.3g})"),
+        (ones / 1e20, 1e20, "sigma = 1e+20 (weights 1 / sigma): the weighted residuals are "
+                            "at most ~1.5e-20, whose squares float32 cannot resolve"),
+        (ones / 1e-30, 1e-30, "the weighted residuals (up to ~1.5e+30: target values up to "
+                              "0.5, sigma = 1e-30 (weights 1 / sigma) up to 1e+30) overflow "
+                              "float32 when squared and summed (~2.7e+61)"),
+    ]
+    for w, sigma, message in cases:
+        with pytest.raises(FitError, match=re.escape(message)):
+            _check_weighted_range(y, w, np.float32, sigma)
     huge = y.copy()
     huge[0, 0, 0] = 1e30
     with pytest.raises(FitError, match=re.escape("target values up to 1e+30, the weights up "
-                                                 "to 1")):
+                                                 "to 1)")):
         _check_weighted_range(huge, ones, np.float32, None)
     _check_weighted_range(y, ones / 0.01, np.float32, 0.01)
-    _check_weighted_range(huge, ones, np.float64, None)  # 1e60 x 12: fine in float64
+    _check_weighted_range(huge, ones, np.float64, None)  # 1e60: fine in float64
     _check_weighted_range(y, np.zeros_like(y), np.float32, None)  # all masked: elsewhere
+    soft = np.exp(-np.linspace(0.0, 15.0, 64) ** 2)[:, None, None] * np.ones((64, 64, 3))
+    assert soft.min() < tiny < soft.max()
+    _check_weighted_range(np.full((64, 64, 3), 0.5), soft, np.float32, None)
+    hdr = np.full((1000, 1000, 3), 0.5)
+    hdr[0, 0, 0] = 1e16
+    _check_weighted_range(hdr, np.ones_like(hdr), np.float32, None)
 
 
 def test_a_known_sigma_gives_absolute_errors_and_checks_chi2(noise_study, scene_a):

@@ -140,6 +140,10 @@ def test_scene_constructors_reject_bad_structure():
          r"be a material index"),
         (lambda: dp.Materials(0.1, 0.5, 0.5, 10.0, 0.0, ("a", "b", "a")),
          r"materials.names\[2\] = 'a': named twice"),
+        # (a scene file could not name it, nor --free: save_scene wrote files that did not
+        # load, review)
+        (lambda: dp.Materials(0.1, 0.5, 0.5, 10.0, 0.0, ("a", "b,c")),
+         r"materials.names\[1\] = 'b,c': must be non-empty, must not contain"),
         (lambda: dp.Scene(good.camera, good.materials, good.spheres, dp.Planes([[0, 0, 1, 0]],
                           [2]), good.lights, good.options),
          r"planes.material\[0\] = 2: no such material \(the scene has 2: 'sphere', 'plane'\)"),

@@ -848,7 +848,8 @@ for old, new in [("radius = 1.0", "radius = 1e39"),
                  ("alpha = 32", "alpha = 1e-50"),
                  ("radius = 1.0", "radius = 1e-40"),
                  ("attenuation = [0, 0, 1]", "attenuation = [1e-50, 0, 0]"),
-                 ("fov_y = 45", "fov_y = 1e-39")]:
+                 ("fov_y = 45", "fov_y = 1e-39"),
+                 ("radius = 1.0", "radius = 1.00000001e-6")]:
     try:
         loads_scene(text.replace(old, new))
         print("accepted")
@@ -884,10 +885,13 @@ def test_float32_limits_in_a_float32_process():
     # 1e-50 was stored as 0 and failed later as "outside its bounds (0, 1000]")
     positive = f"must be > 0 as a float32 (at least {float(f32.tiny):.3g}; this value is 0"
     assert "[materials.red] alpha = 1e-50: " + positive in lines[7]
-    assert "[[spheres]] #0 radius = 1e-40: " + positive in lines[8]
+    assert "[[spheres]] #0 radius = 1e-40: must be > 1e-06 (9.99994610" in lines[8]
     assert ("attenuation = [1e-50, 0, 0]: must not be all zero as float32 (one at least "
             f"{float(f32.tiny):.3g})") in lines[9]
     assert "[camera] fov_y = 1e-39: " + positive in lines[10]
+    # above 1e-6 in float64, 9.99999997e-07 in float32: a sphere every ray misses (review)
+    assert ("[[spheres]] #0 radius = 1.00000001e-06: must be > 1e-06 (9.99999997"
+            in lines[11])
 
 
 def test_error_camera_fov_and_size():

@@ -108,11 +108,12 @@ def leaves_equal(a, b) -> bool:
             "empty range in y",
         ),
         ('[[lights]]\nkind = "point"', "lights[0].intensity: missing"),
-        ("[spheres\n", "not valid TOML"),
+        ("[spheres\n", "TOML syntax error"),
         ("[camera]\nup = [0, 0, 0]", "camera.up = [0, 0, 0]: must be non-zero and not parallel"),
         ("[camera]\nup = [0, 2, 10]", "camera.up = [0, 2, 10]: must be non-zero and not parallel"),
         # every ray misses a sphere of radius <= 1e-6 (its scene file would not load)
         ("[spheres]\nradius = [1e-7, 0.5]", "spheres.radius = [1e-07, 0.5]: must lie above 1e-06"),
+        ("[spheres]\nradius = [1.00000001e-6, 0.5]", "must lie above 1e-06 (in float32)"),
         # a TOML integer beyond any float (had been an OverflowError traceback)
         ("[camera]\nfov_y = 1" + "0" * 400, "camera.fov_y = 1000"),
         ("[camera]\nup = [0, 1" + "0" * 400 + ", 0]", "must lie within +-"),

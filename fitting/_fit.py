@@ -1066,7 +1066,11 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                            f"none; clip the image at 0 or use noise='gaussian' (--noise gaussian)")
         w = w / np.sqrt(np.maximum(y, poisson_floor))
     if weights is not None:
-        wu = np.asarray(weights, dtype=np.float64)
+        try:
+            wu = np.asarray(weights, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise FitError(f"weights = {weights!r:.60}: must be an array of numbers (H, W) or "
+                           f"(H, W, 3), or a list of them, one per target") from None
         if wu.ndim == 2:
             wu = wu[..., None]
         try:
@@ -1172,6 +1176,8 @@ def free_specs(scenes, free, boxes=None):
     names = [n for n in names if n]
     if not names:
         resolve(scenes[0], [])  # raises the empty-free-set error
+    if boxes is not None and not isinstance(boxes, dict):
+        raise FitError(f"boxes = {boxes!r}: must be a dict {{parameter name: (lo, hi)}}")
     boxes = dict(boxes or {})
     specs: list[ParamSpec] = []
     per_scene: list[list[ParamSpec]] = []
@@ -1545,6 +1551,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
+    if scale_covariance not in (None, True, False):
+        raise FitError(f"scale_covariance = {scale_covariance!r}: must be None (scale unless "
+                       f"sigma is given), True or False")
     absolute = absolute_weights(scale_covariance, sigma)
     t0 = time.perf_counter()
     total_steps = 0

@@ -109,6 +109,9 @@ def _components(names: list[str], comp: list[str], components, gauged=()) -> lis
     when asked for."""
     if components is None:
         return [c for c in comp if split_component(c)[0] not in gauged]
+    if not isinstance(components, str | list | tuple):
+        raise FitError(f"components = {components!r}: must be component or parameter names "
+                       f"(a list, or a comma-separated string), or None for all")
     asked = components.split(",") if isinstance(components, str) else list(components)
     asked = [c.strip() for c in asked if isinstance(c, str) and c.strip()] or [components]
     out = []

@@ -93,12 +93,19 @@ class FitResult:
 
     def table(self, truth: dict[str, np.ndarray] | None = None) -> str:
         """A plain-text table: parameter, (true), initial, fitted +- standard error."""
+        if truth is not None and not isinstance(truth, dict):
+            raise TypeError(f"truth must be a dict {{parameter name: value}}, not "
+                            f"{type(truth).__name__}")
         missing = [n for n in self.names if truth is not None and n not in truth]
         if missing:
             raise KeyError(f"truth has no {', '.join(missing)} (give every fitted parameter: "
                            f"{', '.join(self.names)})")
         flat = lambda d: np.concatenate([np.ravel(d[n]) for n in self.names])  # noqa: E731
         ini, val, se = flat(self.initial), flat(self.value), flat(self.stderr)
+        for n in self.names if truth is not None else ():
+            if np.size(truth[n]) != np.size(self.value[n]):
+                raise ValueError(f"truth[{n!r}] has {np.size(truth[n])} value(s); the "
+                                 f"parameter has {np.size(self.value[n])}")
         tru = flat(truth) if truth is not None else None
         rows = [_row(label, None if tru is None else tru[k], ini[k], val[k], se[k])
                 for k, label in enumerate(self.component_names)]

@@ -1008,6 +1008,11 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(clip=0.0, saturation_aware=True), "clip = 0.0: must be a finite number > 0"),
         (dict(boxes={"materials.red.kd": (0, 1, 2)}), "must be a pair (lo, hi) of numbers"),
         (dict(boxes={"materials.red.kd": (-5, 5)}), "(-5, 5): must lie within its bounds [0, 1]"),
+        # (were a TypeError, numpy's ValueError, and accepted without a word)
+        (dict(boxes=[1, 2]), "boxes = [1, 2]: must be a dict {parameter name: (lo, hi)}"),
+        (dict(weights="w"), "weights = 'w': must be an array of numbers (H, W) or (H, W, 3)"),
+        (dict(scale_covariance="yes"), "scale_covariance = 'yes': must be None (scale unless "
+                                       "sigma is given), True or False"),
     ]
     for options, message in cases:
         with pytest.raises(FitError, match=re.escape(message)):
@@ -1179,6 +1184,11 @@ def test_result_report(material_fit, scene_a, tmp_path):
     assert np.allclose(render(res.scene), render(scene_a), atol=1e-7)
     table = res.table()
     assert "materials.red.kd[g]" in table and "materials.red.alpha" in table
+    with pytest.raises(TypeError, match="truth must be a dict"):
+        res.table(truth="x")  # (was a KeyError)
+    with pytest.raises(ValueError, match=re.escape("truth['materials.red.ka'] has 1 value(s); "
+                                                   "the parameter has 3")):
+        res.table(truth={n: [1.0] for n in MATERIAL})  # (was an IndexError)
     import json
 
     path = tmp_path / "report.json"

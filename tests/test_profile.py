@@ -238,6 +238,9 @@ def test_profile_options_are_checked(linear_problem):
         fitting.profile(y, start, FREE, ["lights.0.position"], result=result)
     with pytest.raises(fitting.FitError, match="result = 5: must be the FitResult"):
         fitting.profile(y, start, FREE, result=5)
+    with pytest.raises(fitting.FitError, match=r"components = 5: must be component or "
+                                               r"parameter names"):  # (was a TypeError)
+        fitting.profile(y, start, FREE, 5, result=result)
     # numpy numbers are numbers, and a comma-separated string names several
     assert fitting._profile.check([start], FREE, "materials.red.kd[r], materials.red.ks[g]",
                                   level=np.float32(0.9), max_fits=np.int64(3)) == [

@@ -3,7 +3,8 @@ sees natural values ``x = T(u)`` inside their bounds, so nothing is clamped in t
 
 - ``unit`` [0, 1] and ``box`` [lo, hi]: ``x = lo + (hi - lo) sigmoid(u)``;
 - ``scaled`` (0, hi]: ``x = hi sigmoid(u)`` (log-like near 0, so shininess is well scaled);
-- ``positive`` (0, inf): ``x = exp(u)``;  ``nonneg`` [0, inf): ``x = softplus(u)``;
+- ``positive`` (lo, inf), lo >= 0: ``x = lo + exp(u)``;  ``nonneg`` [0, inf):
+  ``x = softplus(u)``;
 - ``free``: ``x = u``.
 
 An initial value exactly on a closed bound (ks = 0, say) starts ``NUDGE`` of the range
@@ -28,7 +29,7 @@ def _forward(bound: Bound, u):
     if k == "scaled":
         return bound.hi * jax.nn.sigmoid(u)
     if k == "positive":
-        return jnp.exp(u)
+        return jnp.exp(u) if bound.lo == 0 else bound.lo + jnp.exp(u)
     if k == "nonneg":
         return jax.nn.softplus(u)
     return u
@@ -43,7 +44,7 @@ def _inverse(bound: Bound, x: np.ndarray, nudge: float = NUDGE) -> np.ndarray:
         z = np.clip((x - lo) / w, nudge, 1 - nudge)
         return np.log(z) - np.log1p(-z)
     if k == "positive":
-        return np.log(x)
+        return np.log(x - bound.lo)
     if k == "nonneg":
         x = np.maximum(x, nudge)
         return x + np.log(-np.expm1(-x))  # inverse softplus, stable for large x
@@ -56,7 +57,8 @@ def check_initial(view: ParamView, theta0: np.ndarray) -> None:
         x = np.asarray(theta0[sl])
         if not spec.bound.contains(x):
             raise FitError(
-                f"initial value of {spec.name} = {np.round(x, 6).tolist()} is outside its "
+                f"initial value of {spec.name} = {[float(f'{v:.6g}') for v in x.ravel()]} "
+                f"is outside its "
                 f"bounds {spec.bound.describe()}"
             )
 
@@ -96,7 +98,9 @@ def random_natural(view: ParamView, theta0: np.ndarray, rng: np.random.Generator
         elif b.kind == "scaled":
             out[sl] = np.exp(rng.uniform(0.0, np.log(b.hi), n))
         elif b.kind in ("positive", "nonneg"):
-            out[sl] = x0 * np.exp(rng.uniform(-1.0, 1.0, n)) + (x0 == 0) * rng.uniform(0, 1, n)
+            x0 = x0 - b.lo  # (from the bound: a positive one's lo)
+            out[sl] = b.lo + x0 * np.exp(rng.uniform(-1.0, 1.0, n)) \
+                + (x0 == 0) * rng.uniform(0, 1, n)
         else:
             out[sl] = x0 + rng.uniform(-1.0, 1.0, n) * (np.abs(x0) + 1.0)
     return out

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffphong import Scene
+from diffphong._scene_io import SMALLEST_RADIUS
 
 
 class FitError(ValueError):
@@ -49,7 +50,7 @@ class Bound:
         return {
             "unit": "[0, 1]",
             "scaled": f"(0, {self.hi:g}]",
-            "positive": "(0, inf)",
+            "positive": f"({self.lo:g}, inf)",
             "nonneg": "[0, inf)",
             "box": f"[{self.lo:g}, {self.hi:g}]",
             "free": "(-inf, inf)",
@@ -59,6 +60,9 @@ class Bound:
 UNIT = Bound("unit", 0.0, 1.0)
 NONNEG = Bound("nonneg", 0.0)
 POSITIVE = Bound("positive", 0.0)
+#: A sphere's radius: above the one every ray misses (scene files refuse it, so that a
+#: fitted scene always loads; ``diffphong._scene_io.SMALLEST_RADIUS``).
+RADIUS = Bound("positive", SMALLEST_RADIUS)
 FREE = Bound("free")
 
 
@@ -134,7 +138,7 @@ def available_params(scene: Scene) -> list[ParamSpec]:
             add(ParamSpec(f"{p}.exponent", lambda s: s.lights.exponent, (i,), ("",), NONNEG))
     for i in range(len(scene.spheres)):
         add(ParamSpec(f"spheres.{i}.center", lambda s: s.spheres.center, (i,), XYZ, FREE))
-        add(ParamSpec(f"spheres.{i}.radius", lambda s: s.spheres.radius, (i,), ("",), POSITIVE))
+        add(ParamSpec(f"spheres.{i}.radius", lambda s: s.spheres.radius, (i,), ("",), RADIUS))
     for i in range(len(scene.planes)):
         add(ParamSpec(f"planes.{i}.equation", lambda s: s.planes.equation, (i,),
                       ("a", "b", "c", "d"), FREE, scale_free=True))

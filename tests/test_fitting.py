@@ -966,6 +966,12 @@ def test_initial_value_outside_its_bounds(scene_a, target_a):
         fitting.fit(target_a, s, ["materials.red.ka"])
     with pytest.raises(FitError, match=r"lights\.0\.position .*outside its bounds \[-1, 1\]"):
         fitting.fit(target_a, scene_a, POSITION, boxes={"lights.0.position": (-1, 1)})
+    # a radius is bounded above 1e-6, which every ray misses and scene files refuse (a fit
+    # could have written a scene that does not load); small values are shown as they are
+    s = with_leaves(scene_a, **{"spheres.radius": [5e-7]})
+    with pytest.raises(FitError, match=re.escape("initial value of spheres.0.radius = [5e-07] "
+                                                 "is outside its bounds (1e-06, inf)")):
+        fitting.fit(target_a, s, ["spheres.0.radius"])
 
 
 def test_other_bad_options(scene_a, target_a):
@@ -1568,7 +1574,7 @@ def test_name_prefixes_end_at_a_dot_and_open_bounds_exclude_their_end():
     from fitting._bounds import check_initial
 
     for name, message in (("materials.red.alpha", r"\(0, 1000\]"),
-                          ("spheres.0.radius", r"\(0, inf\)")):
+                          ("spheres.0.radius", r"\(1e-06, inf\)")):
         view = fitting.ParamView(fitting.resolve(scene, [name]))
         with pytest.raises(FitError, match=rf"{re.escape(name)} = \[0\.0\] is outside its "
                                            rf"bounds {message}"):

@@ -132,8 +132,7 @@ def _cmd_render(args) -> int:
         raise CLIError(f"{args.scene}: the render has {bad} non-finite pixel(s) (NaN or "
                        f"inf) of {image.shape[0] * image.shape[1]}: with clamp = false the "
                        f"scene's values (emission, light colours, global ambient) can "
-                       f"overflow {dtype.name}"
-                       + ("; try --x64" if dtype == jnp.float32 else "") + "; nothing written")
+                       f"overflow {dtype.name}; nothing written")
     o = scene.options
     settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "
                 f"ambient_attenuation={o.ambient_attenuation}")
@@ -405,7 +404,7 @@ def _sensor_inputs(args, images):
     targets, weights = [], []
     for path, image in zip(files, images):
         try:
-            with open(path, encoding="utf-8") as f:
+            with open(path, encoding="utf-8-sig") as f:  # (a byte-order mark skipped)
                 record = json.load(f)
             if not isinstance(record, dict):
                 raise ValueError("not a JSON object")
@@ -419,6 +418,8 @@ def _sensor_inputs(args, images):
             raise CLIError(f"--sensor {path}: cannot read: {exc.strerror}") from None
         except (ValueError, ConfigError) as exc:  # JSONDecodeError is a ValueError
             raise CLIError(f"--sensor {path}: {exc}") from None
+        except RecursionError:
+            raise CLIError(f"--sensor {path}: JSON nested too deeply to read") from None
         targets.append(target)
         weights.append(w)
     return targets, (weights[0] if len(weights) == 1 else weights)

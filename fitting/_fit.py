@@ -318,7 +318,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     def _trial_step(self, gram, grad, step_size):
         """The damped Gauss-Newton step ``dy`` and the trust-region size it used."""
         size = self._first_step_size(gram, step_size)
-        ok = size > jnp.finfo(size.dtype).eps
+        # The size is 1 / damping, in the units of 1 / J^T J: tiny where the weights are
+        # large (sigma = 1e-5: J^T J ~ 3e10, a first size of 3.6e-8). Only a size whose
+        # inverse overflows is no step at all (a test against eps had made every step of
+        # such a fit 0: it crept for 256 steps, or stopped at once, as "stalled").
+        ok = size > jnp.finfo(size.dtype).tiny
         lam = jnp.where(ok, 1.0 / jnp.where(ok, size, 1.0), jnp.finfo(size.dtype).max)
         factor = jax.scipy.linalg.cho_factor(gram + lam * self._damping_matrix(gram))
         # A (near-)singular damped system (an unidentifiable free set with little damping)

@@ -221,6 +221,11 @@ def test_fit_errors(tmp_path, scene_file, capsys):
             "in float64" in capsys.readouterr().err)
     assert main(fit + ["--sigma", "1e-300"]) == 2
     assert "overflow float64 when squared and summed" in capsys.readouterr().err
+    # a sensor record nested too deeply for the JSON parser (was a RecursionError)
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"photons": ' + "[" * 3000 + "]" * 3000 + "}")
+    assert main(fit + ["--sensor", str(deep)]) == 2
+    assert f"--sensor {deep}: JSON nested too deeply to read" in capsys.readouterr().err
     # a problem of one target's pixels names its file (save_image refuses NaN: OIIO)
     import OpenImageIO as oiio
 

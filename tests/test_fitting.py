@@ -1052,6 +1052,17 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         fitting.fit_multi([target_a, bad], [scene_a, scene_a], KD)
 
 
+def test_lm_fits_with_large_weights_in_float32(scene_a, target_a):
+    """sigma = 1e-5 (weights 1e5): J^T J ~ 1e10, so the first trust-region size (1 / its
+    damping) is ~1e-8, below float32's eps, which LM had taken for no step at all: every
+    step was 0 and the fit ended 'stalled' at its start (re-audit). It recovers kd."""
+    s32 = scene_a.astype(jnp.float32)
+    res = fitting.fit(target_a, perturbed(s32, KD), KD, sigma=1e-5)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.value["materials.red.kd"],
+                               np.asarray(s32.materials.kd[0], np.float64), rtol=1e-5)
+
+
 def test_weights_the_working_float_cannot_hold_are_an_error():
     """float32 (by hand): 1 / 1e300 = 1e-300 is 0 there (below 1.18e-38), and the fit saw
     no data and reported success; 1 / 1e20 makes residuals ~1.5e-20, whose squares (2e-40)

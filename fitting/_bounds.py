@@ -29,7 +29,7 @@ def _forward(bound: Bound, u):
     if k == "scaled":
         return bound.hi * jax.nn.sigmoid(u)
     if k == "positive":
-        return jnp.exp(u) if bound.lo == 0 else bound.lo + jnp.exp(u)
+        return bound.lo + jnp.exp(u)  # (lo = 0 adds an exact 0)
     if k == "nonneg":
         return jax.nn.softplus(u)
     return u

@@ -9,7 +9,7 @@ from pathlib import Path
 from diffphong._image_io import ImageIOError
 
 from ._config import load_config
-from ._dataset import generate_dataset
+from ._dataset import MAX_SAMPLES, generate_dataset
 from ._errors import ConfigError, DatasetError, DatasetExistsError
 
 PROG = "diffphong synth"
@@ -44,8 +44,8 @@ def _error(message: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``diffphong synth``; returns the exit status (2 for bad configuration/flags)."""
-    if args.n < 1:
-        _error(f"--n {args.n}: must be >= 1")
+    if not 1 <= args.n <= MAX_SAMPLES:
+        _error(f"--n {args.n}: must be in [1, 2**32] (sample indices are 32-bit)")
         return 2
     if args.chunk < 1:
         _error(f"--chunk {args.chunk}: must be >= 1")

@@ -108,11 +108,11 @@ def _num(where, key, v, lo=None, hi=None, lo_open=False) -> float:
     x = _float(where, key, v, v)
     if not math.isfinite(x):
         raise _fail(where, key, v, "must be finite")
-    _magnitude(where, key, v, [x])
     if lo is not None and (x <= lo if lo_open else x < lo):
         raise _fail(where, key, v, f"must be {'>' if lo_open else '>='} {show(float(lo))}")
-    if hi is not None and x > hi:
+    if hi is not None and x > hi:  # (before the magnitude: fov_y = 1e30 is above 179)
         raise _fail(where, key, v, f"must be <= {show(float(hi))}")
+    _magnitude(where, key, v, [x])
     return x
 
 
@@ -256,6 +256,22 @@ class CameraConfig:
                         "camera.target - camera.eye")
 
 
+#: At most this many spheres per scene: the renderer unrolls its loop over objects at trace
+#: time, so compilation grows faster than the count (README, "Scene size").
+MAX_SPHERES = 256
+
+
+def _packing_bound(sc: "SpheresConfig") -> int:
+    """How many spheres could at most be placed, by volume: centres lie in the box of
+    ``x``, ``z`` and ``y = floor + radius + lift``, any two at least ``2 rho`` apart
+    (``rho = radius_lo + min_gap / 2``), so the balls of radius ``rho`` about them are
+    disjoint and lie in that box grown by ``rho`` on every side."""
+    rho = sc.radius[0] + sc.min_gap / 2
+    dy = (sc.radius[1] - sc.radius[0]) + (sc.lift[1] - sc.lift[0])
+    box = math.prod(side + 2 * rho for side in (sc.x[1] - sc.x[0], dy, sc.z[1] - sc.z[0]))
+    return math.floor(box / (4 / 3 * math.pi * rho**3))
+
+
 @dataclasses.dataclass(frozen=True)
 class SpheresConfig:
     """``[spheres]``: how many spheres, their sizes and where they may stand."""
@@ -270,6 +286,10 @@ class SpheresConfig:
     def __post_init__(self):
         w = "spheres"
         _set(self, "count", _int(w, "count", self.count, lo=1))
+        if self.count > MAX_SPHERES:
+            raise _fail(w, "count", self.count,
+                        f"must be <= {MAX_SPHERES}: the renderer unrolls its loop over objects, "
+                        f"so compilation grows faster than the count (128 spheres: ~100 s)")
         _set(self, "radius", _range(w, "radius", self.radius, lo=0.0, lo_open=True))
         if float(np.float32(self.radius[0])) <= SMALLEST_RADIUS:  # as datasets store it
             raise _fail(w, "radius", list(self.radius),
@@ -279,6 +299,12 @@ class SpheresConfig:
         _set(self, "z", _range(w, "z", self.z))
         _set(self, "lift", _range(w, "lift", self.lift, lo=0.0))
         _set(self, "min_gap", _num(w, "min_gap", self.min_gap, lo=0.0))
+        if self.count > (most := _packing_bound(self)):
+            raise _fail(w, "count", self.count,
+                        f"no more than {most} spheres of radius >= {show(self.radius[0])} with "
+                        f"min_gap {show(self.min_gap)} fit in x {show(list(self.x))}, z "
+                        f"{show(list(self.z))} (by volume); widen spheres.x / spheres.z, "
+                        f"shrink spheres.radius or lower spheres.count")
 
 
 @dataclasses.dataclass(frozen=True)

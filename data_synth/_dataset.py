@@ -62,6 +62,10 @@ PROGRESS_DIR = "progress"
 HEADER = "header.json"
 ROLES = ("clean", "observed", "scene", "noise")
 
+#: At most this many samples: sample ``i`` is drawn from ``fold_in(key(seed), i)`` with a
+#: 32-bit index.
+MAX_SAMPLES = 2**32
+
 _SAMPLE_FILE = re.compile(r"^(\d+)_(clean|observed|scene|noise)\.[a-z]+$")
 
 
@@ -308,7 +312,7 @@ def generate_dataset(
     Args:
         out: The dataset directory (created if needed).
         config: The :class:`SynthConfig` (default ``SynthConfig()``).
-        n: Number of samples (>= 1).
+        n: Number of samples, in ``[1, MAX_SAMPLES]`` (``2**32``: the index is 32-bit).
         seed: Dataset seed in ``[0, 2**32)``; sample ``i`` depends only on ``seed`` and ``i``.
         force: Overwrite an existing complete dataset or one of another configuration
             (only the dataset's own files are removed: its manifest, configuration,
@@ -330,8 +334,9 @@ def generate_dataset(
     config = SynthConfig() if config is None else config
     if not isinstance(config, SynthConfig):
         raise TypeError(f"config must be a SynthConfig, got {type(config).__name__}")
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n = {n!r}: must be an integer >= 1")
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SAMPLES:
+        raise ValueError(f"n = {n!r}: must be an integer in [1, 2**32] (sample indices are "
+                         f"32-bit)")
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
     seed = _check_seed(seed)
@@ -349,7 +354,6 @@ def generate_dataset(
                 records[i] = files
     skipped = len(records)
 
-    keys = sample_keys(seed, range(n))
     size = min(chunk, n)
     bits = config.noise.bits or None
     meta_base = {"generator": f"diffphong {diffphong.__version__}", "seed": str(seed)}
@@ -358,14 +362,15 @@ def generate_dataset(
             c1 = min(c0 + size, n)
             if all(i in records for i in range(c0, c1)):
                 continue
-            scenes = [sample_host_scene(config, keys[i, 0]) for i in range(c0, c1)]
+            keys = sample_keys(seed, range(c0, c1))  # per chunk: n may be large
+            scenes = [sample_host_scene(config, keys[i - c0, 0]) for i in range(c0, c1)]
             stacked = pad_batch(stack_host(scenes), size)
             images = np.asarray(render_stacked(stacked))
             for j, i in enumerate(range(c0, c1)):
                 if i in records:
                     continue
                 records[i] = _write_sample(
-                    out, i, n, seed, config, scenes[j], images[j], keys[i], bits, meta_base
+                    out, i, n, seed, config, scenes[j], images[j], keys[j], bits, meta_base
                 )
                 bar.update(1)
                 if on_sample is not None:

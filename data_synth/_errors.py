@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from diffphong._scene_io import joined
+
 #: The largest magnitude of any number in a configuration: datasets render in float32,
 #: where squared distances between points beyond this overflow (the scene-file format's
 #: limit on positions and radii, so that every sampled scene file loads).
@@ -20,15 +22,16 @@ def show(v: Any) -> str:
     return s if len(s) <= 120 else s[:117] + "..."
 
 
-def _show(v: Any) -> str:
+def _show(v: Any, depth: int = 0) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
         return f'"{v}"'
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(_show(x) for x in v) + "]"
+        return joined("[", (_show(x, depth + 1) for x in v), "]", depth, 120)
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_show(x)}" for k, x in v.items()) + "}"
+        return joined("{", (f"{k} = {_show(x, depth + 1)}" for k, x in v.items()), "}", depth,
+                      120)
     if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
         return str(int(v))
     return repr(v)

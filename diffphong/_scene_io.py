@@ -69,6 +69,7 @@ import math
 import numbers
 import os
 import re
+import sys
 import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -234,7 +235,24 @@ def _fmt(v: Any) -> str:
     return s
 
 
-def _fmt_full(v: Any) -> str:
+def joined(left: str, parts, right: str, depth: int, limit: int = _MAX_VALUE_CHARS) -> str:
+    """``left + ", ".join(parts) + right`` for a message that shows ``limit`` characters:
+    parts are taken only until the text is longer (a million-element list), and none
+    beyond a depth the message could show (a list nested 3000 deep had been a
+    RecursionError)."""
+    if depth >= limit:
+        return left + "..." + right
+    out, size = [], 0
+    for part in parts:
+        out.append(part)
+        size += len(part) + 2
+        if size > limit:
+            out.append("...")
+            break
+    return left + ", ".join(out) + right
+
+
+def _fmt_full(v: Any, depth: int = 0) -> str:
     if isinstance(v, np.ndarray):
         v = v.tolist()
     if isinstance(v, bool | np.bool_):
@@ -251,9 +269,10 @@ def _fmt_full(v: Any) -> str:
             return "inf" if f > 0 else "-inf"
         return repr(f)
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(_fmt_full(x) for x in v) + "]"
+        return joined("[", (_fmt_full(x, depth + 1) for x in v), "]", depth)
     if isinstance(v, Mapping):
-        return "{" + ", ".join(f"{_key(k)} = {_fmt_full(x)}" for k, x in v.items()) + "}"
+        items = (f"{_key(k)} = {_fmt_full(x, depth + 1)}" for k, x in v.items())
+        return joined("{", items, "}", depth)
     if isinstance(v, datetime.date | datetime.time):  # (datetime is a date)
         return v.isoformat()
     return repr(v)
@@ -314,8 +333,11 @@ def read_toml(text: str) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"TOML syntax error: {e}") from None
-    except ValueError as e:  # an integer of more than Python's 4300 digits
-        raise ValueError(f"TOML value not readable: {e}") from None
+    except ValueError as e:  # an integer of more digits than Python converts (4300)
+        digits = re.search(r"value has (\d+) digits", str(e))
+        what = f"an integer of {digits[1]} digits" if digits else str(e)
+        raise ValueError(f"TOML value not readable: {what} (Python converts integers of at "
+                         f"most {sys.get_int_max_str_digits()} digits)") from None
     except RecursionError:
         raise ValueError("TOML arrays or tables nested too deeply to read") from None
 

@@ -1091,7 +1091,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
     dt = np.dtype(scene.camera.eye.dtype)  # host arrays: one transfer per batch, in _run
-    _check_weighted_range(y, w, dt, sigma)
+    _check_weighted_range(y, w, dt, sigma, weights is not None)
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
     plain = everywhere and weights is None and noise != "poisson"
@@ -1100,7 +1100,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     return y.astype(dt), w, np.asarray(sat), n_used
 
 
-def _check_weighted_range(y, w, dt, sigma) -> None:
+def _check_weighted_range(y, w, dt, sigma, weighted=True) -> None:
     """A :class:`FitError` where the weighted residuals cannot be held in ``dt``: weights
     that are all 0 there (``sigma`` so large that ``1 / sigma`` underflows) or so small
     that the residuals' squares underflow (the fit would see no data and report success),
@@ -1128,11 +1128,12 @@ def _check_weighted_range(y, w, dt, sigma) -> None:
         total = float(np.sum(np.square(scaled[used])))
     if total > float(info.max) / 4:
         big = float(np.max(np.abs(y[used])))
-        more = "a larger sigma" if sigma is not None else "smaller weights"
+        more = (", or give a larger sigma" if sigma is not None
+                else ", or give smaller weights" if weighted else "")
         raise FitError(f"the weighted residuals (up to ~{top:.3g}: target values up to "
                        f"{big:.3g}, {what} up to {float(w[used].max()):.3g}) overflow "
                        f"{info.dtype} when squared and summed (~{total:.3g}): rescale the "
-                       f"target, or give {more}")
+                       f"target{more}")
 
 
 def _has(available: list[str], name: str) -> bool:
@@ -1493,7 +1494,14 @@ def preparation(**given) -> dict:
 
 def absolute_weights(scale_covariance, sigma) -> bool:
     """Whether the weighted residuals are in noise sigmas (a known ``sigma``, or
-    ``scale_covariance=False``), so that covariances are not scaled by their variance."""
+    ``scale_covariance=False``), so that covariances are not scaled by their variance.
+    Anything but None, True and False is a :class:`FitError` (0 and 1 had passed a
+    ``in (None, True, False)`` check, and 0 then scaled)."""
+    if isinstance(scale_covariance, np.bool_):
+        scale_covariance = bool(scale_covariance)
+    if not (scale_covariance is None or isinstance(scale_covariance, bool)):
+        raise FitError(f"scale_covariance = {scale_covariance!r}: must be None (scale unless "
+                       f"sigma is given), True or False")
     return scale_covariance is False or (scale_covariance is None and sigma is not None)
 
 
@@ -1555,9 +1563,6 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
-    if scale_covariance not in (None, True, False):
-        raise FitError(f"scale_covariance = {scale_covariance!r}: must be None (scale unless "
-                       f"sigma is given), True or False")
     absolute = absolute_weights(scale_covariance, sigma)
     t0 = time.perf_counter()
     total_steps = 0

@@ -1019,6 +1019,9 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(weights="w"), "weights = 'w': must be an array of numbers (H, W) or (H, W, 3)"),
         (dict(scale_covariance="yes"), "scale_covariance = 'yes': must be None (scale unless "
                                        "sigma is given), True or False"),
+        # 0 had passed the check (0 == False) and then scaled the covariance (not `is False`)
+        (dict(scale_covariance=0), "scale_covariance = 0: must be None"),
+        (dict(scale_covariance=1), "scale_covariance = 1: must be None"),
     ]
     for options, message in cases:
         with pytest.raises(FitError, match=re.escape(message)):
@@ -1093,6 +1096,12 @@ def test_weights_the_working_float_cannot_hold_are_an_error():
     with pytest.raises(FitError, match=re.escape("target values up to 1e+30, the weights up "
                                                  "to 1)")):
         _check_weighted_range(huge, ones, np.float32, None)
+    # the advice names only what the caller gave (the CLI has no weights flag)
+    for weighted, advice in [(True, "rescale the target, or give smaller weights"),
+                             (False, "rescale the target")]:
+        with pytest.raises(FitError) as info:
+            _check_weighted_range(huge, ones, np.float32, None, weighted)
+        assert str(info.value).endswith(f"(~1e+60): {advice}")
     _check_weighted_range(y, ones / 0.01, np.float32, 0.01)
     _check_weighted_range(huge, ones, np.float64, None)  # 1e60: fine in float64
     _check_weighted_range(y, np.zeros_like(y), np.float32, None)  # all masked: elsewhere

@@ -999,7 +999,8 @@ def test_error_values_python_cannot_read_as_floats_or_toml_cannot_parse():
           "must be a list of 3 numbers, all within float64's range")
     fails(EXAMPLE.replace("alpha = 32", f"alpha = {big}"), "[materials.red] alpha = 1000")
     fails(EXAMPLE.replace("fov_y = 45", "fov_y = " + "9" * 5000),
-          "scene.toml: TOML value not readable: Exceeds the limit (4300 digits)")
+          "scene.toml: TOML value not readable: an integer of 5000 digits (Python converts "
+          "integers of at most 4300 digits)")
     fails(EXAMPLE.replace("eye = [0, 1.5, 5]", "eye = " + "[" * 3000 + "]" * 3000),
           "scene.toml: TOML arrays or tables nested too deeply to read")
     fails(EXAMPLE.replace("fov_y = 45", "fov_y = 1979-05-27T07:32:00Z"),
@@ -1009,6 +1010,30 @@ def test_error_values_python_cannot_read_as_floats_or_toml_cannot_parse():
           "points = [[0, 0, 0], [1, nan, 0], [0, 0, 1]]: must be a list of 3 points, each a "
           "list of 3 numbers; point 1 must be a list of 3 numbers, all finite")
     assert loads_scene("\ufeff" + EXAMPLE).camera.width == 160
+
+
+def test_error_messages_show_huge_and_deep_values_shortened():
+    """A value a dictionary holds need not come from TOML: a list nested 3000 deep had been
+    a RecursionError in the message's formatting, and a message shows 120 characters of
+    any value, however long."""
+    d = scene_to_dict(loads_scene(EXAMPLE))
+    deep = []
+    inner = deep
+    for _ in range(3000):
+        inner.append([])
+        inner = inner[0]
+    d["camera"]["eye"] = deep
+    with pytest.raises(SceneError) as info:
+        scene_from_dict(d)
+    assert str(info.value) == ("<dict>: [camera] eye = " + "[" * 117 + "...: must be a list "
+                               "of 3 numbers, not 1")
+    d["camera"]["eye"] = list(range(10**6))
+    with pytest.raises(SceneError) as info:
+        scene_from_dict(d)
+    assert str(info.value).startswith("<dict>: [camera] eye = [0, 1, 2, 3, ")
+    assert str(info.value).endswith("...: must be a list of 3 numbers, not 1000000")
+    assert len(str(info.value)) == len("<dict>: [camera] eye = ") + 120 + len(
+        ": must be a list of 3 numbers, not 1000000")
 
 
 def test_error_source_names():

@@ -86,6 +86,11 @@ def leaves_equal(a, b) -> bool:
         ('[[lights]]\nkind = "point"\nintensity = 1e300', "lights[0].intensity = "
                                                           "[1e+300, 1e+300]: must lie within"),
         ("[image]\nwidth = 40000000", "image.width = 40000000: must be <= 16777216"),
+        # (had cited the +-4.61e+18 limit on positions)
+        ("[camera]\nfov_y = 1e30", "camera.fov_y = 1e+30: must be <= 179"),
+        # 1e8 had run for minutes and taken 15.7 GB before any check
+        ("[spheres]\ncount = 100000000\nradius = [0.001, 0.002]",
+         "spheres.count = 100000000: must be <= 256: the renderer unrolls"),
         ("lights = []", "lights = []: give at least one light"),
         ("[noise]\nbits = 12", "noise.bits = 12: must be 0"),
         ("[noise]\ngain = 2", "noise.gain = 2: unknown key"),
@@ -314,9 +319,21 @@ def test_sample_depends_only_on_seed_and_index():
 
 
 def test_impossible_layout_is_a_config_error():
-    cfg = TINY.replace(spheres=ds.SpheresConfig(count=5, radius=1.0, x=[0, 0.5], z=[0, 0.5]))
-    with pytest.raises(ds.ConfigError, match="could not place 5 spheres"):
+    # two spheres of radius 1 fit by volume (box 2.52 x 2.02 x 2.52 against balls of
+    # radius 1.01: 12.83 / 4.32 = 2.97), but their centres, 2.02 apart, not in a square of
+    # side 0.5 (diagonal 0.71): found by the placement
+    cfg = TINY.replace(spheres=ds.SpheresConfig(count=2, radius=1.0, x=[0, 0.5], z=[0, 0.5]))
+    with pytest.raises(ds.ConfigError, match="could not place 2 spheres"):
         ds.sample_scenes(cfg, seed=0, n=1)
+    # three do not fit by volume: refused by the configuration, before any placement
+    with pytest.raises(ds.ConfigError, match=r"spheres.count = 3: no more than 2 spheres of "
+                                             r"radius >= 1 with min_gap 0.02 fit in x \[0, "
+                                             r"0.5\], z \[0, 0.5\] \(by volume\)"):
+        ds.SpheresConfig(count=3, radius=1.0, x=[0, 0.5], z=[0, 0.5])
+    # the default ranges: (3.6 + 0.62)(0.4 + 0.62)(2.5 + 0.62) / (4/3 pi 0.31^3) = 107.6
+    ds.SpheresConfig(count=107)
+    with pytest.raises(ds.ConfigError, match="no more than 107 spheres"):
+        ds.SpheresConfig(count=108)
 
 
 # --------------------------------------------------------------------------------------
@@ -796,3 +813,13 @@ def test_cli_run(tmp_path, capsys):
 
     bad = parser.parse_args(["--n", "0", "--out", str(tmp_path / "e")])
     assert _cli.run(bad) == 2 and "--n 0" in capsys.readouterr().err
+    # 2**32 + 1: sample indices are 32-bit (this had been a MemoryError traceback for 1e12,
+    # after config.toml was written)
+    bad = parser.parse_args(["--n", str(2**32 + 1), "--out", str(tmp_path / "e")])
+    assert _cli.run(bad) == 2
+    assert capsys.readouterr().err.strip() == (
+        "diffphong synth: error: --n 4294967297: must be in [1, 2**32] (sample indices are "
+        "32-bit)")
+    with pytest.raises(ValueError, match=r"n = 4294967297: must be an integer in \[1, 2\*\*32\]"):
+        ds.generate_dataset(tmp_path / "e", TINY, n=2**32 + 1, progress=False)
+    assert not (tmp_path / "e").exists()

@@ -2,7 +2,8 @@
 
 A :class:`SynthConfig` (read from TOML with :func:`load_config`) holds the priors of the
 scenes and the sensor model; :func:`sample_scenes` draws scenes from it with a seed,
-:func:`render_batch` renders many scenes of one structure in one vmapped call,
+:func:`render_batch` renders many scenes of one structure in vmapped calls of up to
+``chunk`` scenes each,
 :func:`apply_noise` applies the :class:`SensorModel`, :func:`generate_dataset` writes a
 resumable, checksummed dataset directory and :class:`Dataset` reads one back.
 """

@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--force",
         action="store_true",
-        help="overwrite an existing complete dataset, or one of another configuration",
+        help="overwrite an existing complete dataset, or one of another configuration, or "
+        "write into a non-empty directory that holds no dataset (its other files stay)",
     )
     parser.add_argument(
         "--chunk", type=int, default=64, help="scenes rendered per batched call (default 64)"

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import numbers
 import os
 import re
 import secrets
@@ -50,7 +51,7 @@ from diffphong._scene_io import dumps_scene
 
 from ._batch import pad_batch, render_stacked, stack_host
 from ._config import SynthConfig
-from ._errors import DatasetError, DatasetExistsError
+from ._errors import DatasetError, DatasetExistsError, show
 from ._noise import apply_noise
 from ._sampler import _check_seed, sample_host_scene, sample_keys
 
@@ -140,8 +141,12 @@ def sample_files(i: int, n: int, config: SynthConfig) -> dict[str, str]:
     }
 
 
-def _header(config: SynthConfig, seed: int, n: int) -> dict:
-    return {
+def _header(config: SynthConfig, seed: int, n: int, size: int) -> dict:
+    """The dataset's identity: a resumed run must match it. With shadows it includes the
+    batch size ``size`` (``chunk``): the shadow test's float32 arithmetic is fused differently for
+    other batch sizes (the last bits of some pixels: 248 of 1152 values, up to 3e-6, between
+    batches of 8 and 64), so a dataset's bytes depend on it."""
+    header = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "generator": "diffphong",
@@ -151,6 +156,9 @@ def _header(config: SynthConfig, seed: int, n: int) -> dict:
         "seed": seed,
         "n": n,
     }
+    if config.image.shadows:
+        header["chunk"] = size
+    return header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,7 +235,7 @@ def _remove_temp_files(out: Path) -> None:
 def _read_json(path: Path):
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
 
 
@@ -261,7 +269,10 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
             raise DatasetExistsError(
                 f"{out}: {what}; "
                 + (f"{shown} would be replaced, and they are not a diffphong dataset's: "
-                   f"choose an empty or new directory" if clash else hint))
+                   f"choose an empty or new directory" if clash
+                   else "pass --force (force=True) to write the dataset beside its files "
+                        "(they stay), or choose another directory"
+                   if what.startswith("directory is not empty") else hint))
     elif manifest is ours:
         if not force:
             raise DatasetExistsError(f"{out}: already holds a complete dataset; {hint}")
@@ -269,7 +280,7 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
     elif old == header and not force:
         resume = True
     elif not force:
-        keys = ("generator_version", "config", "seed", "n")
+        keys = ("generator_version", "config", "seed", "n", "chunk")
         diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
         raise DatasetExistsError(
             f"{out}: holds a partial dataset with a different {', '.join(diff)} (not "
@@ -321,7 +332,10 @@ def generate_dataset(
             (``manifest.json``, ``config.toml``, ``progress/``, ``NNN_scene.toml``...) is
             refused even with ``force``; other files stay beside the new dataset.
         chunk: Scenes rendered per batched call. Chunks start at multiples of
-            ``min(chunk, n)`` and are always rendered whole, also when resuming.
+            ``min(chunk, n)`` and are always rendered whole, also when resuming. With
+            shadows every call renders ``chunk`` scenes (padded), and the chunk is part of
+            the dataset (a resume needs the same): the shadow test's last float32 bits
+            depend on the batch size, so this keeps every sample independent of ``n``.
         progress: Show a tqdm progress bar.
         on_sample: Called with the index of each sample once its files and checksum record
             are on disk (for progress reporting, or to interrupt a run in tests).
@@ -334,14 +348,18 @@ def generate_dataset(
     config = SynthConfig() if config is None else config
     if not isinstance(config, SynthConfig):
         raise TypeError(f"config must be a SynthConfig, got {type(config).__name__}")
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SAMPLES:
+    # (numpy integers are integers: np.int64(2) had been "n = 2: must be an integer")
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_SAMPLES:
         raise ValueError(f"n = {n!r}: must be an integer in [1, 2**32] (sample indices are "
                          f"32-bit)")
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
+    n, chunk = int(n), int(chunk)
     seed = _check_seed(seed)
     out = Path(out)
-    header = _header(config, seed, n)
+    # with shadows every batch has `chunk` scenes (padded), so that no sample depends on n
+    size = chunk if config.image.shadows else min(chunk, n)
+    header = _header(config, seed, n, size)
     start = time.perf_counter()
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())
@@ -354,7 +372,6 @@ def generate_dataset(
                 records[i] = files
     skipped = len(records)
 
-    size = min(chunk, n)
     bits = config.noise.bits or None
     meta_base = {"generator": f"diffphong {diffphong.__version__}", "seed": str(seed)}
     with tqdm(total=n, initial=skipped, unit="img", desc="synth", disable=not progress) as bar:
@@ -397,7 +414,13 @@ def generate_dataset(
 
 def _write_sample(out, i, n, seed, config, scene, clean, key, bits, meta_base) -> dict:
     names = sample_files(i, n, config)
-    observed, record = apply_noise(clean, config.noise, key[1])
+    try:
+        observed, record = apply_noise(clean, config.noise, key[1])
+    except ValueError as exc:  # an unclamped render the sensor cannot hold
+        raise DatasetError(f"{out}: sample {i}: {exc} ([noise] exposure = "
+                           f"{show(config.noise.exposure)}, photons = "
+                           f"{show(config.noise.photons)}, [image] clamp = "
+                           f"{show(config.image.clamp)})") from None
     meta = {**meta_base, "sample": str(i)}
     write_exr(out / names["clean"], clean, {**meta, "role": "clean"})
     if bits:

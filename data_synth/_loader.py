@@ -18,7 +18,7 @@ from diffphong._scene_io import load_scene
 
 from ._batch import stack_scenes
 from ._config import SynthConfig
-from ._dataset import FORMAT, HEADER, MANIFEST, PROGRESS_DIR, ROLES, sha256_file
+from ._dataset import FORMAT, FORMAT_VERSION, HEADER, MANIFEST, PROGRESS_DIR, ROLES, sha256_file
 from ._errors import ConfigError, DatasetError
 from ._noise import SensorModel
 
@@ -69,8 +69,15 @@ class Dataset:
             manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise DatasetError(f"{manifest_path}: unreadable manifest: {exc}") from None
+        except RecursionError:  # (had escaped as a traceback)
+            raise DatasetError(f"{manifest_path}: unreadable manifest: JSON nested too deeply "
+                               f"to read") from None
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
             raise DatasetError(f"{manifest_path}: not a {FORMAT} manifest")
+        if manifest.get("format_version") != FORMAT_VERSION:  # (any version had been read)
+            raise DatasetError(f"{manifest_path}: format_version = "
+                               f"{manifest.get('format_version')!r}: this diffphong reads "
+                               f"version {FORMAT_VERSION} datasets")
         try:
             self.config = SynthConfig.from_dict(manifest["config"])
             self._samples = list(manifest["samples"])
@@ -142,7 +149,14 @@ class Dataset:
 
     def noise(self, i: int) -> dict:
         """The noise record of sample ``i`` (sensor parameters, steps applied, PRNG keys)."""
-        return json.loads(self.files(i)["noise"].read_text(encoding="utf-8"))
+        path = self.files(i)["noise"]
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{path}: unreadable noise record: {exc}") from None
+        except RecursionError:
+            raise DatasetError(f"{path}: unreadable noise record: JSON nested too deeply to "
+                               f"read") from None
 
     def sensor(self, i: int) -> SensorModel:
         """The :class:`SensorModel` that made sample ``i``'s observed image (for its

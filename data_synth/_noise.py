@@ -148,9 +148,14 @@ class SensorModel:
         obs = np.asarray(observed, dtype=np.float64)
         finite = np.isfinite(obs)
         mean = np.where(finite, obs, 1.0)
-        if self.photons > 0:
-            mean = np.maximum(mean, 1.0 / self.photons)
-        return np.where(finite, 1.0 / np.sqrt(self.variance(mean)), 0.0)
+        with np.errstate(over="ignore", divide="ignore"):
+            if self.photons > 0:
+                mean = np.maximum(mean, 1.0 / self.photons)
+            var = self.variance(mean)
+        if not np.all(np.isfinite(var)):  # (every weight had been 0: "all masked out")
+            raise ValueError(f"photons = {show(self.photons)}: the shot-noise variance of "
+                             f"these values (at least 1 / photons^2) overflows float64")
+        return np.where(finite, 1.0 / np.sqrt(var), 0.0)
 
     def fit_inputs(self, observed) -> tuple[np.ndarray, np.ndarray]:
         """``(target, weights)`` for fitting a render to ``observed``: the observed image
@@ -218,6 +223,12 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         steps.append("exposure")
     if sensor.photons > 0:
         k = sensor.photons
+        top = float(np.max(x, initial=0.0))
+        if not top * k <= MOST_PHOTONS:  # (an HDR render: numpy's draw had failed, or NaN)
+            raise ValueError(f"the exposed image holds values up to {top:.3g}, {top * k:.3g} "
+                             f"photons at photons = {show(k)}: beyond {MOST_PHOTONS:g} the "
+                             f"shot noise is below float32's resolution; lower the exposure "
+                             f"or photons, or render clamped")
         x = rng.poisson(k * np.maximum(x, 0.0)).astype(np.float64) / k
         steps.append("shot")
     if sensor.read_sigma > 0:
@@ -235,4 +246,10 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         x = srgb_decode(codes / top)
         steps.append(f"quantise{sensor.bits}")
     record = {**sensor.to_dict(), "steps": steps, "clipped_low": low, "clipped_high": high}
-    return x.astype(np.float32), record
+    with np.errstate(over="ignore"):
+        observed = x.astype(np.float32)
+    if not np.all(np.isfinite(observed)):  # (an HDR render at a large exposure)
+        raise ValueError(f"the observed image holds values up to "
+                         f"{float(np.nanmax(np.abs(x))):.3g}, beyond float32; lower the "
+                         f"exposure, or render clamped")
+    return observed, record

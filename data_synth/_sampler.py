@@ -83,8 +83,16 @@ def _f32(x) -> np.ndarray:
 
 
 def _unit(v) -> np.ndarray:
+    """``v / |v|``; a non-zero ``v`` whose squared length under- or overflows is first
+    divided by its largest component (``[1e-300, 0, 0]`` had given NaN directions), as the
+    renderer does, and every other ``v`` is divided as before (same datasets)."""
     v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
+    with np.errstate(over="ignore", under="ignore"):
+        norm = np.linalg.norm(v)
+    if not 1e-150 < norm < 1e150:
+        v = v / np.max(np.abs(v))
+        norm = np.linalg.norm(v)
+    return v / norm
 
 
 def _in_cone(axis, half_angle_deg: float, rng: np.random.Generator) -> np.ndarray:

@@ -101,12 +101,17 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
     print()
     theta_fit = np.concatenate([np.ravel(result.value[n]) for n in result.names])
     se = np.concatenate([np.ravel(result.stderr[n]) for n in result.names])
-    z = np.abs(theta_fit - theta_true) / se
+    known = np.isfinite(se) & (se > 0)
+    z = np.abs(theta_fit - theta_true)[known] / se[known]
     print(f"status: {result.status} after {result.iterations} iterations; "
           f"fit took {t_fit:.2f} s including compilation; RMS residual / sigma = "
           f"{result.rms:.3f} (1 for a fit down to the noise)")
-    print(f"max |fitted - true| / std. error = {np.max(z):.2f} "
-          f"({int(np.sum(z < 2))}/{z.size} parameters within 2 std. errors)")
+    # (an infinite standard error had counted as "within 2 std. errors")
+    unknown = "" if known.all() else (f"; {int(np.sum(~known))} not identifiable from "
+                                      f"this image (infinite std. error)")
+    worst = f"max |fitted - true| / std. error = {np.max(z):.2f} " if z.size else ""
+    print(f"{worst}({int(np.sum(z < 2))}/{se.size} parameters within 2 std. errors"
+          f"{unknown})")
     for w in result.warnings:
         print(f"warning: {w}")
 

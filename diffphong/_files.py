@@ -12,6 +12,14 @@ import os
 import secrets
 from pathlib import Path
 
+#: How much longer than an output's name its temporary file's name may be
+#: (``.NAME.<12 hex digits>.tmp``, :func:`write_atomic`; image files add 14).
+TEMP_NAME_EXTRA = 18
+
+
+class NameTooLongError(OSError):
+    """An output name too long for its temporary file's name to fit the file system."""
+
 
 def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """``path`` as a :class:`~pathlib.Path` if a file can be written there.
@@ -21,6 +29,9 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
             so it is not asked for).
         FileExistsError: ``path`` exists and ``overwrite`` is false.
         FileNotFoundError: the directory that would hold ``path`` does not exist.
+        NotADirectoryError: that directory, or one above it, is a file.
+        NameTooLongError: the name is so long that its temporary file's would not fit
+            (it had failed after the work, naming the temporary file).
     """
     path = Path(path)
     if path.is_dir():
@@ -30,7 +41,19 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
                               "replace it")
     parent = path.parent
     if not parent.is_dir():
+        for p in (parent, *parent.parents):  # (a file there had been "does not exist")
+            if p.exists() and not p.is_dir():
+                raise NotADirectoryError(f"{path}: {p} is a file, not a directory")
         raise FileNotFoundError(f"{path}: directory {parent} does not exist")
+    try:
+        most = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):  # (no pathconf: Windows)
+        most = 255
+    size = len(os.fsencode(path.name))
+    if size + TEMP_NAME_EXTRA > most:
+        raise NameTooLongError(f"{path}: file name too long ({size} bytes; at most "
+                               f"{most - TEMP_NAME_EXTRA} here, since a temporary file named "
+                               f"after it is written first)")
     return path
 
 

@@ -52,7 +52,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from ._colour import srgb_decode, srgb_encode
-from ._files import check_output
+from ._files import NameTooLongError, check_output
 
 __all__ = [
     "FLOAT_EXTENSIONS",
@@ -169,7 +169,7 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     options are named ``bits_name``/``half_name`` (the command line passes its flags)."""
     if ext in FLOAT_EXTENSIONS:
         if bits not in (None, 32):
-            return (f"{bits_name}{bits} is not valid for {ext} (a float format); use "
+            return (f"{bits_name}{bits!r} is not valid for {ext} (a float format); use "
                     f"{half_name} for 16-bit half floats in EXR")
         if half and ext not in _HALF_EXTENSIONS:
             return f"{half_name} is only valid for .exr files, not {ext}"
@@ -177,7 +177,7 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     if half:
         return f"{half_name} is only valid for .exr files, not {ext}"
     if bits not in (None, 8, 16):
-        return f"{bits_name}{bits}: must be 8 or 16 for {ext}"
+        return f"{bits_name}{bits!r}: must be 8 or 16 for {ext}"
     if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
         return f"{ext} supports only 8 bits per channel, got {bits_name}16"
     return None
@@ -307,7 +307,7 @@ def save_image(
         )
     try:
         check_output(path, overwrite)
-    except (IsADirectoryError, FileNotFoundError) as exc:
+    except (IsADirectoryError, FileNotFoundError, NotADirectoryError, NameTooLongError) as exc:
         raise ImageIOError(str(exc)) from None
 
     arr = _validate_image(path, image)
@@ -441,8 +441,11 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
                 f"not cover its display window ({spec.full_width}x{spec.full_height} at "
                 f"{spec.full_x}, {spec.full_y}): crop or pad it to the display window first")
         colorspace = spec.get_string_attribute("oiio:ColorSpace")
+        inp.geterror()  # (clears what opening left; has_error below is the read's own)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, read_as)
-        if pixels is None:
+        # A truncated JPEG reads as pixels (the missing part grey) with the error pending:
+        # it had loaded silently, and fitted "successfully"
+        if pixels is None or inp.has_error:
             raise ImageIOError(f"{path}: reading pixels failed: {_oiio_error(inp)}")
     finally:
         inp.close()

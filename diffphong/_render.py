@@ -195,7 +195,9 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
     """The red, green and blue planes ``(H, W)`` of :func:`render` (not jit-compiled).
 
     For losses inside a larger jitted program (the fitting residual): the planes are the
-    same values as ``render(scene)[..., c]``, but never interleaved into one ``(H, W, 3)``
+    same computation as ``render(scene)[..., c]`` (equal up to float32 rounding, which XLA
+    fuses differently: ~1e-5 in highlights, through ``exp(alpha log b)``), but never
+    interleaved into one ``(H, W, 3)``
     array, whose one-hot construction XLA fuses into every consumer (in forward-mode
     Jacobians that costs ~1.7x). The hits are not stored (see :func:`materialise`): the
     fitting Jacobian is one JVP per free parameter, and stored hits would keep them

@@ -36,11 +36,20 @@ def valid_material_name(name: str) -> bool:
     return bool(name) and not any(c in name for c in ".,[]") and name == name.strip()
 
 
-def _f(x, shape=None) -> Array:
-    """A float array leaf in JAX's default float dtype (float32 unless x64 is on)."""
-    a = jnp.asarray(x, dtype=jnp.result_type(float))
-    if shape is not None:
-        a = jnp.broadcast_to(a, shape)
+def _f(x, shape=None, name: str = "value") -> Array:
+    """A float array leaf in JAX's default float dtype (float32 unless x64 is on); a value
+    that is not numbers, or does not broadcast to ``shape``, is a ``ValueError`` naming
+    ``name`` (it had been JAX's "Incompatible shapes for broadcasting")."""
+    try:
+        a = jnp.asarray(x, dtype=jnp.result_type(float))
+        if shape is not None:
+            a = jnp.broadcast_to(a, shape)
+    except (TypeError, ValueError):
+        shown = repr(x)
+        shown = shown if len(shown) <= 80 else shown[:77] + "..."
+        what = f"numbers of shape {shape} (or broadcasting to it)" if shape is not None \
+            else "numbers"
+        raise ValueError(f"{name} = {shown}: must be {what}") from None
     return a
 
 
@@ -69,6 +78,13 @@ def _size(name: str, v) -> int:
     return n
 
 
+def _switch(name: str, v) -> bool:
+    """A render switch: True or False (``bool("false")`` had silently been True)."""
+    if not isinstance(v, bool | np.bool_):
+        raise ValueError(f"{name} = {v!r}: must be True or False")
+    return bool(v)
+
+
 def _indices(name: str, material) -> tuple[int, ...]:
     """Material indices; that they name a material is checked by :class:`Scene`, which
     knows the materials."""
@@ -87,10 +103,10 @@ class Camera(eqx.Module):
     height: int = eqx.field(static=True)
 
     def __init__(self, eye, target, up, fov_y, width, height):
-        self.eye = _f(eye, (3,))
-        self.target = _f(target, (3,))
-        self.up = _f(up, (3,))
-        self.fov_y = _f(fov_y, ())
+        self.eye = _f(eye, (3,), "camera.eye")
+        self.target = _f(target, (3,), "camera.target")
+        self.up = _f(up, (3,), "camera.up")
+        self.fov_y = _f(fov_y, (), "camera.fov_y")
         self.width = _size("camera.width", width)
         self.height = _size("camera.height", height)
 
@@ -106,12 +122,15 @@ class Materials(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
 
     def __init__(self, ka, kd, ks, alpha, ke, names):
+        if isinstance(names, str):  # (tuple("red") had made materials r, e and d)
+            raise ValueError(f"materials.names = {names!r}: must be a sequence of names, not "
+                             f"one string")
         m = len(names)
-        self.ka = _f(ka, (m, 3))
-        self.kd = _f(kd, (m, 3))
-        self.ks = _f(ks, (m, 3))
-        self.alpha = _f(alpha, (m,))
-        self.ke = _f(ke, (m, 3))
+        self.ka = _f(ka, (m, 3), "materials.ka")
+        self.kd = _f(kd, (m, 3), "materials.kd")
+        self.ks = _f(ks, (m, 3), "materials.ks")
+        self.alpha = _f(alpha, (m,), "materials.alpha")
+        self.ke = _f(ke, (m, 3), "materials.ke")
         self.names = tuple(names)
         seen = set()
         for k, name in enumerate(self.names):
@@ -136,8 +155,9 @@ class Spheres(eqx.Module):
 
     def __init__(self, center, radius, material):
         n = len(material)
-        self.center = _f(center, (n, 3)) if n else jnp.zeros((0, 3), jnp.result_type(float))
-        self.radius = _f(radius, (n,)) if n else jnp.zeros((0,), jnp.result_type(float))
+        zero = jnp.result_type(float)
+        self.center = _f(center, (n, 3), "spheres.center") if n else jnp.zeros((0, 3), zero)
+        self.radius = _f(radius, (n,), "spheres.radius") if n else jnp.zeros((0,), zero)
         self.material = _indices("spheres", material)
 
     def __len__(self) -> int:
@@ -157,7 +177,8 @@ class Planes(eqx.Module):
 
     def __init__(self, equation, material):
         n = len(material)
-        self.equation = _f(equation, (n, 4)) if n else jnp.zeros((0, 4), jnp.result_type(float))
+        self.equation = (_f(equation, (n, 4), "planes.equation") if n
+                         else jnp.zeros((0, 4), jnp.result_type(float)))
         self.material = _indices("planes", material)
 
     def __len__(self) -> int:
@@ -212,29 +233,29 @@ class Lights(eqx.Module):
     ):
         n = len(kind)
 
-        def arr(x, shape, default):
+        def arr(x, shape, default, name):
             if x is None:
                 return jnp.full(shape, default, jnp.result_type(float))
             if n == 0:
                 return jnp.zeros(shape, jnp.result_type(float))
-            return _f(x, shape)
+            return _f(x, shape, f"lights.{name}")
 
         self.kind = tuple(kind)
         for k, name in enumerate(self.kind):
             if name not in LIGHT_KINDS:
                 raise ValueError(f"lights.kind[{k}] = {name!r}: must be one of "
                                  f"{', '.join(LIGHT_KINDS)}")
-        self.position = arr(position, (n, 3), 0.0)
-        self.direction = arr(direction, (n, 3), 0.0)
-        self.ambient = arr(ambient, (n, 3), 0.0)
-        self.diffuse = arr(diffuse, (n, 3), 0.0)
-        self.specular = arr(specular, (n, 3), 0.0)
+        self.position = arr(position, (n, 3), 0.0, "position")
+        self.direction = arr(direction, (n, 3), 0.0, "direction")
+        self.ambient = arr(ambient, (n, 3), 0.0, "ambient")
+        self.diffuse = arr(diffuse, (n, 3), 0.0, "diffuse")
+        self.specular = arr(specular, (n, 3), 0.0, "specular")
         if attenuation is None:
             attenuation = np.tile([0.0, 0.0, 1.0], (n, 1)) if n else None
-        self.attenuation = arr(attenuation, (n, 3), 0.0)
-        self.cutoff = arr(cutoff, (n,), 90.0)
-        self.exponent = arr(exponent, (n,), 0.0)
-        self.smooth = arr(smooth, (n,), 0.0)
+        self.attenuation = arr(attenuation, (n, 3), 0.0, "attenuation")
+        self.cutoff = arr(cutoff, (n,), 90.0, "cutoff")
+        self.exponent = arr(exponent, (n,), 0.0, "exponent")
+        self.smooth = arr(smooth, (n,), 0.0, "smooth")
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -263,13 +284,13 @@ class RenderOptions(eqx.Module):
     ):
         if model not in SHADING_MODELS:
             raise ValueError(f"render.model = {model!r}: must be one of {SHADING_MODELS}")
-        self.background = _f(background, (3,))
-        self.global_ambient = _f(global_ambient, (3,))
+        self.background = _f(background, (3,), "render.background")
+        self.global_ambient = _f(global_ambient, (3,), "render.global_ambient")
         self.model = model
-        self.clamp = bool(clamp)
-        self.shadows = bool(shadows)
+        self.clamp = _switch("render.clamp", clamp)
+        self.shadows = _switch("render.shadows", shadows)
         self.samples = _size("render.samples", samples)
-        self.ambient_attenuation = bool(ambient_attenuation)
+        self.ambient_attenuation = _switch("render.ambient_attenuation", ambient_attenuation)
 
 
 class Scene(eqx.Module):
@@ -313,6 +334,32 @@ class Scene(eqx.Module):
         return jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self
         )
+
+
+#: The static (structure) fields of a scene, as ``(path, getter)``: scenes that agree on
+#: these have one pytree structure and compile to one program.
+STRUCTURE_FIELDS = (
+    ("camera.width", lambda s: s.camera.width),
+    ("camera.height", lambda s: s.camera.height),
+    ("materials.names", lambda s: s.materials.names),
+    ("spheres.material", lambda s: s.spheres.material),
+    ("planes.material", lambda s: s.planes.material),
+    ("lights.kind", lambda s: s.lights.kind),
+    ("options.model", lambda s: s.options.model),
+    ("options.clamp", lambda s: s.options.clamp),
+    ("options.shadows", lambda s: s.options.shadows),
+    ("options.samples", lambda s: s.options.samples),
+    ("options.ambient_attenuation", lambda s: s.options.ambient_attenuation),
+)
+
+
+def structure_difference(a: Scene, b: Scene) -> str | None:
+    """The first static field in which two scenes differ (``"options.model = 'phong'
+    against 'blinn-phong'"``), or None if they have one structure."""
+    for path, get in STRUCTURE_FIELDS:
+        if get(a) != get(b):
+            return f"{path} = {get(a)!r} against {get(b)!r}"
+    return None
 
 
 def require_scene(value, what: str = "scene") -> None:

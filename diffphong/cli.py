@@ -346,11 +346,18 @@ def _numbered(path: str, n: int) -> list[str]:
 
 
 def _plot_extensions() -> tuple[str, ...]:
-    """The file types matplotlib can write, as extensions (``.png``, ``.pdf``, ...)."""
+    """The file types matplotlib can write, as extensions (``.png``, ``.pdf``, ...):
+    ``.pgf`` only where its LaTeX is installed (without, it had passed this check and
+    failed with a traceback after the fit, its other outputs written)."""
+    import shutil
+
+    import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    return tuple(f".{e}" for e in FigureCanvasAgg(Figure()).get_supported_filetypes())
+    types = FigureCanvasAgg(Figure()).get_supported_filetypes()
+    latex = shutil.which(matplotlib.rcParams["pgf.texsystem"]) is not None
+    return tuple(f".{e}" for e in types if e != "pgf" or latex)
 
 
 #: The render switches a fit cannot change (static options of the scene).

@@ -1,12 +1,13 @@
 """Synthesise a small dataset, then recover sphere 0's material in every sample.
 
-    python examples/recover_dataset.py [--n 8] [--size 48] [--seed 0] [--out DIR]
+    python examples/recover_dataset.py [--n 8] [--size 48] [--seed 0] [--out DIR [--force]]
 
 The dataset (default: in a temporary directory) has two spheres over a floor, a point and
 a directional light, shot and read noise and 16-bit PNG observations. For each sample the
 true scene, with sphere 0's material reset to a neutral guess (kd = 0.5, ks = 0.3,
 alpha = 20), is fitted to the observed image with ``fitting.fit``, weighted by the
-sample's recorded sensor model (``Dataset.sensor(i).weights``: shot noise makes highlights
+sample's recorded sensor model (``Dataset.sensor(i).fit_inputs``: the observed image over
+its exposure and its ``1 / sigma`` weights; shot noise makes highlights
 noisier than shadows, so one pooled residual variance would understate the errors of ks
 and alpha by up to 2-3x); the script prints the truth, the fit and its standard error, and
 a summary of the errors over the dataset, with the median of |error| / standard error
@@ -16,6 +17,7 @@ a summary of the errors over the dataset, with the median of |error| / standard 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -67,15 +69,16 @@ def fmt(v) -> str:
     return "[" + " ".join(f"{x:6.3f}" for x in v) + "]" if v.size > 1 else f"{v[0]:7.3f}"
 
 
-def recover(out: Path, n: int, size: int, seed: int) -> list[dict]:
+def recover(out: Path, n: int, size: int, seed: int, force: bool = False) -> list[dict]:
     t0 = time.perf_counter()
-    result = ds.generate_dataset(out, make_config(size), n=n, seed=seed, force=True)
+    result = ds.generate_dataset(out, make_config(size), n=n, seed=seed, force=force)
     print(result.summary())
     data = ds.Dataset(out)
     rows = []
     for i, (observed, _clean, scene) in enumerate(data):
-        weights = data.sensor(i).weights(observed)
-        fit = fitting.fit(observed, neutral_guess(scene), free=FREE, weights=weights,
+        # the render's scale (observed / exposure) and its 1 / sigma weights
+        target, weights = data.sensor(i).fit_inputs(observed)
+        fit = fitting.fit(target, neutral_guess(scene), free=FREE, weights=weights,
                           scale_covariance=False)
         truth, value, stderr = truth_of(scene), fitted_values(fit), fit.stderr
         print(f"sample {i}: status {fit.status}, {fit.iterations} iterations")
@@ -105,13 +108,21 @@ def main(argv=None) -> int:
     parser.add_argument("--n", type=int, default=8, help="samples (default 8)")
     parser.add_argument("--size", type=int, default=48, help="image width = height (default 48)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--out", type=Path, default=None, help="keep the dataset in DIR")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="keep the dataset in DIR (a dataset of other settings there is "
+                             "replaced only with --force)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace a diffphong dataset of other settings in --out")
     args = parser.parse_args(argv)
-    if args.out is not None:
-        recover(args.out, args.n, args.size, args.seed)
-    else:
+    if args.out is None:
         with tempfile.TemporaryDirectory(prefix="diffphong-synth-") as tmp:
             recover(Path(tmp) / "dataset", args.n, args.size, args.seed)
+        return 0
+    try:
+        recover(args.out, args.n, args.size, args.seed, force=args.force)
+    except ds.DatasetExistsError as exc:
+        print(f"recover_dataset.py: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -28,7 +28,7 @@ from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
-from diffphong._scene import require_scene
+from diffphong._scene import require_scene, structure_difference
 
 from ._bounds import (
     NUDGE,
@@ -1010,17 +1010,21 @@ def _result_message(code: int) -> tuple[str, str]:
 def _load_mask(mask, shape) -> np.ndarray:
     if mask is None:
         return np.ones(shape[:2], bool)
-    if isinstance(mask, str):
+    path = isinstance(mask, str | os.PathLike)  # (a Path had been a TypeError from `>`)
+    if path:
         from diffphong._image_io import load_image
 
         m = load_image(mask).mean(axis=-1) > 0.5
     else:
         m = np.asarray(mask)
+        if m.dtype != bool and not np.issubdtype(m.dtype, np.number):
+            raise FitError(f"mask = {mask!r:.60}: must be a bool (H, W) array, an array of "
+                           f"numbers (> 0.5 counts) or an image path")
         if m.ndim == 3:
             m = m.mean(axis=-1)
         m = m > 0.5 if m.dtype != bool else m
     if m.shape != tuple(shape[:2]):
-        where = f"mask {mask}: " if isinstance(mask, str) else "mask "
+        where = f"mask {os.fspath(mask)}: " if path else "mask "
         raise FitError(f"{where}shape {m.shape} does not match the target image {shape[:2]}")
     return m
 
@@ -1528,6 +1532,12 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     setups = [_setup(t, s, free, boxes=boxes, weights=w, **prep)
               for t, s, w in zip(targets_b, scenes_b, item_weights)]
     s0 = setups[0]
+    for k, item in enumerate(scenes_b[1:], 1):  # (had been a pytree error from stacking)
+        for sa, sb in zip(scenes_b[0], item):
+            if (diff := structure_difference(sa, sb)) is not None:
+                raise FitError(f"every item of a batch must have one scene structure: item "
+                               f"{k}'s scene differs from item 0's in {diff} (fit them in "
+                               f"separate batches)")
     for st in setups[1:]:
         if st.residual != s0.residual:
             raise FitError("every item of a batch must have the same scene structure and "
@@ -1619,12 +1629,20 @@ def fit_multi(targets: Sequence, scenes: Sequence[Scene], free, **options) -> Fi
     """One fit over several images, each with its own scene; a free parameter name that
     appears in several scenes is one shared parameter. ``weights`` may be one array for
     every image or a list of arrays, one per image."""
+    # (one image and one scene had been "TypeError: 'Scene' object is not iterable")
+    if isinstance(scenes, Scene) or not isinstance(scenes, Sequence):
+        raise FitError(f"scenes must be a list of diffphong.Scene, one per target, not "
+                       f"{type(scenes).__name__} (fitting.fit fits one image)")
+    if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:
+        raise FitError(f"targets of shape {np.shape(targets)}: fit_multi needs a list of "
+                       f"(H, W, 3) images, one per scene (one image: fit)")
     return _run([list(targets)], [list(scenes)], free, **options)[0]
 
 
 def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[FitResult]:
     """Independent fits of a batch of targets ``(B, H, W, 3)`` in one compiled solve
-    (vmapped on accelerators, lax.mapped on CPU; option ``batch``).
+    (vmapped on accelerators; on CPU lax.mapped, except BFGS and Adam over several items,
+    which are vmapped; option ``batch``).
 
     ``scene`` is the initial scene of every item, or one scene per item (same structure);
     ``weights`` likewise one array for every item or a list of arrays, one per item (for

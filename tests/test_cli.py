@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -245,6 +246,25 @@ def test_fit_errors(tmp_path, scene_file, capsys):
                 in capsys.readouterr().err)
 
 
+def test_pgf_plots_only_where_latex_is_installed(tmp_path, scene_file, capsys, monkeypatch):
+    """matplotlib lists .pgf, which needs LaTeX: without it a --plot fit.pgf had passed
+    the output checks and failed with a traceback after the fit had written -o."""
+    import shutil
+
+    from diffphong import cli
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    assert ".pgf" not in cli._plot_extensions() and ".png" in cli._plot_extensions()
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+                 "-o", str(tmp_path / "fit.toml"), "--plot", str(tmp_path / "p.pgf")]) == 2
+    assert "unsupported extension '.pgf'" in capsys.readouterr().err
+    assert not (tmp_path / "fit.toml").exists()
+    monkeypatch.setattr(shutil, "which", lambda name: f"/usr/bin/{name}")
+    assert ".pgf" in cli._plot_extensions()
+
+
 def test_fit_checks_its_inputs_and_outputs_before_any_work(tmp_path, scene_file, capsys):
     target = tmp_path / "t.exr"
     dp.save_image(target, np.zeros((20, 24, 3), np.float32))
@@ -351,6 +371,18 @@ def test_demo_runs_in_float32_subprocess(tmp_path):
     assert again.returncode == 2 and "--force" in again.stderr
 
 
+def test_demo_does_not_count_unknown_parameters_as_recovered(tmp_path, capsys):
+    """One pixel cannot determine 13 parameters: their standard errors are infinite, and the
+    summary had said "13/13 parameters within 2 std. errors"."""
+    assert main(["demo", "--size", "1", "--out", str(tmp_path / "d")]) == 0
+    out = capsys.readouterr().out
+    found = re.search(r"\((\d+)/13 parameters within 2 std. errors; (\d+) not identifiable "
+                      r"from this image \(infinite std. error\)\)", out)
+    assert found, out
+    within, unknown = int(found[1]), int(found[2])
+    assert unknown >= 1 and within + unknown <= 13
+
+
 def test_fit_warns_when_the_target_was_rendered_with_other_switches(tmp_path, scene_file,
                                                                      capsys):
     target = tmp_path / "t.exr"
@@ -374,6 +406,34 @@ def test_fit_warns_when_the_target_was_rendered_with_other_switches(tmp_path, sc
     plain = tmp_path / "plain.exr"
     dp.save_image(plain, dp.load_image(target))
     assert _settings_mismatch(plain, dp.load_scene(scene_file), scene_file) is None
+
+
+def test_output_names_too_long_or_under_a_file(tmp_path, scene_file, capsys):
+    """A name that fits the file system but not with its temporary file's 18 more bytes
+    had failed after the whole fit, naming the temporary file; a parent that is a file had
+    been "directory ... does not exist"."""
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    long_toml = tmp_path / ("a" * 246 + ".toml")  # 251 bytes: 251 + 18 > 255
+    long_png = tmp_path / ("b" * 246 + ".png")
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    cases = [
+        (["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+          "-o", str(long_toml)],
+         f"{long_toml}: file name too long (251 bytes; at most 237 here, since a temporary "
+         f"file named after it is written first)"),
+        (["render", str(scene_file), "-o", str(long_png)], f"{long_png}: file name too long"),
+        (["render", str(scene_file), "-o", str(afile / "x.png")],
+         f"{afile / 'x.png'}: {afile} is a file, not a directory"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert not long_toml.exists() and not long_png.exists() and afile.read_text() == "mine"
+    short = tmp_path / ("c" * 233 + ".png")  # 237 bytes: written
+    assert main(["render", str(scene_file), "-o", str(short)]) == 0 and short.exists()
 
 
 def test_output_directories_that_are_files_and_render_overflow(tmp_path, capsys):

@@ -974,7 +974,15 @@ def test_initial_value_outside_its_bounds(scene_a, target_a):
         fitting.fit(target_a, s, ["spheres.0.radius"])
 
 
-def test_other_bad_options(scene_a, target_a):
+def test_other_bad_options(scene_a, target_a, tmp_path):
+    # a pathlib.Path mask is a path (audit: a TypeError from `>`), read like a str
+    small = tmp_path / "small.png"
+    dp.save_image(small, np.ones((4, 4, 3), np.float32))
+    with pytest.raises(FitError, match=re.escape(f"mask {small}: shape (4, 4) does not match")):
+        fitting.fit(target_a, scene_a, KD, mask=small)
+    with pytest.raises(FitError, match=re.escape("mask = array(['a', 'b'], dtype=object): must "
+                                                 "be a bool (H, W) array")):
+        fitting.fit(target_a, scene_a, KD, mask=np.array(["a", "b"], dtype=object))
     with pytest.raises(FitError, match="solver = 'newton'"):
         fitting.fit(target_a, scene_a, KD, solver="newton")
     with pytest.raises(FitError, match=r"box given for parameters that are not free"):
@@ -1036,11 +1044,27 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         fitting.fit_batch([], scene_a, KD)
     with pytest.raises(FitError, match=re.escape("fit_batch needs a batch (B, H, W, 3)")):
         fitting.fit_batch(target_a, scene_a, KD)
+    # items of different render switches or sizes (audit: a pytree error from stacking)
+    blinn = scene_a.replace_options(model="blinn-phong")
+    with pytest.raises(FitError, match=re.escape(
+            "item 1's scene differs from item 0's in options.model = 'phong' against "
+            "'blinn-phong'")):
+        fitting.fit_batch(np.stack([target_a] * 2), [scene_a, blinn], KD)
+    twice = scene_a.replace_options(samples=2)
+    with pytest.raises(FitError, match=re.escape("in options.samples = 1 against 2")):
+        fitting.fit_batch(np.stack([target_a] * 2), [scene_a, twice], KD)
     # a path where an array or a scene belongs (audit: a numpy TypeError, AttributeError)
     with pytest.raises(FitError, match=re.escape(
             "the initial scene must be a diffphong.Scene, not str 'base.toml' "
             "(diffphong.load_scene reads a scene file)")):
         fitting.fit(target_a, "base.toml", KD)
+    with pytest.raises(FitError, match=re.escape(
+            "scenes must be a list of diffphong.Scene, one per target, not Scene (fitting.fit "
+            "fits one image)")):
+        fitting.fit_multi(target_a, scene_a, KD)
+    with pytest.raises(FitError, match=re.escape("targets of shape (32, 32, 3): fit_multi "
+                                                 "needs a list of (H, W, 3) images")):
+        fitting.fit_multi(target_a, [scene_a], KD)
     with pytest.raises(FitError, match=re.escape("scenes[1] must be a diffphong.Scene, not "
                                                  "NoneType None")):
         fitting.fit_multi([target_a, target_a], [scene_a, None], KD)

@@ -168,6 +168,8 @@ def test_hdr_round_trip_rgbe_precision(tmp_path, rng):
         ("a.jpg", {"bits": 16}, "8 bits"),
         ("a.jpeg", {"bits": 16}, "8 bits"),
         ("a.png", {"bits": 12}, "bits"),
+        # (a string had been shown as bits=16: "must be 8 or 16")
+        ("a.png", {"bits": "16"}, "bits='16': must be 8 or 16 for .png"),
     ],
 )
 def test_invalid_options(tmp_path, ldr_image, name, kwargs, match):
@@ -438,6 +440,22 @@ def test_load_unreadable_file(tmp_path, name):
     assert str(path) in str(info.value)
     with pytest.raises(ImageIOError):
         load_metadata(path)
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png", ".exr", ".tif"])
+def test_load_truncated_file_is_an_error(tmp_path, rng, ext):
+    """A file cut in half: a JPEG had loaded with its missing part grey (OIIO reports the
+    error but returns pixels), and a fit to it "succeeded"."""
+    full = tmp_path / f"full{ext}"
+    save_image(full, rng.random((64, 64, 3)).astype(np.float32))
+    data = full.read_bytes()
+    cut = tmp_path / f"cut{ext}"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ImageIOError) as info:
+        load_image(cut)
+    assert str(info.value).startswith(f"{cut}: ")
+    assert "\n" not in str(info.value)
+    load_image(full)
 
 
 def test_load_directory_rejected(tmp_path):

@@ -147,6 +147,18 @@ def test_scene_constructors_reject_bad_structure():
         (lambda: dp.Scene(good.camera, good.materials, good.spheres, dp.Planes([[0, 0, 1, 0]],
                           [2]), good.lights, good.options),
          r"planes.material\[0\] = 2: no such material \(the scene has 2: 'sphere', 'plane'\)"),
+        # (audit: bool("false") was True, tuple("red") three materials, and a wrong shape
+        # JAX's broadcasting error naming no field)
+        (lambda: dp.RenderOptions(clamp="false"), r"render.clamp = 'false': must be True or "
+         r"False"),
+        (lambda: good.replace_options(shadows="no"), r"render.shadows = 'no': must be True"),
+        (lambda: dp.RenderOptions(ambient_attenuation=1), r"render.ambient_attenuation = 1: "),
+        (lambda: dp.Materials(0.1, 0.5, 0.5, 10.0, 0.0, "red"),
+         r"materials.names = 'red': must be a sequence of names, not one string"),
+        (lambda: dp.Camera([0, 1], [0, 0, 0], [0, 1, 0], 60.0, W, H),
+         r"camera.eye = \[0, 1\]: must be numbers of shape \(3,\) \(or broadcasting to it\)"),
+        (lambda: dp.Lights(("point",), position=[[0, 1, 0]], diffuse="white"),
+         r"lights.diffuse = 'white': must be numbers of shape \(1, 3\)"),
     ]
     for make, message in cases:
         with pytest.raises(ValueError, match=message):
@@ -155,6 +167,7 @@ def test_scene_constructors_reject_bad_structure():
     cam = dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, np.int64(W), float(H))
     assert (cam.width, cam.height) == (W, H)
     assert dp.Spheres([[0, 0, 0]], [1.0], [np.int32(1)]).material == (1,)
+    assert dp.RenderOptions(shadows=np.bool_(True)).shadows is True
 
 
 def image(scene):

@@ -318,6 +318,18 @@ def test_sample_depends_only_on_seed_and_index():
         ds.sample_scenes(TINY, seed=-1, n=1)
 
 
+def test_tiny_and_huge_light_directions_are_directions():
+    """A direction of length 1e-300 (whose square underflows) had given NaN directions and
+    a traceback from the noise; scaled by its largest component, it is the x axis."""
+    half = float(np.float32(np.sqrt(0.5)))
+    for direction, unit in [((1e-300, 0.0, 0.0), [1.0, 0.0, 0.0]),
+                            ((-1e-300, 1e-300, 0.0), [-half, half, 0.0])]:
+        cfg = TINY.replace(lights=(ds.LightPrior(kind="directional", intensity=(1.0, 1.0),
+                                                 direction=direction, cone=0.0),))
+        (scene,) = ds.sample_scenes(cfg, seed=0, n=1)
+        np.testing.assert_allclose(np.asarray(scene.lights.direction[0]), unit, rtol=1e-7)
+
+
 def test_impossible_layout_is_a_config_error():
     # two spheres of radius 1 fit by volume (box 2.52 x 2.02 x 2.52 against balls of
     # radius 1.01: 12.83 / 4.32 = 2.97), but their centres, 2.02 apart, not in a square of
@@ -341,6 +353,35 @@ def test_impossible_layout_is_a_config_error():
 # --------------------------------------------------------------------------------------
 
 N_PIX = 200 * 200 * 3
+
+
+def test_hdr_values_the_sensor_cannot_hold_are_an_error(tmp_path):
+    """With ``clamp = false`` a render may exceed 1 by any factor: 2e16 at 1e6 photons is
+    2e22 photons (numpy's Poisson draw had failed with "lam value too large"), and 1e30
+    at exposure 1e10 is 1e40, beyond float32 (had been inf in the observed image)."""
+    img = np.full((2, 2, 3), 0.5)
+    img[0, 0, 0] = 2e16
+    with pytest.raises(ValueError, match=re.escape(
+            "the exposed image holds values up to 2e+16, 2e+22 photons at photons = "
+            "1000000: beyond 1e+15")):
+        ds.apply_noise(img, ds.SensorModel(photons=1e6), np.random.default_rng(0))
+    img[0, 0, 0] = 1e30
+    with pytest.raises(ValueError, match=re.escape(
+            "the observed image holds values up to 1e+40, beyond float32")):
+        ds.apply_noise(img, ds.SensorModel(exposure=1e10, photons=0, clip=False, bits=0),
+                       np.random.default_rng(0))
+    img[0, 0, 0] = 1e3  # an HDR value within both limits
+    observed, _ = ds.apply_noise(img, ds.SensorModel(photons=1e6, clip=False, bits=0),
+                                 np.random.default_rng(0))
+    assert abs(observed[0, 0, 0] - 1e3) < 1.0  # 1e9 photons: relative noise 3e-5
+    # in a dataset, the error names the sample and the keys
+    cfg = TINY.replace(image=ds.ImageConfig(width=8, height=6, clamp=False),
+                       lights=(ds.LightPrior(kind="point", intensity=(1e18, 1e18)),),
+                       noise=ds.SensorModel(photons=1e6))
+    with pytest.raises(ds.DatasetError, match=r"sample 0: the exposed image holds values up "
+                                              r"to .*\(\[noise\] exposure = 1, photons = "
+                                              r"1000000, \[image\] clamp = false\)"):
+        generate(tmp_path / "hdr", n=1, config=cfg)
 
 
 def test_gaussian_read_noise_statistics():
@@ -414,6 +455,11 @@ def test_sensor_weights_need_noise_and_come_from_the_record(tmp_path):
     # observed as 0 is weighted as one photon's worth, 1 / 100.
     w = ds.SensorModel(photons=100.0, read_sigma=0.0, bits=0).weights([np.nan, 0.25, 0.0])
     np.testing.assert_allclose(w, [0.0, 1 / math.sqrt(0.25 / 100), 100.0])
+    # 1e-300 photons: a value observed as 0 has variance (1 / 1e-300) / 1e-300 = 1e600,
+    # beyond float64 (every weight had been 0, and a fit said "every pixel is masked out")
+    with pytest.raises(ValueError, match=re.escape("photons = 1e-300: the shot-noise variance "
+                                                   "of these values")):
+        ds.SensorModel(photons=1e-300, read_sigma=0.0, bits=0).weights([0.0, 0.5])
     generate(tmp_path / "d", n=1)
     data = ds.Dataset(tmp_path / "d")
     assert data.sensor(0) == TINY.noise
@@ -653,12 +699,46 @@ def test_loader_names_malformed_manifests_and_bad_indices(tmp_path):
                             (lambda m: m["samples"][0].pop("clean"),
                              "malformed manifest: sample 0 has no clean"),
                             (lambda m: m["files"].update({"../x.toml": "0" * 64}),
-                             "'../x.toml' is not a file name in the dataset directory")):
+                             "'../x.toml' is not a file name in the dataset directory"),
+                            # (audit: a version this code does not know had been read)
+                            (lambda m: m.update(format_version=99),
+                             "manifest.json: format_version = 99: this diffphong reads "
+                             "version 1 datasets")):
         edited(change)
         with pytest.raises(ds.DatasetError, match=re.escape(message)):
             ds.Dataset(out)
+    # nested too deeply for json (audit: a RecursionError traceback)
+    (out / "manifest.json").write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(ds.DatasetError, match=re.escape(
+            "manifest.json: unreadable manifest: JSON nested too deeply to read")):
+        ds.Dataset(out)
+    (out / "manifest.json").write_text(json.dumps(good))
+    noise = out / good["samples"][0]["noise"]
+    noise.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(ds.DatasetError, match=re.escape(
+            f"{noise}: unreadable noise record: JSON nested too deeply to read")):
+        ds.Dataset(out, verify=False).sensor(0)
     with pytest.raises(ds.DatasetError, match="config.toml: not a directory"):
         ds.Dataset(out / "config.toml")
+
+
+def test_shadowed_samples_do_not_depend_on_n(tmp_path):
+    """With shadows the renders' last float32 bits depend on the batch size (an audit: 486
+    of 2304 values of sample 0 differed between --n 1 and --n 4): every batch now holds
+    `chunk` scenes, and a resume with another chunk is refused."""
+    cfg = TINY.replace(image=ds.ImageConfig(width=24, height=16, shadows=True))
+    one = generate(tmp_path / "one", n=1, config=cfg)
+    four = generate(tmp_path / "four", n=4, config=cfg)
+    a = ds.Dataset(one.path).files(0)
+    b = ds.Dataset(four.path).files(0)
+    for role in ("clean", "observed", "scene", "noise"):
+        assert a[role].read_bytes() == b[role].read_bytes(), role
+    with pytest.raises(KeyboardInterrupt):
+        generate(tmp_path / "part", n=7, config=cfg, on_sample=_stop_after(1))
+    with pytest.raises(ds.DatasetExistsError, match="a partial dataset with a different chunk"):
+        ds.generate_dataset(tmp_path / "part", cfg, n=7, chunk=CHUNK + 1, progress=False)
+    np.testing.assert_array_equal(ds.generate_dataset(  # numpy integers are integers
+        tmp_path / "np", TINY, n=np.int64(1), chunk=np.int32(2), progress=False).n, 1)
 
 
 def _stop_after(k):
@@ -744,8 +824,12 @@ def test_refuses_to_overwrite_without_force(tmp_path):
     other = tmp_path / "o"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
-    with pytest.raises(ds.DatasetExistsError, match="not empty"):
+    with pytest.raises(ds.DatasetExistsError) as info:
         generate(other, n=3)
+    # (had said "to overwrite it": nothing is overwritten there)
+    assert str(info.value) == (f"{other}: directory is not empty and holds no diffphong "
+                               f"dataset; pass --force (force=True) to write the dataset "
+                               f"beside its files (they stay), or choose another directory")
     generate(other, n=3, force=True)
     assert (other / "notes.txt").read_text() == "keep me"
 
@@ -823,3 +907,22 @@ def test_cli_run(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"n = 4294967297: must be an integer in \[1, 2\*\*32\]"):
         ds.generate_dataset(tmp_path / "e", TINY, n=2**32 + 1, progress=False)
     assert not (tmp_path / "e").exists()
+
+
+def test_recover_dataset_example_keeps_a_dataset_it_did_not_write(tmp_path, capsys):
+    """``examples/recover_dataset.py --out DIR`` had replaced any dataset in DIR (it passed
+    force=True): now that needs --force, and the refusal is one line."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "recover_dataset", REPO / "examples" / "recover_dataset.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    mine = tmp_path / "mine"
+    generate(mine, n=2)
+    before = tree_hashes(mine)
+    assert example.main(["--n", "1", "--size", "16", "--out", str(mine)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"recover_dataset.py: error: {mine}: already holds a complete dataset; "
+                   f"pass --force (force=True) to overwrite it, or choose another directory"]
+    assert tree_hashes(mine) == before

@@ -1,8 +1,8 @@
-"""Many scenes of one structure rendered in one call: stacked pytrees and ``filter_vmap``."""
+"""Many scenes of one structure rendered in one call: stacked pytrees, rendered
+:data:`LANES` at a time (vmapped) in a loop."""
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import jax
@@ -12,14 +12,46 @@ from tqdm.auto import tqdm
 
 from diffphong._compile import jit
 from diffphong._render import _render
-from diffphong._scene import Scene
+from diffphong._scene import Scene, structure_difference
 
-#: ``render`` over a leading batch axis of every leaf of a stacked scene (jit-compiled;
-#: every leaf of a scene is an array). The hits are not stored (``diffphong._safe.
-#: materialise``): under ``vmap`` its conditional becomes a select, which costs a
-#: batch 1-5 % instead of saving a one-image render's ~10 %.
-render_stacked = jit(jax.vmap(functools.partial(_render, aux=False, stored=False)),
-                     arrays_only=True)
+#: Scenes rendered side by side (vmapped) in each step of a batch's loop, on a CPU and on
+#: accelerators. A fixed number: XLA fuses a vmapped render differently for each batch
+#: size, so that one vmap over a whole batch gave images whose last float32 bits
+#: depended on the batch size, and a dataset's bytes on ``--n`` and ``--chunk`` (at 24^2,
+#: 306 of 1152 values of one image, up to 6.3e-6, between batches of 8 and 64).
+LANES = {"cpu": 8}
+ACCELERATOR_LANES = 64
+
+
+def lanes() -> int:
+    """:data:`LANES` for the default backend (``ACCELERATOR_LANES`` off the CPU)."""
+    return LANES.get(jax.default_backend(), ACCELERATOR_LANES)
+
+
+def _one(scene):
+    # The hits are not stored (``diffphong._safe.materialise``): under ``vmap`` its
+    # conditional becomes a select, which costs a batch 1-5 % instead of saving ~10 %.
+    return _render(scene, aux=False, stored=False)
+
+
+#: One vmapped render of :func:`lanes` scenes (jit-compiled; every leaf of a scene is an
+#: array): the only program that renders batches, so that it is the same for every batch.
+_render_lanes = jit(jax.vmap(_one), arrays_only=True)
+
+
+def render_stacked(stacked: Scene) -> jax.Array:
+    """``render`` of every scene of a stacked scene: ``(n, H, W, 3)``. Each image's bits
+    depend neither on ``n`` nor on the scenes beside it: the scenes are rendered
+    :func:`lanes` at a time by one compiled program of fixed shapes (the last group padded
+    with copies of the last scene). A loop inside one program had not done this: a batch
+    of one group was fused differently from a batch of several."""
+    n = batch_size(stacked)
+    k = lanes()
+    host = jax.tree_util.tree_map(np.asarray, stacked)  # (slices of host arrays are views)
+    host = pad_batch(host, -(-n // k) * k)
+    parts = [_render_lanes(jax.tree_util.tree_map(lambda x, a=a: x[a:a + k], host))
+             for a in range(0, n, k)]  # dispatched asynchronously, one after another
+    return (parts[0] if len(parts) == 1 else jnp.concatenate(parts))[:n]
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> Scene:
@@ -42,10 +74,12 @@ def stack_host(scenes: Sequence[Scene]) -> Scene:
     sig0 = [_signature(x) for x in leaves0]
     for i, (leaves, td) in enumerate(flat[1:], start=1):
         if td != treedef or [_signature(x) for x in leaves] != sig0:
+            diff = (structure_difference(scenes[0], scenes[i])
+                    if isinstance(scenes[0], Scene) and isinstance(scenes[i], Scene) else None)
             raise ValueError(
-                f"stack_scenes: scene {i} has a different structure from scene 0 (image "
-                "size, render switches, light kinds, materials and object counts must match)"
-            )
+                f"stack_scenes: scene {i} has a different structure from scene 0 ("
+                + (f"{diff})" if diff else "image size, render switches, light kinds, "
+                   "materials and object counts must match)"))
     columns = zip(*(leaves for leaves, _ in flat))
     return jax.tree_util.tree_unflatten(treedef, [np.stack(c) for c in columns])
 
@@ -61,7 +95,7 @@ def index_scene(stacked: Scene, i: int) -> Scene:
     return jax.tree_util.tree_map(lambda x: x[i], stacked)
 
 
-def batch_size(stacked: Scene) -> int:
+def batch_size(stacked) -> int:
     """The length of the leading axis of a stacked scene."""
     return int(jax.tree_util.tree_leaves(stacked)[0].shape[0])
 

@@ -303,8 +303,9 @@ class SpheresConfig:
             raise _fail(w, "count", self.count,
                         f"no more than {most} spheres of radius >= {show(self.radius[0])} with "
                         f"min_gap {show(self.min_gap)} fit in x {show(list(self.x))}, z "
-                        f"{show(list(self.z))} (by volume); widen spheres.x / spheres.z, "
-                        f"shrink spheres.radius or lower spheres.count")
+                        f"{show(list(self.z))} (by volume, with lift {show(list(self.lift))}); "
+                        f"widen spheres.x / spheres.z / spheres.lift, shrink spheres.radius "
+                        f"or lower spheres.count")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -141,12 +141,9 @@ def sample_files(i: int, n: int, config: SynthConfig) -> dict[str, str]:
     }
 
 
-def _header(config: SynthConfig, seed: int, n: int, size: int) -> dict:
-    """The dataset's identity: a resumed run must match it. With shadows it includes the
-    batch size ``size`` (``chunk``): the shadow test's float32 arithmetic is fused differently for
-    other batch sizes (the last bits of some pixels: 248 of 1152 values, up to 3e-6, between
-    batches of 8 and 64), so a dataset's bytes depend on it."""
-    header = {
+def _header(config: SynthConfig, seed: int, n: int) -> dict:
+    """The dataset's identity: a resumed run must match it."""
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "generator": "diffphong",
@@ -156,9 +153,6 @@ def _header(config: SynthConfig, seed: int, n: int, size: int) -> dict:
         "seed": seed,
         "n": n,
     }
-    if config.image.shadows:
-        header["chunk"] = size
-    return header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,7 +274,7 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
     elif old == header and not force:
         resume = True
     elif not force:
-        keys = ("generator_version", "config", "seed", "n", "chunk")
+        keys = ("generator_version", "config", "seed", "n")
         diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
         raise DatasetExistsError(
             f"{out}: holds a partial dataset with a different {', '.join(diff)} (not "
@@ -332,10 +326,8 @@ def generate_dataset(
             (``manifest.json``, ``config.toml``, ``progress/``, ``NNN_scene.toml``...) is
             refused even with ``force``; other files stay beside the new dataset.
         chunk: Scenes rendered per batched call. Chunks start at multiples of
-            ``min(chunk, n)`` and are always rendered whole, also when resuming. With
-            shadows every call renders ``chunk`` scenes (padded), and the chunk is part of
-            the dataset (a resume needs the same): the shadow test's last float32 bits
-            depend on the batch size, so this keeps every sample independent of ``n``.
+            ``min(chunk, n)`` and are always rendered whole, also when resuming. The bytes
+            of a sample depend on neither (:func:`~data_synth.render_stacked`).
         progress: Show a tqdm progress bar.
         on_sample: Called with the index of each sample once its files and checksum record
             are on disk (for progress reporting, or to interrupt a run in tests).
@@ -357,9 +349,8 @@ def generate_dataset(
     n, chunk = int(n), int(chunk)
     seed = _check_seed(seed)
     out = Path(out)
-    # with shadows every batch has `chunk` scenes (padded), so that no sample depends on n
-    size = chunk if config.image.shadows else min(chunk, n)
-    header = _header(config, seed, n, size)
+    size = min(chunk, n)
+    header = _header(config, seed, n)
     start = time.perf_counter()
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())

@@ -223,13 +223,13 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         steps.append("exposure")
     if sensor.photons > 0:
         k = sensor.photons
-        top = float(np.max(x, initial=0.0))
-        if not top * k <= MOST_PHOTONS:  # (an HDR render: numpy's draw had failed, or NaN)
-            raise ValueError(f"the exposed image holds values up to {top:.3g}, {top * k:.3g} "
-                             f"photons at photons = {show(k)}: beyond {MOST_PHOTONS:g} the "
-                             f"shot noise is below float32's resolution; lower the exposure "
-                             f"or photons, or render clamped")
-        x = rng.poisson(k * np.maximum(x, 0.0)).astype(np.float64) / k
+        lam = k * np.maximum(x, 0.0)
+        # An HDR value of more than MOST_PHOTONS photons keeps its value: its shot noise is
+        # below float32's resolution (numpy's draw had failed beyond ~9e18, "lam value too
+        # large"); every other value is drawn as before
+        faint = lam <= MOST_PHOTONS
+        drawn = rng.poisson(np.where(faint, lam, 0.0)).astype(np.float64) / k
+        x = np.where(faint, drawn, x)
         steps.append("shot")
     if sensor.read_sigma > 0:
         x = x + rng.normal(0.0, sensor.read_sigma, size=x.shape)

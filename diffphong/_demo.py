@@ -108,7 +108,7 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
           f"{result.rms:.3f} (1 for a fit down to the noise)")
     # (an infinite standard error had counted as "within 2 std. errors")
     unknown = "" if known.all() else (f"; {int(np.sum(~known))} not identifiable from "
-                                      f"this image (infinite std. error)")
+                                      f"this image (std. error infinite or 0)")
     worst = f"max |fitted - true| / std. error = {np.max(z):.2f} " if z.size else ""
     print(f"{worst}({int(np.sum(z < 2))}/{se.size} parameters within 2 std. errors"
           f"{unknown})")

@@ -9,10 +9,12 @@ array of plane equations, so that one scene structure always traces to one progr
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -79,9 +81,13 @@ def _size(name: str, v) -> int:
 
 
 def _switch(name: str, v) -> bool:
-    """A render switch: True or False (``bool("false")`` had silently been True)."""
-    if not isinstance(v, bool | np.bool_):
-        raise ValueError(f"{name} = {v!r}: must be True or False")
+    """A render switch: True or False, or a 0-d bool array that is not traced
+    (``bool("false")`` had silently been True)."""
+    concrete_bool = (getattr(v, "dtype", None) == np.bool_ and np.ndim(v) == 0
+                     and not isinstance(v, jax.core.Tracer))
+    if not (isinstance(v, bool | np.bool_) or concrete_bool):
+        raise ValueError(f"{name} = {v!r}: must be True or False (a static switch: it "
+                         f"chooses the compiled program)")
     return bool(v)
 
 
@@ -336,29 +342,17 @@ class Scene(eqx.Module):
         )
 
 
-#: The static (structure) fields of a scene, as ``(path, getter)``: scenes that agree on
-#: these have one pytree structure and compile to one program.
-STRUCTURE_FIELDS = (
-    ("camera.width", lambda s: s.camera.width),
-    ("camera.height", lambda s: s.camera.height),
-    ("materials.names", lambda s: s.materials.names),
-    ("spheres.material", lambda s: s.spheres.material),
-    ("planes.material", lambda s: s.planes.material),
-    ("lights.kind", lambda s: s.lights.kind),
-    ("options.model", lambda s: s.options.model),
-    ("options.clamp", lambda s: s.options.clamp),
-    ("options.shadows", lambda s: s.options.shadows),
-    ("options.samples", lambda s: s.options.samples),
-    ("options.ambient_attenuation", lambda s: s.options.ambient_attenuation),
-)
-
-
 def structure_difference(a: Scene, b: Scene) -> str | None:
-    """The first static field in which two scenes differ (``"options.model = 'phong'
-    against 'blinn-phong'"``), or None if they have one structure."""
-    for path, get in STRUCTURE_FIELDS:
-        if get(a) != get(b):
-            return f"{path} = {get(a)!r} against {get(b)!r}"
+    """The first static field (``eqx.field(static=True)``: image size, material names and
+    assignments, light kinds, render switches) in which two scenes differ (``"options.model
+    = 'phong' against 'blinn-phong'"``), or None: scenes that agree on all of them have one
+    pytree structure and compile to one program."""
+    for part in dataclasses.fields(Scene):
+        pa, pb = getattr(a, part.name), getattr(b, part.name)
+        for f in dataclasses.fields(pa):
+            if f.metadata.get("static") and getattr(pa, f.name) != getattr(pb, f.name):
+                return (f"{part.name}.{f.name} = {getattr(pa, f.name)!r} against "
+                        f"{getattr(pb, f.name)!r}")
     return None
 
 

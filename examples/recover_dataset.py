@@ -109,10 +109,10 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, default=48, help="image width = height (default 48)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="keep the dataset in DIR (a dataset of other settings there is "
-                             "replaced only with --force)")
+                        help="keep the dataset in DIR (a dataset already there, complete or of "
+                             "other settings, is replaced only with --force)")
     parser.add_argument("--force", action="store_true",
-                        help="replace a diffphong dataset of other settings in --out")
+                        help="replace a diffphong dataset already in --out")
     args = parser.parse_args(argv)
     if args.out is None:
         with tempfile.TemporaryDirectory(prefix="diffphong-synth-") as tmp:

@@ -1630,7 +1630,7 @@ def fit_multi(targets: Sequence, scenes: Sequence[Scene], free, **options) -> Fi
     appears in several scenes is one shared parameter. ``weights`` may be one array for
     every image or a list of arrays, one per image."""
     # (one image and one scene had been "TypeError: 'Scene' object is not iterable")
-    if isinstance(scenes, Scene) or not isinstance(scenes, Sequence):
+    if isinstance(scenes, Scene | str | bytes) or not hasattr(scenes, "__iter__"):
         raise FitError(f"scenes must be a list of diffphong.Scene, one per target, not "
                        f"{type(scenes).__name__} (fitting.fit fits one image)")
     if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:

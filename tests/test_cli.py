@@ -377,7 +377,7 @@ def test_demo_does_not_count_unknown_parameters_as_recovered(tmp_path, capsys):
     assert main(["demo", "--size", "1", "--out", str(tmp_path / "d")]) == 0
     out = capsys.readouterr().out
     found = re.search(r"\((\d+)/13 parameters within 2 std. errors; (\d+) not identifiable "
-                      r"from this image \(infinite std. error\)\)", out)
+                      r"from this image \(std. error infinite or 0\)\)", out)
     assert found, out
     within, unknown = int(found[1]), int(found[2])
     assert unknown >= 1 and within + unknown <= 13

@@ -340,7 +340,8 @@ def test_impossible_layout_is_a_config_error():
     # three do not fit by volume: refused by the configuration, before any placement
     with pytest.raises(ds.ConfigError, match=r"spheres.count = 3: no more than 2 spheres of "
                                              r"radius >= 1 with min_gap 0.02 fit in x \[0, "
-                                             r"0.5\], z \[0, 0.5\] \(by volume\)"):
+                                             r"0.5\], z \[0, 0.5\] \(by volume, with lift "
+                                             r"\[0, 0\]\)"):
         ds.SpheresConfig(count=3, radius=1.0, x=[0, 0.5], z=[0, 0.5])
     # the default ranges: (3.6 + 0.62)(0.4 + 0.62)(2.5 + 0.62) / (4/3 pi 0.31^3) = 107.6
     ds.SpheresConfig(count=107)
@@ -355,16 +356,24 @@ def test_impossible_layout_is_a_config_error():
 N_PIX = 200 * 200 * 3
 
 
-def test_hdr_values_the_sensor_cannot_hold_are_an_error(tmp_path):
+def test_hdr_values_beyond_the_sensor(tmp_path):
     """With ``clamp = false`` a render may exceed 1 by any factor: 2e16 at 1e6 photons is
-    2e22 photons (numpy's Poisson draw had failed with "lam value too large"), and 1e30
-    at exposure 1e10 is 1e40, beyond float32 (had been inf in the observed image)."""
+    2e22 photons (numpy's Poisson draw had failed with "lam value too large"): beyond 1e15
+    photons the shot noise (3e-8 relative) is below float32's resolution, and the value is
+    kept. 1e30 at exposure 1e10 is 1e40, beyond float32 (had been inf in the observed
+    image): an error."""
     img = np.full((2, 2, 3), 0.5)
     img[0, 0, 0] = 2e16
-    with pytest.raises(ValueError, match=re.escape(
-            "the exposed image holds values up to 2e+16, 2e+22 photons at photons = "
-            "1000000: beyond 1e+15")):
-        ds.apply_noise(img, ds.SensorModel(photons=1e6), np.random.default_rng(0))
+    sensor = ds.SensorModel(photons=1e6, read_sigma=0.0, clip=False, bits=0)
+    observed, _ = ds.apply_noise(img, sensor, np.random.default_rng(0))
+    assert observed[0, 0, 0] == np.float32(2e16)
+    # the others are shot noise: Poisson(5e5) / 1e6, sigma sqrt(5e5) / 1e6 = 7.1e-4
+    assert np.all(np.abs(observed.ravel()[1:] - 0.5) < 5 * 7.1e-4)
+    # and an image without such values is drawn exactly as numpy draws it (datasets of
+    # earlier versions unchanged)
+    plain = np.random.default_rng(0).poisson(np.full((2, 2, 3), 5e5)) / 1e6
+    observed, _ = ds.apply_noise(np.full((2, 2, 3), 0.5), sensor, np.random.default_rng(0))
+    np.testing.assert_array_equal(observed, plain.astype(np.float32))
     img[0, 0, 0] = 1e30
     with pytest.raises(ValueError, match=re.escape(
             "the observed image holds values up to 1e+40, beyond float32")):
@@ -374,14 +383,14 @@ def test_hdr_values_the_sensor_cannot_hold_are_an_error(tmp_path):
     observed, _ = ds.apply_noise(img, ds.SensorModel(photons=1e6, clip=False, bits=0),
                                  np.random.default_rng(0))
     assert abs(observed[0, 0, 0] - 1e3) < 1.0  # 1e9 photons: relative noise 3e-5
-    # in a dataset, the error names the sample and the keys
+    # a dataset of such values (the audit's configuration): written
     cfg = TINY.replace(image=ds.ImageConfig(width=8, height=6, clamp=False),
                        lights=(ds.LightPrior(kind="point", intensity=(1e18, 1e18)),),
-                       noise=ds.SensorModel(photons=1e6))
-    with pytest.raises(ds.DatasetError, match=r"sample 0: the exposed image holds values up "
-                                              r"to .*\(\[noise\] exposure = 1, photons = "
-                                              r"1000000, \[image\] clamp = false\)"):
-        generate(tmp_path / "hdr", n=1, config=cfg)
+                       noise=ds.SensorModel(photons=1e6, read_sigma=0.0, clip=False, bits=0))
+    (sample,) = ds.Dataset(generate(tmp_path / "hdr", n=1, config=cfg).path)
+    bright = sample.clean * 1e6 > 1e15
+    assert bright.any()
+    np.testing.assert_array_equal(sample.observed[bright], sample.clean[bright])
 
 
 def test_gaussian_read_noise_statistics():
@@ -722,23 +731,36 @@ def test_loader_names_malformed_manifests_and_bad_indices(tmp_path):
         ds.Dataset(out / "config.toml")
 
 
-def test_shadowed_samples_do_not_depend_on_n(tmp_path):
-    """With shadows the renders' last float32 bits depend on the batch size (an audit: 486
-    of 2304 values of sample 0 differed between --n 1 and --n 4): every batch now holds
-    `chunk` scenes, and a resume with another chunk is refused."""
-    cfg = TINY.replace(image=ds.ImageConfig(width=24, height=16, shadows=True))
-    one = generate(tmp_path / "one", n=1, config=cfg)
-    four = generate(tmp_path / "four", n=4, config=cfg)
-    a = ds.Dataset(one.path).files(0)
-    b = ds.Dataset(four.path).files(0)
-    for role in ("clean", "observed", "scene", "noise"):
-        assert a[role].read_bytes() == b[role].read_bytes(), role
+@pytest.mark.parametrize("shadows", [False, True])
+def test_samples_do_not_depend_on_n_or_chunk(tmp_path, shadows):
+    """One vmap over a whole chunk was fused differently for each batch size, so a
+    sample's last float32 bits depended on --n and --chunk (audits: 486 of 2304 values of
+    sample 0 between --n 1 and --n 4 with shadows, 306 of 1152 between batches of 8 and
+    64 without). Sample 0 of n = 1, of n = 11 in chunks of 3 and 11, and of a run resumed
+    with another chunk: the same bytes."""
+    cfg = TINY.replace(image=ds.ImageConfig(width=24, height=16, shadows=shadows),
+                       noise=ds.SensorModel(photons=500.0, read_sigma=0.01, bits=0))
+    runs = {"one": dict(n=1), "chunk3": dict(n=11), "chunk11": dict(n=11, chunk=11)}
+    files = {}
+    for name, kw in runs.items():
+        out = ds.generate_dataset(tmp_path / name, cfg, progress=False,
+                                  **{"chunk": CHUNK, **kw}).path
+        files[name] = ds.Dataset(out).files(0)
+    for name in runs:
+        for role in ("clean", "observed", "scene", "noise"):
+            assert files[name][role].read_bytes() == files["one"][role].read_bytes(), (name,
+                                                                                     role)
     with pytest.raises(KeyboardInterrupt):
-        generate(tmp_path / "part", n=7, config=cfg, on_sample=_stop_after(1))
-    with pytest.raises(ds.DatasetExistsError, match="a partial dataset with a different chunk"):
-        ds.generate_dataset(tmp_path / "part", cfg, n=7, chunk=CHUNK + 1, progress=False)
-    np.testing.assert_array_equal(ds.generate_dataset(  # numpy integers are integers
-        tmp_path / "np", TINY, n=np.int64(1), chunk=np.int32(2), progress=False).n, 1)
+        generate(tmp_path / "part", n=11, config=cfg, on_sample=_stop_after(4))
+    resumed = ds.generate_dataset(tmp_path / "part", cfg, n=11, chunk=5, progress=False)
+    assert resumed.skipped >= 1
+    assert tree_hashes(resumed.path) == tree_hashes(tmp_path / "chunk3")
+
+
+def test_numpy_integers_are_integers(tmp_path):
+    # (np.int64(2) had been "n = 2: must be an integer >= 1")
+    assert ds.generate_dataset(tmp_path / "np", TINY, n=np.int64(1), chunk=np.int32(2),
+                               progress=False).n == 1
 
 
 def _stop_after(k):

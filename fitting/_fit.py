@@ -1269,6 +1269,21 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     return _Setup(residual, view, theta0, args, n_used, tuple(notes))
 
 
+def _censored_at_solution(setup: _Setup, scenes) -> int:
+    """How many target values at the clip a saturation-aware fit's ``scenes`` predict at
+    or above it: their residual ``min(pred - clip, 0)`` is 0 there whatever the values,
+    so they are no residuals (an audit: counted, they made chi^2 / dof 0.69 at 31 %
+    clipped, and the pooled standard errors 1.2x too small)."""
+    res = setup.residual
+    count = 0
+    for scene, w, sat in zip(scenes, setup.args[2], setup.args[3]):
+        pred = np.asarray(dp.render(scene.replace_options(clamp=False)), np.float64)
+        if res.space == "srgb":
+            pred = srgb_encode(np.clip(pred, 0.0, 1.0))
+        count += int(np.sum(np.asarray(sat) & (np.asarray(w) > 0) & (pred >= res.clip)))
+    return count
+
+
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
             solver, starts, absolute, rcond, stall=None) -> FitResult:
     """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
@@ -1290,7 +1305,10 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         g = np.zeros(theta.size)
         g[sl] = theta[sl]
         gauges.append(g)
-    unc = analyse_gram(gram, rss, comp, bases, setup.n_used, rcond=rcond,
+    n_used = setup.n_used
+    if setup.residual.saturation_aware:
+        n_used = max(n_used - _censored_at_solution(setup, fitted_scenes), 1)
+    unc = analyse_gram(gram, rss, comp, bases, n_used, rcond=rcond,
                        scale_by_residuals=not absolute,
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
                        check_chi2=name == "successful", gauges=gauges)
@@ -1350,13 +1368,13 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         success=name == "successful",
         iterations=int(steps[best]),
         loss=loss,
-        rms=float(np.sqrt(loss / max(setup.n_used, 1))),
+        rms=float(np.sqrt(loss / max(n_used, 1))),
         residual_variance=unc.residual_variance,
         time_s=t_solve,
         solver=solver,
         starts=spread,
         scenes=list(fitted_scenes),
-        n_residuals=setup.n_used,
+        n_residuals=n_used,
         dof=unc.dof,
         scale_free={s.name: scale_free_summary(theta[sl], unc.estimable[sl, sl],
                                                [r[sl] for r in unc.free_directions])

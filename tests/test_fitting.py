@@ -792,6 +792,30 @@ def test_saturation_aware_fit_recovers_a_clipped_highlight(saturation_setup):
     assert rel_err(res, truth, names) < RECOVERY_RTOL
 
 
+def test_saturation_aware_fit_does_not_count_censored_values(scene_a):
+    """A clipped value the fit predicts at or above the clip has residual 0 whatever the
+    values: it is no residual. Counted (an audit: 31 % of the values clipped), chi^2 / dof
+    came out 0.69 with the true sigma, with a warning that the standard errors were 1.21x
+    too large. By hand: with the true sigma chi^2 / dof is 1 +- sqrt(2 / dof) (~0.04 for
+    ~1200 residuals), and the residuals counted are the values not censored, down to those
+    whose prediction lies below the clip."""
+    sigma = 0.02
+    bright = light0(light0(scene_a, "diffuse", [300.0] * 3), "specular", [300.0] * 3)
+    bright = bright.replace_options(clamp=False)
+    clean = render(bright)
+    rng = np.random.default_rng(0)
+    target = np.minimum(np.asarray(clean) + sigma * rng.normal(size=clean.shape), 1.0)
+    censored = target >= 1.0 - 1e-6
+    assert 0.25 < censored.mean() < 0.5  # (counted, chi^2 / dof would be <= 0.75)
+    res = fitting.fit(target, bright, ["materials.red.kd"], sigma=sigma, saturation_aware=True)
+    assert res.success, res.status
+    assert abs(res.residual_variance - 1.0) < 5 * np.sqrt(2 / res.dof)
+    assert not any("chi^2" in w for w in res.warnings), res.warnings
+    # the censored values the fitted render predicts at or above 1 are not counted
+    fitted = np.asarray(render(res.scenes[0].replace_options(clamp=False)))
+    assert res.n_residuals == target.size - int(np.sum(censored & (fitted >= 1.0)))
+
+
 # ----------------------------------------------------------------------------- multi-start
 
 

@@ -46,6 +46,10 @@ def render_stacked(stacked: Scene) -> jax.Array:
     with copies of the last scene). A loop inside one program had not done this: a batch
     of one group was fused differently from a batch of several."""
     n = batch_size(stacked)
+    if n == 0:
+        raise ValueError("render_stacked: no scenes given (a leading axis of length 0)")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(stacked)):
+        return jax.vmap(_one)(stacked)  # inside jit / vmap / grad: one vmap, traced
     k = lanes()
     host = jax.tree_util.tree_map(np.asarray, stacked)  # (slices of host arrays are views)
     host = pad_batch(host, -(-n // k) * k)
@@ -100,14 +104,14 @@ def batch_size(stacked) -> int:
     return int(jax.tree_util.tree_leaves(stacked)[0].shape[0])
 
 
-#: :func:`auto_chunk` aims at this many rays per batched call: larger batches spill the
-#: renderer's per-ray intermediates out of the CPU caches (at 128^2, chunks of 16 scenes
-#: rendered ~1.8x faster per image than chunks of 64).
+#: :func:`auto_chunk` aims at this many rays per chunk stacked on the host (each rendered
+#: :func:`lanes` scenes per call; before 2026-12-21 a chunk was one vmapped call, and at
+#: 128^2 chunks of 16 scenes rendered ~1.8x faster per image than chunks of 64).
 RAYS_PER_CALL = 2**18
 
 
 def auto_chunk(scene: Scene) -> int:
-    """Scenes per batched call for scenes like ``scene``: ``RAYS_PER_CALL`` rays, 1-64."""
+    """Scenes per chunk for scenes like ``scene``: ``RAYS_PER_CALL`` rays, 1-64."""
     cam, s = scene.camera, scene.options.samples
     return int(np.clip(RAYS_PER_CALL // (cam.width * cam.height * s * s), 1, 64))
 
@@ -120,10 +124,10 @@ def render_batch(
 ) -> np.ndarray:
     """Render many scenes of one structure; returns ``(n, H, W, 3)`` (NumPy).
 
-    ``scenes`` is a list of scenes or an already stacked scene. They are rendered with
-    ``render_stacked`` in chunks of ``chunk`` scenes (default :func:`auto_chunk`; the last
-    chunk is padded with copies of its last scene, so that one compiled program serves
-    every chunk), with a tqdm progress bar when ``progress`` is true. Stacking, slicing and
+    ``scenes`` is a list of scenes or an already stacked scene. They are stacked on the
+    host in chunks of ``chunk`` scenes (default :func:`auto_chunk`) and each chunk is
+    rendered by :func:`render_stacked` (:func:`lanes` scenes per call of one compiled
+    program), with a tqdm progress bar when ``progress`` is true. Stacking, slicing and
     padding happen on the host, so no chunk costs more than one compiled call, and the
     next chunk is stacked while the previous one renders.
     """
@@ -151,7 +155,7 @@ def render_batch(
         for start in range(0, n + size, size):
             if start < n:
                 stop = min(start + size, n)
-                nxt = (render_stacked(pad_batch(get(start, stop), size)), stop - start)
+                nxt = (render_stacked(get(start, stop)), stop - start)
             else:
                 nxt = None
             if pending is not None:

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "write into a non-empty directory that holds no dataset (its other files stay)",
     )
     parser.add_argument(
-        "--chunk", type=int, default=64, help="scenes rendered per batched call (default 64)"
+        "--chunk", type=int, default=64,
+        help="scenes sampled and rendered together, 8 per compiled call (default 64)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -49,7 +49,7 @@ from diffphong._files import write_atomic
 from diffphong._image_io import save_image
 from diffphong._scene_io import dumps_scene
 
-from ._batch import pad_batch, render_stacked, stack_host
+from ._batch import render_stacked, stack_host
 from ._config import SynthConfig
 from ._errors import DatasetError, DatasetExistsError, show
 from ._noise import apply_noise
@@ -325,7 +325,8 @@ def generate_dataset(
             directory that holds no diffphong dataset but files a dataset would write
             (``manifest.json``, ``config.toml``, ``progress/``, ``NNN_scene.toml``...) is
             refused even with ``force``; other files stay beside the new dataset.
-        chunk: Scenes rendered per batched call. Chunks start at multiples of
+        chunk: Scenes sampled, stacked and rendered together (``lanes()`` per compiled
+            call, :func:`~data_synth.render_stacked`). Chunks start at multiples of
             ``min(chunk, n)`` and are always rendered whole, also when resuming. The bytes
             of a sample depend on neither (:func:`~data_synth.render_stacked`).
         progress: Show a tqdm progress bar.
@@ -372,7 +373,7 @@ def generate_dataset(
                 continue
             keys = sample_keys(seed, range(c0, c1))  # per chunk: n may be large
             scenes = [sample_host_scene(config, keys[i - c0, 0]) for i in range(c0, c1)]
-            stacked = pad_batch(stack_host(scenes), size)
+            stacked = stack_host(scenes)
             images = np.asarray(render_stacked(stacked))
             for j, i in enumerate(range(c0, c1)):
                 if i in records:

@@ -210,6 +210,10 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         key: A JAX PRNG key (or its ``uint32`` data, or a ``np.random.Generator``) that
             seeds every random draw.
 
+    A value of more than ``MOST_PHOTONS`` (1e15) expected photons (an unclamped render's
+    highlight) keeps its value: its shot noise is below float32's resolution. An image
+    with NaN or inf, or whose observed values overflow float32, is a ``ValueError``.
+
     Returns:
         The observed image (float32, linear) and a JSON-able record of what was applied:
         the sensor parameters, ``steps`` (the steps applied, in order) and the fractions of
@@ -223,6 +227,8 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         steps.append("exposure")
     if sensor.photons > 0:
         k = sensor.photons
+        if not np.all(np.isfinite(x)):
+            raise ValueError("the exposed image holds NaN or infinite values")
         lam = k * np.maximum(x, 0.0)
         # An HDR value of more than MOST_PHOTONS photons keeps its value: its shot noise is
         # below float32's resolution (numpy's draw had failed beyond ~9e18, "lam value too

@@ -621,6 +621,12 @@ def test_render_batch_matches_single_renders():
     other = ds.sample_scenes(TINY.replace(spheres=ds.SpheresConfig(count=3)), seed=2, n=1)
     with pytest.raises(ValueError, match="scene 1 has a different structure"):
         ds.stack_scenes([scenes[0], other[0]])
+    # render_stacked traced (review: the host padding had made it a TracerArrayConversion)
+    np.testing.assert_allclose(jax.jit(ds.render_stacked)(stacked), batch, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="render_stacked: no scenes given"):
+        ds.render_stacked(jax.tree_util.tree_map(lambda x: x[:0], stacked))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        ds.apply_noise(np.full((2, 2, 3), np.nan), TINY.noise, np.random.default_rng(0))
 
 
 # --------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""Many scenes of one structure rendered in one call: stacked pytrees, rendered
-:data:`LANES` at a time (vmapped) in a loop."""
+"""Many scenes of one structure rendered together: stacked pytrees, rendered
+:func:`lanes` at a time (vmapped) by one compiled program, one call after another."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from diffphong._compile import jit
 from diffphong._render import _render
 from diffphong._scene import Scene, structure_difference
 
-#: Scenes rendered side by side (vmapped) in each step of a batch's loop, on a CPU and on
+#: Scenes rendered side by side (vmapped) in each call of a batch, on a CPU and on
 #: accelerators. A fixed number: XLA fuses a vmapped render differently for each batch
 #: size, so that one vmap over a whole batch gave images whose last float32 bits
 #: depended on the batch size, and a dataset's bytes on ``--n`` and ``--chunk`` (at 24^2,
@@ -128,8 +128,8 @@ def render_batch(
     host in chunks of ``chunk`` scenes (default :func:`auto_chunk`) and each chunk is
     rendered by :func:`render_stacked` (:func:`lanes` scenes per call of one compiled
     program), with a tqdm progress bar when ``progress`` is true. Stacking, slicing and
-    padding happen on the host, so no chunk costs more than one compiled call, and the
-    next chunk is stacked while the previous one renders.
+    padding happen on the host, and the next chunk is stacked while the previous one
+    renders.
     """
     if not isinstance(scenes, Scene):
         scenes = list(scenes)

@@ -23,6 +23,18 @@ from ._errors import ConfigError, DatasetError
 from ._noise import SensorModel
 
 
+def _read_json(path: Path, what: str):
+    """The JSON document in ``path``; a :class:`DatasetError` naming it and ``what`` it is
+    when it cannot be read (nested too deeply had escaped as a RecursionError)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: unreadable {what}: {exc}") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: unreadable {what}: JSON nested too deeply to read"
+                           ) from None
+
+
 class Sample(NamedTuple):
     """One sample: ``observed`` and ``clean`` linear float32 ``(H, W, 3)``, its ``scene``."""
 
@@ -65,13 +77,7 @@ class Dataset:
                     "interrupted); run the same `diffphong synth` command again to resume it"
                 )
             raise DatasetError(f"{self.path}: no {MANIFEST}; not a diffphong synthetic dataset")
-        try:
-            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{manifest_path}: unreadable manifest: {exc}") from None
-        except RecursionError:  # (had escaped as a traceback)
-            raise DatasetError(f"{manifest_path}: unreadable manifest: JSON nested too deeply "
-                               f"to read") from None
+        manifest = _read_json(manifest_path, "manifest")
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
             raise DatasetError(f"{manifest_path}: not a {FORMAT} manifest")
         if manifest.get("format_version") != FORMAT_VERSION:  # (any version had been read)
@@ -149,14 +155,7 @@ class Dataset:
 
     def noise(self, i: int) -> dict:
         """The noise record of sample ``i`` (sensor parameters, steps applied, PRNG keys)."""
-        path = self.files(i)["noise"]
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{path}: unreadable noise record: {exc}") from None
-        except RecursionError:
-            raise DatasetError(f"{path}: unreadable noise record: JSON nested too deeply to "
-                               f"read") from None
+        return _read_json(self.files(i)["noise"], "noise record")
 
     def sensor(self, i: int) -> SensorModel:
         """The :class:`SensorModel` that made sample ``i``'s observed image (for its

@@ -592,6 +592,14 @@ class Residual(eqx.Module):
     clip: float = eqx.field(static=True)
 
     @property
+    def censor_level(self) -> float:
+        """The clip in the comparison space: a censored value's prediction costs below
+        it. With ``space = "srgb"`` the encoded clip, as the prediction is encoded (it had
+        been the linear clip: encoded predictions of a target clipped at 0.8 were held
+        below 0.8 instead of 0.906)."""
+        return censor_level(self.clip, self.space)
+
+    @property
     def view(self) -> ParamView:
         return ParamView(list(self.specs))
 
@@ -628,7 +636,8 @@ class Residual(eqx.Module):
                     pred = srgb_encode_jax(jnp.clip(pred, 0.0, 1.0))
                 r = pred - y[..., c]
                 if self.saturation_aware:
-                    r = jnp.where(sat[..., c], jnp.minimum(pred - self.clip, 0.0), r)
+                    r = jnp.where(sat[..., c], jnp.minimum(pred - self.censor_level, 0.0),
+                                  r)
                 parts.append((w[..., c] * r).ravel())
         return tuple(parts)
 
@@ -1029,6 +1038,14 @@ def _load_mask(mask, shape) -> np.ndarray:
     return m
 
 
+def censor_level(clip: float, space: str) -> float:
+    """The saturation-aware fit's clip in the comparison ``space``: ``clip`` itself, or
+    its sRGB encoding (a float, so that the residual's program holds it as a constant)."""
+    if space == "srgb":
+        return float(srgb_encode(np.float64(clip)))
+    return float(clip)
+
+
 def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aware, clip,
              space, nan_policy, poisson_floor):
     """Validate one target and build its (comparison-space target, weights, saturated)."""
@@ -1091,6 +1108,10 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     everywhere = bool(m.all())
     if not everywhere:
         w = w * m[..., None]
+    if saturation_aware and space == "srgb" and clip > 1:
+        raise FitError(f"clip = {clip!r} with space = 'srgb': the sRGB comparison clips "
+                       f"values to [0, 1], so a clip above 1 cannot be seen there; use "
+                       f"space = 'linear' (--space linear) or a clip <= 1")
     sat = y >= clip - 1e-6 if saturation_aware else np.zeros(y.shape, bool)
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
@@ -1280,8 +1301,17 @@ def _censored_at_solution(setup: _Setup, scenes) -> int:
         pred = np.asarray(dp.render(scene.replace_options(clamp=False)), np.float64)
         if res.space == "srgb":
             pred = srgb_encode(np.clip(pred, 0.0, 1.0))
-        count += int(np.sum(np.asarray(sat) & (np.asarray(w) > 0) & (pred >= res.clip)))
+        count += int(np.sum(np.asarray(sat) & (np.asarray(w) > 0)
+                            & (pred >= res.censor_level)))
     return count
+
+
+def _residuals_counted(setup: _Setup, scenes) -> int:
+    """The number of residuals of ``setup`` at its fitted ``scenes``: those weighted, less
+    a saturation-aware fit's censored values predicted at or above the clip."""
+    if not setup.residual.saturation_aware:
+        return setup.n_used
+    return max(setup.n_used - _censored_at_solution(setup, scenes), 1)
 
 
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
@@ -1305,9 +1335,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         g = np.zeros(theta.size)
         g[sl] = theta[sl]
         gauges.append(g)
-    n_used = setup.n_used
-    if setup.residual.saturation_aware:
-        n_used = max(n_used - _censored_at_solution(setup, fitted_scenes), 1)
+    n_used = _residuals_counted(setup, fitted_scenes)
     unc = analyse_gram(gram, rss, comp, bases, n_used, rcond=rcond,
                        scale_by_residuals=not absolute,
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
@@ -1413,8 +1441,11 @@ def _assess(residual, setups, host, numbers, dtype, absolute: bool):
         best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
         # only a solve that claims convergence (not one capped by max_steps)
         converged = _result_message(int(codes[k][best]))[0] == "successful"
+        # (the variance estimate's count, as in _finish; only where it is used)
+        n = st.n_used if absolute or not converged else _residuals_counted(
+            st, residual.scenes(thetas[k][best], st.args[0]))
         stall = stalled(st.view, thetas[k][best], gram, grads[k],
-                        float(loss[best]) if rss is None else rss, st.n_used, absolute,
+                        float(loss[best]) if rss is None else rss, n, absolute,
                         2.0 * float(loss_floor(st.args))) if converged else None
         found.append((gram, rss, stall))
     return found, fetched

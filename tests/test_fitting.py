@@ -816,6 +816,47 @@ def test_saturation_aware_fit_does_not_count_censored_values(scene_a):
     assert res.n_residuals == target.size - int(np.sum(censored & (fitted >= 1.0)))
 
 
+def test_stall_test_counts_the_residuals_of_the_result(scene_a, monkeypatch):
+    """The stall test's variance estimate, RSS / (n - p), takes the residuals the result
+    counts: without the censored values predicted at or above the clip (it had taken
+    every weighted value, a variance too small by the censored fraction)."""
+    bright = light0(light0(scene_a, "diffuse", [300.0] * 3), "specular", [300.0] * 3)
+    bright = bright.replace_options(clamp=False)
+    target = np.minimum(render(bright), 1.0)
+    seen = []
+
+    def recording(view, theta, gram, grad, rss, n_used, absolute, floor=0.0):
+        seen.append(n_used)
+        return stalled(view, theta, gram, grad, rss, n_used, absolute, floor)
+
+    stalled = fitting._fit.stalled
+    monkeypatch.setattr(fitting._fit, "stalled", recording)
+    res = fitting.fit(target, perturbed(bright, KD), KD, saturation_aware=True)
+    assert res.success, res.status
+    assert res.n_residuals < target.size - 0.2 * target.size  # > 20 % censored
+    assert seen and seen[-1] == res.n_residuals
+
+
+def test_srgb_saturation_aware_fit_holds_censored_values_at_the_clip(scene_a):
+    """A censored value says only that the truth is at or above the clip, here 0.8 linear.
+    A sphere lit by its emission alone (0.915, all of it clipped) from a start of 0.315:
+    the fit must end with the sphere at or above 0.8, in the sRGB comparison as in the
+    linear one. (The encoded prediction had been compared with the linear clip, so the
+    sRGB fit stopped at 0.64, whose encoding is 0.8.)"""
+    truth = with_leaves(scene_a, **{"materials.kd": [[0.0] * 3, [0.3, 0.6, 0.3]],
+                                    "materials.ks": [[0.0] * 3, [0.1] * 3],
+                                    "materials.ke": [[0.9] * 3, [0.0] * 3]})
+    clean = render(truth.replace_options(clamp=False))
+    sphere = clean[..., 0] > 0.85  # ke + ka (0.1) x the ambient (0.05 + 0.1) = 0.915
+    assert sphere.sum() > 100 and np.allclose(clean[sphere], 0.915)
+    start = with_leaves(truth, **{"materials.ke": [[0.3] * 3, [0.0] * 3]})
+    for space in ("linear", "srgb"):
+        res = fitting.fit(np.minimum(clean, 0.8), start, ["materials.red.ke"],
+                          saturation_aware=True, clip=0.8, space=space)
+        fitted = render(res.scenes[0].replace_options(clamp=False))
+        assert fitted[sphere].min() >= 0.8 - 1e-4, (space, fitted[sphere].min())
+
+
 # ----------------------------------------------------------------------------- multi-start
 
 
@@ -1044,6 +1085,9 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(clip="x"), "clip = 'x': must be a finite number > 0"),
         (dict(clip=float("nan"), saturation_aware=True), "clip = nan: must be a finite"),
         (dict(clip=0.0, saturation_aware=True), "clip = 0.0: must be a finite number > 0"),
+        # the sRGB comparison clips to [0, 1]: censored values had been pulled up forever
+        (dict(clip=2.0, saturation_aware=True, space="srgb"),
+         "clip = 2.0 with space = 'srgb': the sRGB comparison clips values to [0, 1]"),
         (dict(boxes={"materials.red.kd": (0, 1, 2)}), "must be a pair (lo, hi) of numbers"),
         (dict(boxes={"materials.red.kd": (-5, 5)}), "(-5, 5): must lie within its bounds [0, 1]"),
         # (were a TypeError, numpy's ValueError, and accepted without a word)

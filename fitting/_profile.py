@@ -31,7 +31,16 @@ from scipy import stats
 from diffphong import Scene
 
 from ._bounds import component_bounds
-from ._fit import PREPARATION, _setup, absolute_weights, fit, fit_multi, free_specs, preparation
+from ._fit import (
+    PREPARATION,
+    _setup,
+    absolute_weights,
+    fit,
+    fit_multi,
+    free_specs,
+    loss_floor,
+    preparation,
+)
 from ._params import FitError, ParamView, available_params, resolve, split_component
 from ._result import FitResult, _jsonable
 
@@ -186,6 +195,16 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     if result.component_names != view.component_names():
         raise FitError(f"result is a fit of {', '.join(result.names)}, not of the free set "
                        f"{', '.join(view.names)}")
+    # (a fit with other options had been taken as it was: its loss in other units, so
+    # that with sigma left out an interval of alpha came out [1.58, 1000], not [30.9, 33.1])
+    st = _setup(targets, list(result.scenes), free, boxes=options.get("boxes"), **prep)
+    here = float(_rss(st.residual, list(result.scenes), st.args))
+    if not math.isclose(here, result.loss, rel_tol=1e-3,
+                        abs_tol=4.0 * float(loss_floor(st.args))):
+        raise FitError(f"result was fitted with other options than these: its loss is "
+                       f"{result.loss:.6g}, and {here:.6g} with these options at its "
+                       f"solution; pass profile the fit's options (sigma, weights, mask, "
+                       f"noise, space, saturation_aware, clip)")
     lo, hi = component_bounds(view)
     dof = result.dof
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))

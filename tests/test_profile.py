@@ -8,6 +8,8 @@ linear model's profile is the parabola ``(v - theta)^2 / se^2``.
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import numpy as np
 import pytest
@@ -245,6 +247,23 @@ def test_profile_options_are_checked(linear_problem):
     assert fitting._profile.check([start], FREE, "materials.red.kd[r], materials.red.ks[g]",
                                   level=np.float32(0.9), max_fits=np.int64(3)) == [
         "materials.red.kd[r]", "materials.red.ks[g]"]
+
+
+def test_a_result_fitted_with_other_options_is_refused(linear_problem):
+    """The fit was weighted by 1 / sigma; a profile without sigma had taken its loss as
+    if unweighted (an audit: alpha's interval [1.58, 1000] instead of [30.9, 33.1]). By
+    hand: the same residuals unweighted are sigma times the weighted ones, so the loss
+    the profile sees is sigma^2 times the fit's."""
+    y, start, result, _ = linear_problem
+    with pytest.raises(fitting.FitError, match="result was fitted with other options than "
+                                               "these") as e:
+        fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=result)
+    theirs, ours = (float(v) for v in re.findall(r"is (\S+), and (\S+) with", str(e.value))[0])
+    assert theirs == pytest.approx(result.loss, rel=1e-5)
+    assert ours == pytest.approx(SIGMA**2 * result.loss, rel=1e-4)
+    with pytest.raises(fitting.FitError, match="result was fitted with other options"):
+        fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=result, sigma=SIGMA,
+                        mask=np.arange(32 * 32).reshape(32, 32) % 2 == 0)
 
 
 def test_a_direction_free_as_a_whole_is_not_profiled_by_component():

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._safe import TINY, V3, cross, dot, safe_normalize, unit_direction
-from ._scene import Camera
+from ._scene import Camera, _size
 
 
 def camera_frame(camera: Camera):
@@ -19,7 +19,9 @@ def camera_frame(camera: Camera):
 
 
 def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
-    """The ``s x s`` grid of sub-pixel offsets ``((a + 0.5)/s, (b + 0.5)/s)``."""
+    """The ``s x s`` grid of sub-pixel offsets ``((a + 0.5)/s, (b + 0.5)/s)``;
+    ``samples``: an integer >= 1 (1.5 had given offsets past the pixel, 0 no rays)."""
+    samples = _size("samples", samples)
     g = (jnp.arange(samples, dtype=dtype) + 0.5) / samples
     sy, sx = jnp.meshgrid(g, g, indexing="ij")
     return jnp.stack([sx.ravel(), sy.ravel()], axis=-1)

@@ -9,8 +9,6 @@ functions take and return the usual ``(..., 3)`` layout.
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,7 +16,16 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
-from ._safe import V3, dot, materialise, safe_div, safe_inv_norm, safe_sqrt, where3
+from ._safe import (
+    V3,
+    dot,
+    materialise,
+    safe_div,
+    safe_inv_norm,
+    safe_sqrt,
+    unit_direction,
+    where3,
+)
 from ._scene import Planes, Spheres
 
 #: Hits closer than this (scene units) are ignored ("t > epsilon" of SPEC section 2).
@@ -27,29 +34,25 @@ T_EPSILON = 1e-4
 DISC_EPSILON = 1e-12
 
 
-def sphere_t(o: V3, d: V3, center, radius, unit: bool = False):
+def sphere_t(o: V3, d: V3, center, radius):
     """Distance to the nearest hit with ``t > T_EPSILON`` of one sphere, ``inf`` if none.
 
     Solves ``a t^2 + 2 b t + c = 0`` with the cancellation-free
     ``q = -(b + sign(b) sqrt(disc))``, ``t0 = q / a``, ``t1 = c / q``, and the discriminant
     written as ``a (r^2 - |oc - (b/a) d|^2)`` (Ray Tracing Gems, ch. 7), which keeps float32
-    renders within ~1e-6 of float64. ``unit``: the directions are unit vectors (``a =
-    1``, two divisions fewer: the renderer's primary rays).
+    renders within ~1e-6 of float64; ``d`` is a unit vector (or zero), so ``a = 1`` (every
+    caller normalises: the general form's two divisions had served only non-unit
+    directions given to :func:`intersect`, which now normalises them).
     """
     oc = o - V3.of(center)
     b = dot(d, oc)
     c = dot(oc, oc) - radius * radius
-    if unit:
-        perp = oc - d * b
-        disc = radius * radius - dot(perp, perp)
-    else:
-        a = dot(d, d)
-        perp = oc - d * safe_div(b, a)
-        disc = a * (radius * radius - dot(perp, perp))
+    perp = oc - d * b
+    disc = radius * radius - dot(perp, perp)
     ok = disc > DISC_EPSILON
     root = jnp.sqrt(jnp.where(ok, disc, 1.0))
     q = -(b + jnp.where(b >= 0, 1.0, -1.0) * root)
-    t0 = q if unit else safe_div(q, a)
+    t0 = q
     t1 = safe_div(c, q)
     lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
     t = jnp.where(lo > T_EPSILON, lo, jnp.where(hi > T_EPSILON, hi, jnp.inf))
@@ -67,10 +70,9 @@ def plane_t(o: V3, d: V3, equation):
     return jnp.where(ok & (t > T_EPSILON), t, jnp.inf)
 
 
-def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes,
-                     unit: bool = False) -> list:
+def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes) -> list:
     """Per-object distance arrays, spheres first, then planes, in file order."""
-    ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i], unit)
+    ts = [sphere_t(o, d, spheres.center[i], spheres.radius[i])
           for i in range(len(spheres))]
     ts += [plane_t(o, d, planes.equation[i]) for i in range(len(planes))]
     return ts
@@ -85,8 +87,10 @@ def _split(origin, direction):
 class Hit(eqx.Module):
     """The nearest hit of each ray: distance, object index, point and viewer-facing normal.
 
-    ``object_id`` counts spheres first, then planes (``-1`` where nothing was hit); ``t``,
-    ``point`` and ``normal`` hold 0 where ``hit`` is False. ``point`` and ``normal`` are
+    ``object_id`` counts spheres first, then planes (``-1`` where nothing was hit); ``t``
+    and ``normal`` hold 0 where ``hit`` is False, and ``point`` the ray's origin. From
+    :func:`intersect` and :func:`~diffphong.radiance` ``t`` is the distance along the
+    ray; inside the renderer it is in units of ``|d|``. ``point`` and ``normal`` are
     :class:`V3` inside the renderer and ``(..., 3)`` arrays from :func:`intersect`.
     """
 
@@ -97,8 +101,8 @@ class Hit(eqx.Module):
     normal: object
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
-def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False):
+@jax.custom_jvp
+def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes):
     """``(t, object index)`` of the nearest hit (``inf``, ``-1`` where none).
 
     Differentiated implicitly: the hit point ``p = o + t d`` stays on the surface it hit,
@@ -110,12 +114,12 @@ def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool 
     (value-and-grad with respect to the geometry 1.24-1.29x faster, the camera
     1.34-1.43x, every value 1.07-1.15x, 2026-12-18).
     """
-    return _nearest(o, d, spheres, planes, unit)
+    return _nearest(o, d, spheres, planes)
 
 
-def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False):
+def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes):
     shape = jnp.shape(d.x)
-    ts = object_distances(o, d, spheres, planes, unit)
+    ts = object_distances(o, d, spheres, planes)
     t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
     idx = jnp.full(shape, -1, jnp.int32)
     for i, t in enumerate(ts):
@@ -136,10 +140,10 @@ def _tangent_v3(v) -> V3 | None:
     return V3(*(0.0 if _zero(c) else c for c in v))
 
 
-def _nearest_distance_jvp(unit, primals, tangents):
+def _nearest_distance_jvp(primals, tangents):
     o, d, spheres, planes = primals
     do, dd, dsph, dpl = tangents  # a value not differentiated is a SymbolicZero
-    t, idx = _nearest(o, d, spheres, planes, unit)
+    t, idx = _nearest(o, d, spheres, planes)
     ts = jnp.where(idx >= 0, t, 0.0)
     p = o + d * ts
     # do + t dd: the change of the point at distance t along the moved ray (None: 0)
@@ -169,10 +173,9 @@ def _nearest_distance_jvp(unit, primals, tangents):
 nearest_distance.defjvp(_nearest_distance_jvp, symbolic_zeros=True)
 
 
-def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = False,
-                stored: bool = False, given=None) -> Hit:
-    """Nearest hit of rays from ``o`` along directions ``d`` (``t`` in units of ``|d|``);
-    ``unit``: the directions are known to be unit vectors (see :func:`sphere_t`);
+def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = False,
+                given=None) -> Hit:
+    """Nearest hit of rays from ``o`` along unit directions ``d`` (see :func:`sphere_t`);
     ``stored``: the distance and object index go through :func:`materialise`, so that the
     loops that shade the hits read them instead of each re-evaluating the selection
     (512^2 forward render ~1.15x faster, value-and-grad ~1.1x, 2026-12-18); ``given``:
@@ -180,7 +183,7 @@ def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, unit: bool = Fal
     if given is not None:
         t_best, idx = given
     else:
-        t_best, idx = nearest_distance(o, d, spheres, planes, unit)
+        t_best, idx = nearest_distance(o, d, spheres, planes)
         if stored:
             t_best, idx = materialise((t_best, idx))
     hit = idx >= 0
@@ -210,9 +213,24 @@ def _public(h: Hit) -> Hit:
 
 
 def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
-    """The nearest surface along each ray ``(..., 3)``, with its exact, viewer-facing normal."""
+    """The nearest surface along each ray ``(..., 3)``, with its exact, viewer-facing normal.
+
+    The directions need not be unit vectors: they are normalised, as in
+    :func:`~diffphong.radiance`, so that ``t`` is the distance along the ray (it had been
+    in units of ``|direction|``, and the hit epsilon with it)."""
     o, d = _split(origin, direction)
-    return _public(nearest_hit(o, d, spheres, planes.rescaled()))
+    d, planes = unit_direction(d), planes.rescaled()
+    return _public(nearest_hit(o, d, spheres, planes,
+                               given=live_distance(o, d, spheres, planes)))
+
+
+def live_distance(o: V3, d: V3, spheres: Spheres, planes: Planes):
+    """:func:`nearest_distance` of rays whose directions ``d`` are unit vectors or zero
+    (arbitrary rays, normalised): a zero direction hits nothing (from inside a sphere it
+    had hit at the radius, the unit-direction quadratic's root)."""
+    t, idx = nearest_distance(o, d, spheres, planes)
+    live = (d.x != 0) | (d.y != 0) | (d.z != 0)
+    return jnp.where(live, t, jnp.inf), jnp.where(live, idx, -1)
 
 
 def _sphere_blocks(o: V3, d: V3, t_max, center, radius):

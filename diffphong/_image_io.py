@@ -167,6 +167,8 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
                    half_name: str = "half=True") -> str | None:
     """What is wrong with writing ``ext`` with ``bits`` and ``half``, or ``None``; the
     options are named ``bits_name``/``half_name`` (the command line passes its flags)."""
+    if not isinstance(half, bool | np.bool_):  # ("no" had written half floats)
+        return f"half={half!r}: must be True or False"
     if ext in FLOAT_EXTENSIONS:
         if bits not in (None, 32):
             return (f"{bits_name}{bits!r} is not valid for {ext} (a float format); use "

@@ -11,7 +11,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import primary_rays
 from ._compile import jit
-from ._geometry import _public, _split, nearest_distance, nearest_hit
+from ._geometry import _public, _split, live_distance, nearest_distance, nearest_hit
 from ._safe import V3, materialise, unit_direction, where3
 from ._scene import Scene, require_scene
 from ._shading import shade_v3
@@ -42,13 +42,12 @@ def _material_index(scene: Scene, object_id):
     return idx
 
 
-def radiance_v3(scene: Scene, o: V3, d: V3, unit: bool = False, stored: bool = False,
-                given=None):
-    """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``
-    (``unit``: the directions are unit vectors, as primary rays are; ``given``: see
-    :func:`nearest_hit`; ``stored``: see :func:`nearest_hit` and :func:`shade_v3`)."""
+def radiance_v3(scene: Scene, o: V3, d: V3, stored: bool = False, given=None):
+    """Shaded (and, if enabled, clamped) radiance and the hits of rays ``o + t d``, ``d``
+    unit vectors (``given``: see :func:`nearest_hit`; ``stored``: see :func:`nearest_hit`
+    and :func:`shade_v3`)."""
     scene = _rescaled(scene)
-    hit = nearest_hit(o, d, scene.spheres, scene.planes, unit, stored, given)
+    hit = nearest_hit(o, d, scene.spheres, scene.planes, stored, given)
     if len(scene.materials.names) == 0:
         colour = V3(0.0, 0.0, 0.0)
     else:
@@ -72,7 +71,8 @@ def radiance(scene: Scene, origin, direction):
     the distance along the ray), as the shading's view vector ``v = -d`` must be one.
     """
     o, d = _split(origin, direction)
-    colour, h = radiance_v3(scene, o, unit_direction(d), unit=True)
+    d, sc = unit_direction(d), _rescaled(scene)
+    colour, h = radiance_v3(scene, o, d, given=live_distance(o, d, sc.spheres, sc.planes))
     shape = jnp.shape(direction)[:-1]
     return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 
@@ -102,8 +102,7 @@ def _planes(scene: Scene, row0=0, rows=None, stored: bool = True, given=None):
     ``given``: see :func:`radiance_v3`)."""
     s = scene.options.samples
     d = primary_rays(scene.camera, s, row0, rows)  # components (k, rows, W)
-    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, unit=True, stored=stored,
-                              given=given)
+    colour, hit = radiance_v3(scene, V3.of(scene.camera.eye), d, stored=stored, given=given)
     shape = jnp.shape(d.x)
     return colour.map(lambda c: jnp.mean(jnp.broadcast_to(c, shape), axis=0)), hit
 
@@ -188,7 +187,7 @@ def primary_hits(scene: Scene):
         return None
     d = primary_rays(scene.camera, scene.options.samples)
     return materialise(nearest_distance(V3.of(scene.camera.eye), d, scene.spheres,
-                                        scene.planes.rescaled(), unit=True))
+                                        scene.planes.rescaled()))
 
 
 def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:

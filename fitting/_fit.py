@@ -1494,7 +1494,7 @@ def _number(v) -> bool:
 
 
 def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noise,
-                   poisson_floor, nan_policy, free, clip) -> None:
+                   poisson_floor, nan_policy, free, clip, saturation_aware=False) -> None:
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
         raise FitError(f"{name} = {value!r}: must be {what}")
@@ -1525,6 +1525,8 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         bad("clip", clip, "a finite number > 0 (the value clipped targets saturate at)")
     if nan_policy not in ("error", "mask"):
         bad("nan_policy", nan_policy, "'error' or 'mask'")
+    if not isinstance(saturation_aware, bool | np.bool_):  # ("no" had been true)
+        bad("saturation_aware", saturation_aware, "True or False")
     names = [free] if isinstance(free, str) else free
     if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
         bad("free", free, "parameter names: a list of strings or a comma-separated string")
@@ -1573,7 +1575,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
                    learning_rate=learning_rate, sigma=sigma, noise=noise,
                    poisson_floor=poisson_floor, nan_policy=prep["nan_policy"], free=free,
-                   clip=prep["clip"])
+                   clip=prep["clip"], saturation_aware=prep["saturation_aware"])
+    prep["saturation_aware"] = bool(prep["saturation_aware"])
     b = len(targets_b)
     # fit_batch: one weight array per item; a single item passes a list on to its targets
     item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1
@@ -1664,12 +1667,17 @@ def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult
     ``free``: parameter names or prefixes (SPEC section 8), a list or a comma-separated
     string. Options: ``solver`` (lm | gn | dogleg | bfgs | adam), ``starts``, ``seed``,
     ``rtol``, ``atol``, ``max_steps``, ``learning_rate`` (adam), ``boxes`` ({name: (lo,
-    hi)} for unbounded values), ``mask`` (bool (H, W) array or image path), ``weights``,
-    ``noise`` (gaussian | poisson | none), ``sigma``, ``saturation_aware``, ``clip``,
-    ``space`` (linear | srgb), ``nan_policy`` (error | mask), ``scale_covariance``,
-    ``rcond``, ``batch`` (auto | vmap | map: how several starts or batch items share the
-    compiled solve, see :data:`BATCH_MODES`). Failures to converge come back in
-    ``result.status``; bad input raises :class:`FitError`.
+    hi)}: a box within a parameter's bounds, which it replaces; extra starts are drawn
+    uniformly in it), ``mask`` (bool (H, W) array or image path), ``weights``
+    (multipliers of the residuals, ``1 / sigma`` per value, not ``1 / sigma^2``: (H, W)
+    or (H, W, 3)), ``noise`` (gaussian: residuals ``pred - y``, times ``1 / sigma`` if
+    ``sigma`` is given; poisson: times ``1 / sqrt(max(mu, poisson_floor))``, refitted
+    from the model's ``mu``; none: as gaussian, without a sigma), ``sigma``,
+    ``poisson_floor`` (default 1e-3), ``saturation_aware``, ``clip``, ``space`` (linear
+    | srgb), ``nan_policy`` (error | mask), ``scale_covariance``, ``rcond``, ``batch``
+    (auto | vmap | map: how several starts or batch items share the compiled solve, see
+    :data:`BATCH_MODES`). Failures to converge come back in ``result.status``; bad
+    values raise :class:`FitError`, an unknown option a ``TypeError``.
     """
     return _run([[target]], [[scene]], free, **options)[0]
 

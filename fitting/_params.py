@@ -191,7 +191,8 @@ def resolve(scene: Scene, names: Sequence[str] | str,
     """The specs named by ``names`` (exact names, prefixes, or one component of a vector
     parameter such as ``materials.red.kd[r]``), in file order, no duplicates.
 
-    ``boxes`` maps parameter names to an optional ``(lo, hi)`` box for unbounded values.
+    ``boxes`` maps parameter names to a ``(lo, hi)`` box within their bounds, which
+    replaces them (extra starts are drawn uniformly in it).
     ``available``: ``available_params(scene)``, if the caller has it already.
     """
     if isinstance(names, str):

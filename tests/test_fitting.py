@@ -1085,6 +1085,8 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(clip="x"), "clip = 'x': must be a finite number > 0"),
         (dict(clip=float("nan"), saturation_aware=True), "clip = nan: must be a finite"),
         (dict(clip=0.0, saturation_aware=True), "clip = 0.0: must be a finite number > 0"),
+        # (was true: a string is truthy)
+        (dict(saturation_aware="no"), "saturation_aware = 'no': must be True or False"),
         # the sRGB comparison clips to [0, 1]: censored values had been pulled up forever
         (dict(clip=2.0, saturation_aware=True, space="srgb"),
          "clip = 2.0 with space = 'srgb': the sRGB comparison clips values to [0, 1]"),

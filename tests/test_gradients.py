@@ -671,6 +671,12 @@ def test_hit_distance_derivative_matches_finite_differences_for_arbitrary_rays()
 
     hit = dp.intersect(origin, direction, spheres, planes)
     np.testing.assert_array_equal(np.asarray(hit.object_id), [0, 0, 1, -1])
+    # t is the distance along the ray whatever |direction| (it had been t / 2.5 here):
+    # from (0.2, 0.1, 5) along -z to the unit sphere, 5 - sqrt(1 - 0.2^2 - 0.1^2)
+    assert float(hit.t[0]) == pytest.approx(5 - np.sqrt(0.95), rel=1e-12)
+    # a zero direction goes nowhere, also from inside the sphere (it had hit at t = 1)
+    none = dp.intersect(jnp.zeros(3), jnp.zeros(3), spheres, planes)
+    assert not bool(none.hit) and int(none.object_id) == -1 and float(none.t) == 0.0
     _, tangent = jax.jvp(t_of, (0.0,), (1.0,))
     eps = 1e-6
     fd = (t_of(eps) - t_of(-eps)) / (2 * eps)

@@ -170,6 +170,7 @@ def test_hdr_round_trip_rgbe_precision(tmp_path, rng):
         ("a.png", {"bits": 12}, "bits"),
         # (a string had been shown as bits=16: "must be 8 or 16")
         ("a.png", {"bits": "16"}, "bits='16': must be 8 or 16 for .png"),
+        ("a.exr", {"half": "no"}, "half='no': must be True or False"),  # (wrote halves)
     ],
 )
 def test_invalid_options(tmp_path, ldr_image, name, kwargs, match):

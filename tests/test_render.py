@@ -576,6 +576,10 @@ def test_primary_ray_directions():
     # the same set of nine directions, in whatever order
     assert np.abs(got[:, None, :] - exp[None, :, :]).max(axis=-1).min(axis=1).max() < 1e-12
     assert np.abs(got[:, None, :] - exp[None, :, :]).max(axis=-1).min(axis=0).max() < 1e-12
+    # (1.5 had given a 2 x 2 grid with offsets 1/3 and 1, outside the pixel; 0 no rays)
+    for bad in (1.5, 0, "2"):
+        with pytest.raises(ValueError, match=f"samples = {bad!r}: must be an integer >= 1"):
+            dp.generate_rays(cam, bad)
 
 
 def test_known_world_point_orientation():
@@ -761,6 +765,11 @@ def test_radiance_of_a_ray_does_not_depend_on_the_length_of_its_direction():
         np.testing.assert_allclose(np.asarray(h.t), np.asarray(hit.t), rtol=1e-12)
     _, along = jax.jvp(lambda x: dp.radiance(s, o, x)[0], (d,), (d,))
     np.testing.assert_allclose(np.asarray(along), 0.0, atol=1e-12)
+    # a zero direction is the background, also from the sphere's centre (it had hit the
+    # sphere at its radius and been shaded there)
+    colour, h = dp.radiance(s, jnp.asarray([0.0, 0.5, 0.0]), jnp.zeros(3))
+    assert not bool(h.hit)
+    np.testing.assert_array_equal(np.asarray(colour), np.asarray(s.options.background))
 
 
 def test_gradients_at_rescaled_directions_scale_inversely():

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import jax
@@ -95,12 +96,25 @@ def _signature(x):
 
 
 def index_scene(stacked: Scene, i: int) -> Scene:
-    """Scene ``i`` of a stacked scene."""
+    """Scene ``i`` of a stacked scene (``-n <= i < n``; JAX arrays had clamped an index
+    past the end to the last scene)."""
+    n = batch_size(stacked)
+    if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not -n <= i < n:
+        raise IndexError(f"i = {i!r}: must be an integer in [-{n}, {n}) for a stacked "
+                         f"scene of {n}")
     return jax.tree_util.tree_map(lambda x: x[i], stacked)
 
 
 def batch_size(stacked) -> int:
-    """The length of the leading axis of a stacked scene."""
+    """The length of the leading axis of a stacked scene; a single scene is a
+    ``ValueError`` (its first leaf's length, 3, had been taken for one)."""
+    if isinstance(stacked, Scene):
+        eye = stacked.camera.eye
+        if np.ndim(eye) != 2:
+            raise ValueError(f"a single scene, not a stacked one (its camera.eye has shape "
+                             f"{np.shape(eye)}, not (n, 3)): pass a list of scenes, or "
+                             f"stack_scenes(scenes)")
+        return int(np.shape(eye)[0])
     return int(jax.tree_util.tree_leaves(stacked)[0].shape[0])
 
 
@@ -136,8 +150,9 @@ def render_batch(
     if chunk is None:
         first = scenes if isinstance(scenes, Scene) else (scenes[0] if scenes else None)
         chunk = auto_chunk(first) if first is not None else 1
-    if chunk < 1:
-        raise ValueError(f"chunk = {chunk}: must be >= 1")
+    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral) or chunk < 1:
+        raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
+    chunk = int(chunk)
     if isinstance(scenes, Scene):
         host = jax.tree_util.tree_map(np.asarray, scenes)
         n = batch_size(host)

@@ -222,13 +222,17 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
     rng = host_rng(key)
     x = np.asarray(image, dtype=np.float64)
     steps = []
+    if not np.all(np.isfinite(x)):  # (whatever the sensor: NaN had been "beyond float32")
+        raise ValueError(f"the image holds {int(np.sum(~np.isfinite(x)))} NaN or infinite "
+                         f"value(s)")
     if sensor.exposure != 1.0:
         x = x * sensor.exposure
         steps.append("exposure")
     if sensor.photons > 0:
         k = sensor.photons
         if not np.all(np.isfinite(x)):
-            raise ValueError("the exposed image holds NaN or infinite values")
+            raise ValueError("the exposed image holds infinite values (the exposure "
+                             "overflows float64)")
         lam = k * np.maximum(x, 0.0)
         # An HDR value of more than MOST_PHOTONS photons keeps its value: its shot noise is
         # below float32's resolution (numpy's draw had failed beyond ~9e18, "lam value too

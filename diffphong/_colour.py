@@ -92,6 +92,16 @@ def _as_channels(x, n: int, name: str) -> tuple[np.ndarray, np.dtype]:
     return arr, out_dtype
 
 
+def _refuse_codes(x, name: str) -> None:
+    """A ValueError for integer input to an sRGB decoding, which takes encoded fractions."""
+    dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
+    dtype = np.asarray(x).dtype if dtype is None else dtype
+    if np.dtype(dtype).kind in "iu":
+        raise ValueError(f"{name}: integer input (dtype {np.dtype(dtype)}): the encoded "
+                         f"values are fractions in [0, 1]; divide 8-bit codes by 255 and "
+                         f"16-bit codes by 65535 first")
+
+
 def _finish(result, out_dtype: np.dtype) -> np.ndarray:
     return np.asarray(result, dtype=np.float64).astype(out_dtype, copy=False)
 
@@ -130,8 +140,13 @@ def srgb_decode(encoded) -> np.ndarray:
         encoded: sRGB-encoded values, any shape.
 
     Returns:
-        Linear values, same shape, input's floating dtype (float64 for integers).
+        Linear values, same shape, input's floating dtype.
+
+    Raises:
+        ValueError: integer input (codes of an 8- or 16-bit image must be divided by 255
+            or 65535 first: taken as encoded values, a code of 128 had decoded to 1e5).
     """
+    _refuse_codes(encoded, "srgb_decode")
     arr, out_dtype = _as_float64(encoded, "srgb_decode")
     with domain_range_scale("reference"):
         # (at least 1-d: colour-science's scalar path turns NaN into a number)
@@ -325,9 +340,10 @@ def srgb_decode_jax(x) -> jnp.ndarray:
     gradient is finite everywhere: ``1 / 12.92`` for ``x <= 0.04045`` and
     ``(2.4 / 1.055) * ((x + 0.055) / 1.055) ** 1.4`` above it.
 
-    The input's floating dtype (float32 or float64) is preserved; integer input
-    is promoted to JAX's default float dtype.  Works under ``jit``/``vmap``/``grad``.
+    The input's floating dtype (float32 or float64) is preserved; integer input is a
+    ``ValueError`` (see :func:`srgb_decode`).  Works under ``jit``/``vmap``/``grad``.
     """
+    _refuse_codes(x, "srgb_decode_jax")
     x = _as_jax_float(x)
     linear = x <= SRGB_DECODE_BREAKPOINT
     safe = jnp.where(linear, jnp.ones_like(x), x)

@@ -208,9 +208,9 @@ class Planes(eqx.Module):
 class Lights(eqx.Module):
     """All lights, one row each, in file order; ``kind`` (static) says which fields matter.
 
-    Fields a kind does not use hold zeros (position of a directional light, for example).
-    Attenuation ``[a, b, c]`` is ``1 / (a + b q + c q^2)``; ``cutoff`` and ``smooth`` are in
-    degrees.
+    Fields a kind does not use hold their defaults: zeros (the position of a directional
+    light, for example), except ``cutoff`` 90, ``attenuation`` ``[0, 0, 1]``. Attenuation
+    ``[a, b, c]`` is ``1 / (a + b q + c q^2)``; ``cutoff`` and ``smooth`` are in degrees.
     """
 
     position: Float[Array, "l 3"]
@@ -237,6 +237,9 @@ class Lights(eqx.Module):
         exponent=None,
         smooth=None,
     ):
+        if isinstance(kind, str):  # (tuple("point") had been five kinds, 'p' the first)
+            raise ValueError(f"lights.kind = {kind!r}: must be a sequence of kinds, one per "
+                             f"light, not a string (one light: [{kind!r}])")
         n = len(kind)
 
         def arr(x, shape, default, name):

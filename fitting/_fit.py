@@ -82,10 +82,12 @@ MARQUARDT_FLOOR = 1e-9
 
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05,
                 patience: int = STALL_PATIENCE):
-    """The optimistix solver for ``name`` (one of :data:`SOLVERS`).
+    """The optimistix solver for ``name`` (one of :data:`SOLVERS`), as the fits use it.
 
     The Gauss-Newton family (LM, GN, dogleg) also stops once the loss has not fallen for
-    ``patience`` consecutive steps (see :class:`Patient`).
+    ``patience`` consecutive steps (see :class:`Patient`). LM's keeps its Jacobian and
+    needs ``options={"jacobian": ...}`` (the residual's fused Jacobian, which the fits
+    pass): with plain ``optx.least_squares`` use ``LevenbergMarquardt(rtol, atol)``.
     """
     # The Gauss-Newton family solves its steps through the normal equations (p x p, with
     # p the handful of free parameters) instead of a QR of the tall (n + p) x p Jacobian:

@@ -69,9 +69,14 @@ class FitResult:
     message: str
     success: bool
     iterations: int
+    #: the residual sum of squares ``|r|^2`` at the solution (not ``0.5 |r|^2``), of the
+    #: weighted residuals (in noise sigmas with ``sigma``)
     loss: float
     rms: float
     residual_variance: float  # rss / (n - p): chi^2 / dof when the residuals are in sigmas
+    #: seconds from the first solve to the last (its resumes and Poisson passes, with the
+    #: host's checks between them; per item of a batch), after the input checks; the
+    #: first call of a problem's shape includes the solve's compilation
     time_s: float
     solver: str
     starts: dict | None

@@ -93,7 +93,7 @@ def test_srgb_numpy_dtype_and_shape():
     x32 = np.linspace(0, 1, 24, dtype=np.float32).reshape(2, 3, 4)
     assert srgb_encode(x32).dtype == np.float32
     assert srgb_encode(x32).shape == (2, 3, 4)
-    assert srgb_decode(np.array([0, 1])).dtype == np.float64
+    assert srgb_encode(np.array([0, 1])).dtype == np.float64  # (integer linear values)
     assert float(srgb_encode(0.5)) == pytest.approx(1.055 * 0.5 ** (1 / 2.4) - 0.055)
 
 
@@ -205,6 +205,20 @@ def test_srgb_jax_gradient_of_reduction_under_jit():
 
 def test_srgb_jax_integer_input_promoted():
     assert jnp.issubdtype(srgb_encode_jax(jnp.arange(3)).dtype, jnp.floating)
+
+
+def test_srgb_decoding_refuses_integer_codes():
+    # (an 8-bit code of 128 had decoded as the encoded value 128: ((128.055) / 1.055)^2.4)
+    for decode in (srgb_decode, srgb_decode_jax):
+        for codes in (np.uint8(128), np.array([0, 255], np.uint8), jnp.arange(3)):
+            with pytest.raises(ValueError, match=r"integer input \(dtype (uint8|int32|int64)"
+                                                 r"\): .* divide 8-bit codes by 255"):
+                decode(codes)
+    # fractions decode, also traced: 128 / 255 by the standard formula
+    expected = ((128 / 255 + 0.055) / 1.055) ** 2.4
+    assert float(srgb_decode(np.uint8(128) / 255)) == pytest.approx(expected, rel=1e-12)
+    assert float(jax.jit(srgb_decode_jax)(jnp.float32(128 / 255))) == pytest.approx(
+        expected, rel=1e-6)
 
 
 # --------------------------------------------------------------------------------------

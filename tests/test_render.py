@@ -159,6 +159,10 @@ def test_scene_constructors_reject_bad_structure():
          r"camera.eye = \[0, 1\]: must be numbers of shape \(3,\) \(or broadcasting to it\)"),
         (lambda: dp.Lights(("point",), position=[[0, 1, 0]], diffuse="white"),
          r"lights.diffuse = 'white': must be numbers of shape \(1, 3\)"),
+        # (had been "lights.kind[0] = 'p'")
+        (lambda: dp.Lights("point", position=[[0, 1, 0]]),
+         r"lights.kind = 'point': must be a sequence of kinds, one per light, not a string "
+         r"\(one light: \['point'\]\)"),
     ]
     for make, message in cases:
         with pytest.raises(ValueError, match=message):

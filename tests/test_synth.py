@@ -618,6 +618,15 @@ def test_render_batch_matches_single_renders():
     assert ds.auto_chunk(scenes[0]) == 64
     np.testing.assert_allclose(ds.render_batch(iter(scenes)), batch, rtol=0, atol=1e-6)
     assert leaves_equal(ds.index_scene(stacked, 3), scenes[3])
+    assert leaves_equal(ds.index_scene(stacked, np.int64(-1)), scenes[4])
+    # (7 of 5 had been scene 4; a single scene's batch size its eye's 3, then an IndexError)
+    with pytest.raises(IndexError, match=r"i = 7: must be an integer in \[-5, 5\)"):
+        ds.index_scene(stacked, 7)
+    with pytest.raises(ValueError, match=r"a single scene, not a stacked one \(its "
+                                         r"camera.eye has shape \(3,\)"):
+        ds.render_batch(scenes[0])
+    with pytest.raises(ValueError, match="chunk = 2.5: must be an integer >= 1"):
+        ds.render_batch(scenes, chunk=2.5)
     other = ds.sample_scenes(TINY.replace(spheres=ds.SpheresConfig(count=3)), seed=2, n=1)
     with pytest.raises(ValueError, match="scene 1 has a different structure"):
         ds.stack_scenes([scenes[0], other[0]])
@@ -627,6 +636,10 @@ def test_render_batch_matches_single_renders():
         ds.render_stacked(jax.tree_util.tree_map(lambda x: x[:0], stacked))
     with pytest.raises(ValueError, match="NaN or infinite"):
         ds.apply_noise(np.full((2, 2, 3), np.nan), TINY.noise, np.random.default_rng(0))
+    # also without shot noise (it had said "values up to nan, beyond float32")
+    with pytest.raises(ValueError, match=r"the image holds 12 NaN or infinite value\(s\)"):
+        ds.apply_noise(np.full((2, 2, 3), np.nan), ds.SensorModel(photons=0),
+                       np.random.default_rng(0))
 
 
 # --------------------------------------------------------------------------------------

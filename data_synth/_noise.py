@@ -221,6 +221,8 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
     """
     rng = host_rng(key)
     x = np.asarray(image, dtype=np.float64)
+    if x.ndim != 3 or x.shape[-1] != 3:  # (other shapes had been noised as given)
+        raise ValueError(f"image of shape {x.shape}: must be (H, W, 3) linear RGB")
     steps = []
     if not np.all(np.isfinite(x)):  # (whatever the sensor: NaN had been "beyond float32")
         raise ValueError(f"the image holds {int(np.sum(~np.isfinite(x)))} NaN or infinite "

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from collections.abc import Sequence
 
 import jax
@@ -66,7 +67,13 @@ def _fold(root_data, indices):
 def sample_keys(seed: int, indices: Sequence[int]) -> np.ndarray:
     """Key data ``(len(indices), 2, 2)`` uint32: ``[:, 0]`` scene keys, ``[:, 1]`` noise keys."""
     seed = _check_seed(seed)
-    idx = np.asarray(list(indices), dtype=np.int64)
+    given = np.asarray(list(indices))
+    if given.size and not (np.issubdtype(given.dtype, np.integer)
+                           or (np.issubdtype(given.dtype, np.floating)
+                               and np.all(np.mod(given, 1) == 0))):
+        raise ValueError(f"sample indices must be integers, got {given.ravel()[:4].tolist()}"
+                         f"{' ...' if given.size > 4 else ''}")  # (1.7 had been sample 1)
+    idx = given.astype(np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= 2**32):
         raise ValueError(f"sample indices must lie in [0, 2**32), got {idx.min()}..{idx.max()}")
     if idx.size == 0:
@@ -300,6 +307,8 @@ def sample_scenes(
     if indices is None:
         if n is None:
             raise TypeError("sample_scenes needs n or indices")
-        indices = range(n)
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+            raise ValueError(f"n = {n!r}: must be an integer >= 0")  # (-1 had given [])
+        indices = range(int(n))
     keys = sample_keys(seed, indices)
     return [sample_scene(config, k[0]) for k in keys]

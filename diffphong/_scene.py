@@ -91,6 +91,15 @@ def _switch(name: str, v) -> bool:
     return bool(v)
 
 
+def _sequence(name: str, v):
+    """``v`` if it is a sequence (of indices, names or kinds) rather than one value: a
+    bare number had been "object of type 'int' has no len()"."""
+    if isinstance(v, str | bytes) or not hasattr(v, "__len__") or np.ndim(v) == 0:
+        raise ValueError(f"{name} = {v!r:.60}: must be a sequence, one entry per object "
+                         f"(one: [{v!r:.40}])")
+    return v
+
+
 def _indices(name: str, material) -> tuple[int, ...]:
     """Material indices; that they name a material is checked by :class:`Scene`, which
     knows the materials."""
@@ -149,6 +158,11 @@ class Materials(eqx.Module):
             seen.add(name)
 
     def index(self, name: str) -> int:
+        """The index of the material called ``name`` (a ``ValueError`` naming the
+        materials if there is none)."""
+        if name not in self.names:
+            raise ValueError(f"no material named {name!r:.60} (the scene has "
+                             f"{', '.join(map(repr, self.names)) or 'none'})")
         return self.names.index(name)
 
 
@@ -160,7 +174,7 @@ class Spheres(eqx.Module):
     material: tuple[int, ...] = eqx.field(static=True)
 
     def __init__(self, center, radius, material):
-        n = len(material)
+        n = len(_sequence("spheres.material", material))
         zero = jnp.result_type(float)
         self.center = _f(center, (n, 3), "spheres.center") if n else jnp.zeros((0, 3), zero)
         self.radius = _f(radius, (n,), "spheres.radius") if n else jnp.zeros((0,), zero)
@@ -182,7 +196,7 @@ class Planes(eqx.Module):
     material: tuple[int, ...] = eqx.field(static=True)
 
     def __init__(self, equation, material):
-        n = len(material)
+        n = len(_sequence("planes.material", material))
         self.equation = (_f(equation, (n, 4), "planes.equation") if n
                          else jnp.zeros((0, 4), jnp.result_type(float)))
         self.material = _indices("planes", material)
@@ -313,6 +327,12 @@ class Scene(eqx.Module):
     options: RenderOptions
 
     def __check_init__(self):
+        for field, kind in (("camera", Camera), ("materials", Materials), ("spheres", Spheres),
+                            ("planes", Planes), ("lights", Lights), ("options", RenderOptions)):
+            v = getattr(self, field)
+            if not isinstance(v, kind):  # (None had been an AttributeError)
+                raise ValueError(f"scene.{field} = {v!r:.60}: must be a diffphong."
+                                 f"{kind.__name__}")
         names = self.materials.names
         for group in ("spheres", "planes"):
             for k, i in enumerate(getattr(self, group).material):

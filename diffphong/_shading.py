@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._geometry import T_EPSILON, Hit, occluded_v3
 from ._safe import (
@@ -174,10 +175,26 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
     return out
 
 
-def shade(scene: Scene, hit: Hit, view_dir, material_index):
+def shade(scene: Scene, hit: Hit, ray_dir, material_index):
     """Radiance ``(..., 3)`` at hit points given in the ``(..., 3)`` layout of
-    :func:`diffphong.intersect`; ``view_dir`` is the unit ray direction ``(..., 3)``."""
+    :func:`diffphong.intersect`.
+
+    ``ray_dir``: the unit ray direction ``(..., 3)``, from the eye towards the point (the
+    shading's view vector is ``v = -ray_dir``). ``material_index``: each point's index
+    into ``scene.materials`` (a value out of range at a hit is a ``ValueError`` where it
+    is not traced). The radiance is that of SPEC section 4 before the clamp: it is not clamped,
+    and where ``hit`` is False it is not the background (:func:`diffphong.radiance`
+    does both).
+    """
+    idx = jnp.asarray(material_index)
+    if not any(isinstance(x, jax.core.Tracer) for x in (material_index, hit.hit)):
+        n = len(scene.materials.names)
+        i = np.broadcast_to(np.asarray(idx), np.shape(hit.hit))
+        bad = i[np.asarray(hit.hit) & ((i < 0) | (i >= n))]
+        if bad.size:  # (JAX's indexing had clamped them to the last material)
+            raise ValueError(f"material_index = {int(bad.flat[0])}: out of range for the "
+                             f"scene's {n} material(s)")
     h = Hit(t=hit.t, object_id=hit.object_id, hit=hit.hit, point=V3.from_last(hit.point),
             normal=V3.from_last(hit.normal))
-    out = shade_v3(scene, h, V3.from_last(jnp.asarray(view_dir)), jnp.asarray(material_index))
+    out = shade_v3(scene, h, V3.from_last(jnp.asarray(ray_dir)), idx)
     return jnp.broadcast_to(out.stack(), jnp.shape(hit.t) + (3,))

@@ -95,6 +95,10 @@ def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: lis
     """
     J = np.asarray(jac, dtype=np.float64)
     r = np.asarray(residuals, dtype=np.float64)
+    if J.ndim != 2 or r.shape != (J.shape[0],) or len(names) != J.shape[1] \
+            or len(bases) != J.shape[1]:  # (a names list too short had been misaligned)
+        raise ValueError(f"jac {J.shape}, residuals {r.shape}, {len(names)} names and "
+                         f"{len(bases)} bases: need jac (n, p), residuals (n,) and p of each")
     return analyse_gram(J.T @ J, float(r @ r), names, bases, n_used, rcond=rcond,
                         scale_by_residuals=scale_by_residuals, spans=spans, gauges=gauges)
 

@@ -1662,6 +1662,9 @@ def test_standard_error_of_a_mean_by_hand():
     u = fitting.analyse(np.ones((3, 1)), np.array([1.0, -1.0, 0.0]), ["m"], ["m"], n_used=3)
     assert u.dof == 2 and u.residual_variance == pytest.approx(1.0)
     assert u.stderr[0] == pytest.approx(np.sqrt(1.0 / 3.0))
+    with pytest.raises(ValueError, match=r"jac \(3, 2\), residuals \(3,\), 1 names and 1 "
+                                         r"bases: need jac \(n, p\)"):
+        fitting.analyse(np.ones((3, 2)), np.zeros(3), ["m"], ["m"], n_used=3)
 
 
 @pytest.mark.parametrize("names", [["materials.red.kd", "materials.red.alpha"],

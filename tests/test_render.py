@@ -159,6 +159,14 @@ def test_scene_constructors_reject_bad_structure():
          r"camera.eye = \[0, 1\]: must be numbers of shape \(3,\) \(or broadcasting to it\)"),
         (lambda: dp.Lights(("point",), position=[[0, 1, 0]], diffuse="white"),
          r"lights.diffuse = 'white': must be numbers of shape \(1, 3\)"),
+        # (had been "object of type 'int' has no len()", an AttributeError, and
+        # "tuple.index(x): x not in tuple")
+        (lambda: dp.Spheres([[0, 0, 0]], [1.0], 0),
+         r"spheres.material = 0: must be a sequence, one entry per object \(one: \[0\]\)"),
+        (lambda: dp.Scene(good.camera, None, good.spheres, good.planes, good.lights,
+                          good.options), r"scene.materials = None: must be a diffphong.Materials"),
+        (lambda: good.materials.index("blue"),
+         r"no material named 'blue' \(the scene has 'sphere', 'plane'\)"),
         # (had been "lights.kind[0] = 'p'")
         (lambda: dp.Lights("point", position=[[0, 1, 0]]),
          r"lights.kind = 'point': must be a sequence of kinds, one per light, not a string "
@@ -774,6 +782,25 @@ def test_radiance_of_a_ray_does_not_depend_on_the_length_of_its_direction():
     colour, h = dp.radiance(s, jnp.asarray([0.0, 0.5, 0.0]), jnp.zeros(3))
     assert not bool(h.hit)
     np.testing.assert_array_equal(np.asarray(colour), np.asarray(s.options.background))
+
+
+def test_shade_of_intersect_hits_is_the_unclamped_radiance():
+    """The lower-level pieces compose to the renderer's: ``shade`` at ``intersect``'s hits
+    with each object's material is ``radiance`` without the clamp (at a hit; a miss is not
+    the background there), and a material index out of range at a hit is refused (JAX's
+    indexing had clamped 5 to the last material)."""
+    s = helpers.example_scene(8, 8).replace_options(clamp=False)
+    o = jnp.asarray([0.0, 1.5, 5.0])
+    d = jnp.asarray([[0.0, -0.2, -1.0], [0.0, -0.5, -1.0], [0.0, 1.0, 0.0]])
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    hit = dp.intersect(o, d, s.spheres, s.planes)
+    np.testing.assert_array_equal(np.asarray(hit.object_id), [0, 1, -1])  # sphere, floor
+    colour = dp.shade(s, hit, d, np.array([0, 1, -1]))  # (the miss's index is not read)
+    ref, _ = dp.radiance(s, o, d)
+    np.testing.assert_allclose(np.asarray(colour)[:2], np.asarray(ref)[:2], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"material_index = 5: out of range for the "
+                                         r"scene's 2 material\(s\)"):
+        dp.shade(s, hit, d, np.array([5, 1, -1]))
 
 
 def test_gradients_at_rescaled_directions_scale_inversely():

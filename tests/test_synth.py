@@ -316,6 +316,12 @@ def test_sample_depends_only_on_seed_and_index():
     assert leaves_equal(ds.sample_scene(TINY, jax.random.fold_in(key, 0)), a[4])
     with pytest.raises(ds.ConfigError, match="seed"):
         ds.sample_scenes(TINY, seed=-1, n=1)
+    # (1.7 had been sample 1, and n = -1 no samples)
+    with pytest.raises(ValueError, match=r"sample indices must be integers, got \[1.7\]"):
+        ds.sample_scenes(TINY, seed=7, indices=[1.7])
+    with pytest.raises(ValueError, match="n = -1: must be an integer >= 0"):
+        ds.sample_scenes(TINY, seed=7, n=-1)
+    assert leaves_equal(ds.sample_scenes(TINY, seed=7, indices=[4.0])[0], a[4])
 
 
 def test_tiny_and_huge_light_directions_are_directions():
@@ -636,6 +642,8 @@ def test_render_batch_matches_single_renders():
         ds.render_stacked(jax.tree_util.tree_map(lambda x: x[:0], stacked))
     with pytest.raises(ValueError, match="NaN or infinite"):
         ds.apply_noise(np.full((2, 2, 3), np.nan), TINY.noise, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"image of shape \(4, 3\): must be \(H, W, 3\)"):
+        ds.apply_noise(np.zeros((4, 3)), TINY.noise, np.random.default_rng(0))
     # also without shot noise (it had said "values up to nan, beyond float32")
     with pytest.raises(ValueError, match=r"the image holds 12 NaN or infinite value\(s\)"):
         ds.apply_noise(np.full((2, 2, 3), np.nan), ds.SensorModel(photons=0),

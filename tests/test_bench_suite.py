@@ -90,17 +90,20 @@ def test_outputs_of_an_earlier_run_are_not_overwritten_without_force(tmp_path):
     assert (tmp_path / "report.md").read_text() == "my notes"
 
 
-def test_cli_options():
+def test_cli_options(capsys):
     parser = argparse.ArgumentParser()
     suite.add_arguments(parser)
     args = parser.parse_args(["--quick", "--out", "d", "--sections", "recovery,efficiency"])
     assert args.quick and not args.tiny and args.out == "d"
     assert args.sections == ["recovery", "efficiency"]
     assert parser.parse_args([]).out == "bench_out"
-    with pytest.raises(SystemExit):
-        parser.parse_args(["--sections", "nope"])
-    with pytest.raises(SystemExit):
-        parser.parse_args(["--quick", "--tiny"])
+    for argv, message in ((["--sections", "nope"], "--sections 'nope': choose from "
+                                                    "render_speed, gradient_cost, recovery"),
+                          (["--quick", "--tiny"], "argument --tiny: not allowed with "
+                                                  "argument --quick")):
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args(argv)
+        assert e.value.code == 2 and message in capsys.readouterr().err
 
     from diffphong.cli import build_parser
 

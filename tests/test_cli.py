@@ -63,12 +63,28 @@ def test_render_exr_matches_library_and_stores_scene(tmp_path, scene_file):
     assert "samples=1" in meta["render"]
 
 
-def test_render_flags_change_options(tmp_path, scene_file):
-    out = tmp_path / "out.png"
+def test_render_flags_change_options(tmp_path):
+    """The flags reach the image, each of them (an audit: with --shadows, or all three,
+    ignored, only the header had been checked): the EXR is the library's render with the
+    three options, and differs from the renders with any one of them left out. The
+    sphere over a floor, lit from above, casts a shadow on it."""
+    scene_file = tmp_path / "floor.toml"
+    scene_file.write_text(SCENE + '\n[materials.floor]\nka = 0.1\nkd = [0.3, 0.6, 0.3]\n'
+                          'ks = 0.1\nalpha = 8\n\n[[planes]]\nequation = [0, 1, 0, 0.5]\n'
+                          'material = "floor"\n')
+    out = tmp_path / "out.exr"
     assert main(["render", str(scene_file), "-o", str(out), "--samples", "2",
-                 "--model", "blinn-phong"]) == 0
+                 "--model", "blinn-phong", "--shadows"]) == 0
     meta = dp.load_metadata(out)
     assert "model=blinn-phong" in meta["render"] and "samples=2" in meta["render"]
+    scene = dp.load_scene(scene_file)
+    flags = dict(samples=2, model="blinn-phong", shadows=True)
+    img = dp.load_image(out)
+    np.testing.assert_array_equal(img, np.asarray(dp.render(scene.replace_options(**flags)),
+                                                  np.float32))
+    for left_out, default in (("samples", 1), ("model", "phong"), ("shadows", False)):
+        other = np.asarray(dp.render(scene.replace_options(**{**flags, left_out: default})))
+        assert np.abs(other - img).max() > 1e-3, left_out
 
 
 def test_render_refuses_to_overwrite(tmp_path, scene_file, capsys):
@@ -167,6 +183,13 @@ def test_fit_profile_intervals_are_printed_and_reported(tmp_path, scene_file, ca
     assert p["lower"] < value < p["upper"]
     assert p["threshold"] == pytest.approx(1.6448536269514722**2)  # chi^2_1 at 0.9
     assert [line for line in out.splitlines() if line.startswith("materials.red.kd[g]")]
+    # the reported loss and RMS, recomputed from the fitted scene: the sum of squared
+    # residuals in sigmas, and sqrt(loss / n) (an audit: 0 and sqrt(loss) had passed)
+    fitted = np.asarray(dp.render(dp.load_scene(tmp_path / "fit.toml")), np.float64)
+    loss = float(np.sum(((fitted - noisy.astype(np.float32)) / 0.01) ** 2))
+    assert rep["final_loss"] == pytest.approx(loss, rel=1e-4)
+    assert rep["n_residuals"] == noisy.size
+    assert rep["rms_residual"] == pytest.approx(np.sqrt(loss / noisy.size), rel=1e-4)
 
 
 def test_fit_of_several_targets_writes_every_fitted_scene(tmp_path, scene_file):

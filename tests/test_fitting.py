@@ -13,6 +13,7 @@ import functools
 import re
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -1662,9 +1663,59 @@ def test_standard_error_of_a_mean_by_hand():
     u = fitting.analyse(np.ones((3, 1)), np.array([1.0, -1.0, 0.0]), ["m"], ["m"], n_used=3)
     assert u.dof == 2 and u.residual_variance == pytest.approx(1.0)
     assert u.stderr[0] == pytest.approx(np.sqrt(1.0 / 3.0))
+    # a straight line y = a + b x at x = 0..3: J^T J = [[4, 6], [6, 14]], so the estimates'
+    # correlation is -6 / sqrt(4 * 14) (an audit: its sign had gone unchecked)
+    x = np.arange(4.0)
+    line = fitting.analyse(np.stack([np.ones(4), x], axis=1), np.array([1.0, -1, -1, 1]),
+                           ["a", "b"], ["a", "b"], n_used=4)
+    assert line.correlation[0, 1] == pytest.approx(-6 / np.sqrt(56), rel=1e-12)
+    assert line.correlation[1, 0] == pytest.approx(-6 / np.sqrt(56), rel=1e-12)
+    assert line.stderr[1] == pytest.approx(np.sqrt(4 / 20 * 4 / 2), rel=1e-12)  # s^2 = 4/2
     with pytest.raises(ValueError, match=r"jac \(3, 2\), residuals \(3,\), 1 names and 1 "
                                          r"bases: need jac \(n, p\)"):
         fitting.analyse(np.ones((3, 2)), np.zeros(3), ["m"], ["m"], n_used=3)
+
+
+def _named_leaf(scene, name):
+    """The scene array and index that a parameter name (SPEC section 8) denotes, read off
+    the name itself: ``materials.<material>.<field>``, ``lights|spheres|planes.<i>.<field>``,
+    ``camera.<field>``, ``render.<field>``."""
+    parts = name.split(".")
+    if parts[0] == "materials":
+        return getattr(scene.materials, parts[2]), scene.materials.names.index(parts[1])
+    if parts[0] in ("lights", "spheres", "planes"):
+        return getattr(getattr(scene, parts[0]), parts[2]), int(parts[1])
+    return getattr(scene.options if parts[0] == "render" else scene.camera, parts[1]), ()
+
+
+def test_every_parameter_name_reaches_its_own_scene_value():
+    """Each available name writes the value its name denotes and nothing else (an audit:
+    lights.<i>.exponent writing the cutoff had gone unnoticed), over every light kind."""
+    base = helpers.example_scene(8, 8)
+    lights = helpers.lights_from_rows(
+        ("ambient", "point", "directional", "spot"),
+        [dict(ambient=0.1), dict(position=[1, 2, 3], diffuse=1), dict(direction=[0, -1, 0]),
+         dict(position=[0, 3, 0], direction=[0, -1, 0], cutoff=30, exponent=2, smooth=5)])
+    scene = dp.Scene(base.camera, base.materials, base.spheres, base.planes, lights,
+                     base.options)
+    specs = fitting.available_params(scene)
+    names = {s.name for s in specs}
+    assert {"lights.3.cutoff", "lights.3.exponent", "camera.target", "materials.floor.ke",
+            "render.global_ambient", "planes.0.equation"} <= names
+    old = [np.asarray(x) for x in jax.tree_util.tree_leaves(scene)]
+    for spec in specs:
+        marker = 7.25 + 0.5 * np.arange(spec.size)
+        new = spec.set(scene, marker)
+        changed = [k for k, x in enumerate(jax.tree_util.tree_leaves(new))
+                   if not np.array_equal(np.asarray(x), old[k])]
+        assert len(changed) == 1, spec.name
+        leaf, i = _named_leaf(new, spec.name)
+        np.testing.assert_array_equal(np.ravel(np.asarray(leaf)[i]), marker, err_msg=spec.name)
+        before, _ = _named_leaf(scene, spec.name)
+        rest = np.array(leaf)
+        rest[i] = np.asarray(before)[i]
+        np.testing.assert_array_equal(rest, np.asarray(before), err_msg=spec.name)
+        np.testing.assert_array_equal(np.asarray(spec.get(new)), marker, err_msg=spec.name)
 
 
 @pytest.mark.parametrize("names", [["materials.red.kd", "materials.red.alpha"],

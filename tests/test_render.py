@@ -448,6 +448,28 @@ def test_shadows():
     np.testing.assert_allclose(shadowed[2, 0], unshadowed[2, 0], rtol=1e-12)
 
 
+def test_directional_light_shadows_have_no_end():
+    """A directional light's shadow ray is unbounded (SPEC section 4: the light is at
+    infinity): the centre pixel's point (the origin) is lit from l = (1, 0, 1) / sqrt(2),
+    with no attenuation; a sphere on that ray shadows it, near (r = 0.3 at (1, 0, 1)) or
+    far (r = 3 at (20, 0, 20)); off the ray it does not. (With the directional branch's
+    segment end mutated to 0, no test had failed: an audit.)"""
+    sun = dict(direction=[-1.0, 0.0, -1.0], diffuse=2.0, specular=1.0)
+    n = np.array([0.0, 0.0, 1.0])
+    lit = bracket(unit([1.0, 0.0, 1.0]), n, n, PKD, 2.0, PKS, 1.0, PALPHA)
+    assert lit[0] > 0.5
+    for sphere in (([1.0, 0.0, 1.0], 0.3), ([20.0, 0.0, 20.0], 3.0)):
+        # the view ray (the z axis) misses the sphere, the ray to the light does not
+        assert np.hypot(*sphere[0][:2]) > sphere[1]
+        np.testing.assert_allclose(centre(std_scene(directional=sun, sphere=sphere)), lit,
+                                   rtol=1e-10)
+        np.testing.assert_array_equal(
+            centre(std_scene(directional=sun, sphere=sphere, shadows=True)), 0.0)
+    off = ([-20.0, 0.0, 20.0], 3.0)  # beside the ray to the light: no shadow
+    np.testing.assert_allclose(centre(std_scene(directional=sun, sphere=off, shadows=True)),
+                               lit, rtol=1e-10)
+
+
 def test_shadow_ray_test_agrees_with_segment_geometry():
     # The shadow test (division-free) against an independent geometric criterion: a unit
     # ray o + t d, T_EPSILON < t < t_max, meets the sphere iff a root of |o + t d - c| = r

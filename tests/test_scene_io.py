@@ -219,6 +219,10 @@ def test_defaults():
     np.testing.assert_array_equal(a(o.background), [0, 0, 0])
     np.testing.assert_array_equal(a(o.global_ambient), [0, 0, 0])
     np.testing.assert_array_equal(a(s.materials.ke), [[0, 0, 0]])
+    # the same defaults for keys missing from a [render] table that is there (SPEC 4)
+    partial = loads_scene(CAMERA + MATERIAL + "[render]\nsamples = 2\n").options
+    assert (partial.model, partial.clamp, partial.shadows, partial.samples,
+            partial.ambient_attenuation) == ("phong", True, False, 2, False)
     L = s.lights
     assert L.kind == ("point", "spot", "ambient")
     np.testing.assert_array_equal(a(L.attenuation), [[0, 0, 1]] * 3)
@@ -470,7 +474,9 @@ coordinate = st.floats(-1e153, 1e153)
 )
 def test_round_trip_property(eye, ka, alpha, center, radius, eq, position, att, cutoff):
     s = dp.Scene(
-        dp.Camera(eye, [eye[0] + 1.0, eye[1], eye[2]], [0, 1, 0], 40, 4, 3),
+        # (the target one unit along x had been lost in large eyes, and 60 % of the
+        # examples returned before any check: an audit)
+        dp.Camera(eye, [eye[0] + max(1.0, abs(eye[0])), eye[1], eye[2]], [0, 1, 0], 40, 4, 3),
         dp.Materials(ka=[ka], kd=[ka], ks=[ka], alpha=[alpha], ke=[ka], names=("m",)),
         dp.Spheres([center], [radius], [0]),
         dp.Planes([eq], [0]),
@@ -484,8 +490,7 @@ def test_round_trip_property(eye, ka, alpha, center, radius, eq, position, att, 
         ),
         dp.RenderOptions(),
     )
-    if s.camera.target[0] == s.camera.eye[0]:  # eye so large that + 1 is lost
-        return
+    assert s.camera.target[0] != s.camera.eye[0]
     assert_leaves_identical(loads_scene(dumps_scene(s)), s)
 
 

@@ -15,6 +15,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import colour
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -604,6 +605,18 @@ def test_noise_is_seeded_exposure_clips_and_quantises(tmp_path):
                                                   bits=0), 0)
     assert "clip" not in rec["steps"] and raw.max() > 1 and raw.min() < 0
     assert rec["clipped_low"] == rec["clipped_high"] == 0
+    # quantisation rounds to the nearest code: linear 0.5 encodes to 0.73536 (187.52 of
+    # 255), so code 188, decoded by colour-science (floor's 187 is 0.4982; an audit)
+    q, _ = ds.apply_noise(np.full((4, 4, 3), 0.5), ds.SensorModel(photons=0, read_sigma=0,
+                                                                   bits=8), 0)
+    expected = colour.cctf_decoding(188 / 255, function="sRGB")
+    np.testing.assert_allclose(q, np.float32(expected), rtol=0, atol=0)
+    # the record's clipped fractions: a third of the values below 0, a sixth above 1
+    x = np.full((6, 2, 3), 0.5)
+    x[:2], x[2] = -1.0, 2.0
+    _, rec = ds.apply_noise(x, ds.SensorModel(photons=0, read_sigma=0, bits=0), 0)
+    assert rec["clipped_low"] == pytest.approx(1 / 3)
+    assert rec["clipped_high"] == pytest.approx(1 / 6)
 
 
 # --------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numbers
+import operator
 from collections.abc import Sequence
 
 import jax
@@ -99,9 +100,14 @@ def index_scene(stacked: Scene, i: int) -> Scene:
     """Scene ``i`` of a stacked scene (``-n <= i < n``; JAX arrays had clamped an index
     past the end to the last scene)."""
     n = batch_size(stacked)
-    if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not -n <= i < n:
-        raise IndexError(f"i = {i!r}: must be an integer in [-{n}, {n}) for a stacked "
-                         f"scene of {n}")
+    if not isinstance(i, jax.core.Tracer):  # (a traced index is JAX's to clamp)
+        try:
+            k = None if isinstance(i, bool | np.bool_) else operator.index(i)
+        except TypeError:
+            k = None
+        if k is None or not -n <= k < n:
+            raise IndexError(f"i = {i!r}: must be an integer in [-{n}, {n}) for a stacked "
+                             f"scene of {n}")
     return jax.tree_util.tree_map(lambda x: x[i], stacked)
 
 

@@ -34,6 +34,7 @@ Conventions of the NumPy functions:
 from __future__ import annotations
 
 import colour
+import jax
 import jax.numpy as jnp
 import numpy as np
 from colour.utilities import domain_range_scale
@@ -93,10 +94,12 @@ def _as_channels(x, n: int, name: str) -> tuple[np.ndarray, np.dtype]:
 
 
 def _refuse_codes(x, name: str) -> None:
-    """A ValueError for integer input to an sRGB decoding, which takes encoded fractions."""
+    """A ValueError for integer input above 1 to an sRGB decoding, which takes encoded
+    fractions (0 and 1 are fractions; a traced integer is not looked at)."""
     dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
     dtype = np.asarray(x).dtype if dtype is None else dtype
-    if np.dtype(dtype).kind in "iu":
+    if (np.dtype(dtype).kind in "iu" and not isinstance(x, jax.core.Tracer)
+            and np.any(np.asarray(x) > 1)):
         raise ValueError(f"{name}: integer input (dtype {np.dtype(dtype)}): the encoded "
                          f"values are fractions in [0, 1]; divide 8-bit codes by 255 and "
                          f"16-bit codes by 65535 first")
@@ -143,8 +146,9 @@ def srgb_decode(encoded) -> np.ndarray:
         Linear values, same shape, input's floating dtype.
 
     Raises:
-        ValueError: integer input (codes of an 8- or 16-bit image must be divided by 255
-            or 65535 first: taken as encoded values, a code of 128 had decoded to 1e5).
+        ValueError: integer input above 1 (codes of an 8- or 16-bit image must be divided
+            by 255 or 65535 first: taken as encoded values, a code of 128 had decoded to
+            1e5).
     """
     _refuse_codes(encoded, "srgb_decode")
     arr, out_dtype = _as_float64(encoded, "srgb_decode")
@@ -340,8 +344,9 @@ def srgb_decode_jax(x) -> jnp.ndarray:
     gradient is finite everywhere: ``1 / 12.92`` for ``x <= 0.04045`` and
     ``(2.4 / 1.055) * ((x + 0.055) / 1.055) ** 1.4`` above it.
 
-    The input's floating dtype (float32 or float64) is preserved; integer input is a
-    ``ValueError`` (see :func:`srgb_decode`).  Works under ``jit``/``vmap``/``grad``.
+    The input's floating dtype (float32 or float64) is preserved; integer input is
+    promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
+    traced (see :func:`srgb_decode`).  Works under ``jit``/``vmap``/``grad``.
     """
     _refuse_codes(x, "srgb_decode_jax")
     x = _as_jax_float(x)

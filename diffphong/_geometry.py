@@ -37,12 +37,12 @@ DISC_EPSILON = 1e-12
 def sphere_t(o: V3, d: V3, center, radius):
     """Distance to the nearest hit with ``t > T_EPSILON`` of one sphere, ``inf`` if none.
 
-    Solves ``a t^2 + 2 b t + c = 0`` with the cancellation-free
-    ``q = -(b + sign(b) sqrt(disc))``, ``t0 = q / a``, ``t1 = c / q``, and the discriminant
-    written as ``a (r^2 - |oc - (b/a) d|^2)`` (Ray Tracing Gems, ch. 7), which keeps float32
-    renders within ~1e-6 of float64; ``d`` is a unit vector (or zero), so ``a = 1`` (every
-    caller normalises: the general form's two divisions had served only non-unit
-    directions given to :func:`intersect`, which now normalises them).
+    ``d`` is a unit vector: solves ``t^2 + 2 b t + c = 0`` with the cancellation-free
+    ``q = -(b + sign(b) sqrt(disc))``, ``t0 = q``, ``t1 = c / q``, and the discriminant
+    written as ``r^2 - |oc - b d|^2`` (Ray Tracing Gems, ch. 7), which keeps float32
+    renders within ~1e-6 of float64. (Every caller normalises; the general form, with
+    ``a = |d|^2``, had served only non-unit directions given to :func:`intersect`, which
+    now normalises them. A zero ``d`` is not a ray: :func:`live_distance` masks it.)
     """
     oc = o - V3.of(center)
     b = dot(d, oc)

@@ -597,8 +597,8 @@ class Residual(eqx.Module):
     def censor_level(self) -> float:
         """The clip in the comparison space: a censored value's prediction costs below
         it. With ``space = "srgb"`` the encoded clip, as the prediction is encoded (it had
-        been the linear clip: encoded predictions of a target clipped at 0.8 were held
-        below 0.8 instead of 0.906)."""
+        been the linear clip: encoded predictions of a target clipped at 0.8 were held at
+        or above 0.8 instead of 0.906, the encoding of 0.8)."""
         return censor_level(self.clip, self.space)
 
     @property
@@ -1660,6 +1660,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            total_steps[k], np.asarray(losses[k], np.float64), gram, rss,
                            elapsed, solver, int(starts), absolute, rcond, stall))
+    for res, w in zip(out, item_weights):  # (fitting.profile compares them with its own)
+        res.preparation = {**prep, "weights": w, "scale_covariance": scale_covariance}
     return out
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import os
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -38,7 +39,6 @@ from ._fit import (
     fit,
     fit_multi,
     free_specs,
-    loss_floor,
     preparation,
 )
 from ._params import FitError, ParamView, available_params, resolve, split_component
@@ -196,15 +196,15 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         raise FitError(f"result is a fit of {', '.join(result.names)}, not of the free set "
                        f"{', '.join(view.names)}")
     # (a fit with other options had been taken as it was: its loss in other units, so
-    # that with sigma left out an interval of alpha came out [1.58, 1000], not [30.9, 33.1])
-    st = _setup(targets, list(result.scenes), free, boxes=options.get("boxes"), **prep)
-    here = float(_rss(st.residual, list(result.scenes), st.args))
-    if not math.isclose(here, result.loss, rel_tol=1e-3,
-                        abs_tol=4.0 * float(loss_floor(st.args))):
-        raise FitError(f"result was fitted with other options than these: its loss is "
-                       f"{result.loss:.6g}, and {here:.6g} with these options at its "
-                       f"solution; pass profile the fit's options (sigma, weights, mask, "
-                       f"noise, space, saturation_aware, clip)")
+    # that with sigma left out an interval of alpha came out [1.58, 1000], not [30.9, 33.1];
+    # the options are compared, not the loss recomputed: a float32 loss of the fit's
+    # program and of another differ by the renders' rounding, ~1e-5 per value)
+    given = {**prep, "scale_covariance": options.get("scale_covariance")}
+    for key, theirs in result.preparation.items():
+        if not _same(theirs, given.get(key)):
+            raise FitError(f"result was fitted with other options than these: {key} = "
+                           f"{_short(theirs)} in the fit, {_short(given.get(key))} here; "
+                           f"pass profile the fit's options")
     lo, hi = component_bounds(view)
     dof = result.dof
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
@@ -261,6 +261,34 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
                                     f"the interval is around it, relative to its loss")
         out[name] = prof
     return out
+
+
+def _same(a, b) -> bool:
+    """Whether two option values are the same: numbers, strings and paths by value,
+    arrays element by element, lists of them item by item."""
+    if a is b:
+        return True
+    if a is None or b is None:
+        return False
+    if isinstance(a, str | os.PathLike) or isinstance(b, str | os.PathLike):
+        return (isinstance(a, str | os.PathLike) and isinstance(b, str | os.PathLike)
+                and os.fspath(a) == os.fspath(b))
+    if isinstance(a, list | tuple) or isinstance(b, list | tuple):
+        if not (isinstance(a, list | tuple) and isinstance(b, list | tuple)
+                and len(a) == len(b)):
+            return False
+        return all(_same(x, y) for x, y in zip(a, b))
+    try:
+        return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    except (TypeError, ValueError):
+        return False
+
+
+def _short(v) -> str:
+    """An option value for a message: an array by its shape."""
+    if isinstance(v, np.ndarray) or hasattr(v, "shape") and np.ndim(v) > 0:
+        return f"an array of shape {np.shape(v)}"
+    return f"{v!r:.60}"
 
 
 def _component(result: FitResult, name: str, what: str = "value") -> float:

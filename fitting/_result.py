@@ -90,6 +90,10 @@ class FitResult:
     #: by name, for each scale-free value free as a whole: its unit vector (a plane's
     #: normal and offset) with standard errors, and the angle's standard error in degrees
     scale_free: dict = dataclasses.field(default_factory=dict)
+    #: the options that shaped the residuals (mask, weights, noise, sigma, ...,
+    #: scale_covariance) as given, which ``fitting.profile(result=...)`` compares with its
+    #: own; not in the report
+    preparation: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def scene(self) -> Scene:

@@ -214,6 +214,10 @@ def test_srgb_decoding_refuses_integer_codes():
             with pytest.raises(ValueError, match=r"integer input \(dtype (uint8|int32|int64)"
                                                  r"\): .* divide 8-bit codes by 255"):
                 decode(codes)
+    # integers 0 and 1 are fractions (the review: they had been refused), and a traced
+    # integer is not looked at
+    np.testing.assert_array_equal(srgb_decode(np.array([0, 1])), [0.0, 1.0])
+    assert float(srgb_decode_jax(1)) == 1.0 == float(jax.jit(srgb_decode_jax)(jnp.int32(1)))
     # fractions decode, also traced: 128 / 255 by the standard formula
     expected = ((128 / 255 + 0.055) / 1.055) ** 2.4
     assert float(srgb_decode(np.uint8(128) / 255)) == pytest.approx(expected, rel=1e-12)

@@ -842,8 +842,9 @@ def test_srgb_saturation_aware_fit_holds_censored_values_at_the_clip(scene_a):
     """A censored value says only that the truth is at or above the clip, here 0.8 linear.
     A sphere lit by its emission alone (0.915, all of it clipped) from a start of 0.315:
     the fit must end with the sphere at or above 0.8, in the sRGB comparison as in the
-    linear one. (The encoded prediction had been compared with the linear clip, so the
-    sRGB fit stopped at 0.64, whose encoding is 0.8.)"""
+    linear one. (The encoded prediction had been compared with the linear clip, 0.8, so
+    the sRGB fit could stop anywhere from 0.604, whose encoding is 0.8: it stopped at
+    0.64.)"""
     truth = with_leaves(scene_a, **{"materials.kd": [[0.0] * 3, [0.3, 0.6, 0.3]],
                                     "materials.ks": [[0.0] * 3, [0.1] * 3],
                                     "materials.ke": [[0.9] * 3, [0.0] * 3]})

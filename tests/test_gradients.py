@@ -652,7 +652,7 @@ def test_inv_sqrt_value_and_derivative_against_the_closed_form():
 
 
 def test_hit_distance_derivative_matches_finite_differences_for_arbitrary_rays():
-    # dp.intersect with non-unit directions (the general quadratic), rays hitting the
+    # dp.intersect with non-unit directions (normalised inside), rays hitting the
     # sphere from outside and from inside, the plane, and missing everything (t = 0 there,
     # derivative 0); every input moved at once: origin, direction, centre, radius, plane.
     spheres = dp.Spheres([[0.0, 0.0, 0.0]], [1.0], [0])

@@ -11,6 +11,7 @@ from __future__ import annotations
 import re
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -27,8 +28,8 @@ FREE = ["materials.red.kd", "materials.red.ks"]
 def with_red(scene, kd, ks):
     m = scene.materials
     return eqx.tree_at(lambda s: (s.materials.kd, s.materials.ks), scene,
-                       (m.kd.at[0].set(np.asarray(kd, float)),
-                        m.ks.at[0].set(np.asarray(ks, float))))
+                       (m.kd.at[0].set(np.asarray(kd, m.kd.dtype)),
+                        m.ks.at[0].set(np.asarray(ks, m.ks.dtype))))
 
 
 @pytest.fixture(scope="module")
@@ -250,20 +251,37 @@ def test_profile_options_are_checked(linear_problem):
 
 
 def test_a_result_fitted_with_other_options_is_refused(linear_problem):
-    """The fit was weighted by 1 / sigma; a profile without sigma had taken its loss as
-    if unweighted (an audit: alpha's interval [1.58, 1000] instead of [30.9, 33.1]). By
-    hand: the same residuals unweighted are sigma times the weighted ones, so the loss
-    the profile sees is sigma^2 times the fit's."""
+    """The fit was weighted by 1 / sigma; a profile without sigma had taken its loss, in
+    sigmas, as unweighted (an audit: alpha's interval [1.58, 1000] instead of [30.9,
+    33.1]). The options are compared, and the first that differs is named."""
     y, start, result, _ = linear_problem
-    with pytest.raises(fitting.FitError, match="result was fitted with other options than "
-                                               "these") as e:
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "result was fitted with other options than these: sigma = 0.01 in the fit, None "
+            "here; pass profile the fit's options")):
         fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=result)
-    theirs, ours = (float(v) for v in re.findall(r"is (\S+), and (\S+) with", str(e.value))[0])
-    assert theirs == pytest.approx(result.loss, rel=1e-5)
-    assert ours == pytest.approx(SIGMA**2 * result.loss, rel=1e-4)
-    with pytest.raises(fitting.FitError, match="result was fitted with other options"):
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "mask = None in the fit, an array of shape (32, 32) here")):
         fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=result, sigma=SIGMA,
                         mask=np.arange(32 * 32).reshape(32, 32) % 2 == 0)
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "scale_covariance = None in the fit, False here")):
+        fitting.profile(y, start, FREE, ["materials.red.kd[b]"], result=result, sigma=SIGMA,
+                        scale_covariance=False)
+
+
+def test_a_float32_fit_is_profiled_with_its_own_options():
+    """The same options are accepted whatever the float type (a check of the fit's loss
+    recomputed by another program had refused float32 fits: the two renders' rounding,
+    ~1e-5 per value, is O(1) in sigmas of a noise-free target)."""
+    scene = helpers.example_scene(16, 16).astype(jnp.float32)
+    y = np.asarray(dp.render(scene))
+    start = with_red(scene, [0.5, 0.3, 0.1], [0.5] * 3)
+    free = ["materials.red.kd"]
+    weights = np.full((16, 16), 2.0)
+    result = fitting.fit(y, start, free, sigma=SIGMA, weights=weights)
+    p = fitting.profile(y, start, free, ["materials.red.kd[g]"], result=result, sigma=SIGMA,
+                        weights=weights.copy(), max_fits=4)["materials.red.kd[g]"]
+    assert p.lower <= 0.2 <= p.upper
 
 
 def test_a_direction_free_as_a_whole_is_not_profiled_by_component():

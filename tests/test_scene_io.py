@@ -490,7 +490,6 @@ def test_round_trip_property(eye, ka, alpha, center, radius, eq, position, att, 
         ),
         dp.RenderOptions(),
     )
-    assert s.camera.target[0] != s.camera.eye[0]
     assert_leaves_identical(loads_scene(dumps_scene(s)), s)
 
 

@@ -638,6 +638,11 @@ def test_render_batch_matches_single_renders():
     np.testing.assert_allclose(ds.render_batch(iter(scenes)), batch, rtol=0, atol=1e-6)
     assert leaves_equal(ds.index_scene(stacked, 3), scenes[3])
     assert leaves_equal(ds.index_scene(stacked, np.int64(-1)), scenes[4])
+    # 0-d integer arrays and traced indices too (the review: they had been refused)
+    assert leaves_equal(ds.index_scene(stacked, jnp.array(2)), scenes[2])
+    np.testing.assert_array_equal(
+        jax.jit(lambda i: ds.index_scene(stacked, i).camera.eye)(np.array(1)),
+        scenes[1].camera.eye)
     # (7 of 5 had been scene 4; a single scene's batch size its eye's 3, then an IndexError)
     with pytest.raises(IndexError, match=r"i = 7: must be an integer in \[-5, 5\)"):
         ds.index_scene(stacked, 7)

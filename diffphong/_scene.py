@@ -354,7 +354,13 @@ class Scene(eqx.Module):
             ambient_attenuation=o.ambient_attenuation,
         )
         kw.update(changes)
-        return eqx.tree_at(lambda s: s.options, self, RenderOptions(**kw))
+        new = RenderOptions(**kw)
+        # in the scene's float type (the constructor's is JAX's default: a float32 scene
+        # under jax_enable_x64 had got float64 colours, and renders, from a switch)
+        new = eqx.tree_at(lambda r: (r.background, r.global_ambient), new,
+                          (new.background.astype(o.background.dtype),
+                           new.global_ambient.astype(o.global_ambient.dtype)))
+        return eqx.tree_at(lambda s: s.options, self, new)
 
     def astype(self, dtype) -> Scene:
         """The same scene with every float leaf cast to ``dtype``."""

@@ -749,6 +749,13 @@ def test_float32_matches_float64(example_scene):
     img32 = dp.render(example_scene.astype(jnp.float32))
     assert img32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(img32, np.float64), img64, rtol=1e-5, atol=1e-6)
+    # a switch keeps the scene's float type (under x64 the colours had become float64, and
+    # with them the render: a float32 saturation-aware fit failed in its solver)
+    flipped = example_scene.astype(jnp.float32).replace_options(clamp=False,
+                                                                background=[0.1, 0.2, 0.3])
+    assert {x.dtype for x in jax.tree_util.tree_leaves(flipped)
+            if eqx.is_inexact_array(x)} == {jnp.dtype(jnp.float32)}
+    assert dp.render(flipped).dtype == jnp.float32
 
 
 # ----------------------------------------------------------------------------- robustness

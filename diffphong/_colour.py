@@ -143,7 +143,8 @@ def srgb_decode(encoded) -> np.ndarray:
         encoded: sRGB-encoded values, any shape.
 
     Returns:
-        Linear values, same shape, input's floating dtype.
+        Linear values, same shape, input's floating dtype (float64 for the integers 0
+        and 1).
 
     Raises:
         ValueError: integer input above 1 (codes of an 8- or 16-bit image must be divided

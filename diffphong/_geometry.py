@@ -88,9 +88,9 @@ class Hit(eqx.Module):
     """The nearest hit of each ray: distance, object index, point and viewer-facing normal.
 
     ``object_id`` counts spheres first, then planes (``-1`` where nothing was hit); ``t``
-    and ``normal`` hold 0 where ``hit`` is False, and ``point`` the ray's origin. From
-    :func:`intersect` and :func:`~diffphong.radiance` ``t`` is the distance along the
-    ray; inside the renderer it is in units of ``|d|``. ``point`` and ``normal`` are
+    and ``normal`` hold 0 where ``hit`` is False, and ``point`` the ray's origin. ``t`` is
+    the distance along the ray (every direction is a unit vector by then, also those
+    given to :func:`intersect` and :func:`~diffphong.radiance`). ``point`` and ``normal`` are
     :class:`V3` inside the renderer and ``(..., 3)`` arrays from :func:`intersect`.
     """
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import numbers
 import operator
 from collections.abc import Sequence
 
@@ -15,6 +14,8 @@ from tqdm.auto import tqdm
 from diffphong._compile import jit
 from diffphong._render import _render
 from diffphong._scene import Scene, structure_difference
+
+from ._errors import integer_at_least
 
 #: Scenes rendered side by side (vmapped) in each call of a batch, on a CPU and on
 #: accelerators. A fixed number: XLA fuses a vmapped render differently for each batch
@@ -156,9 +157,7 @@ def render_batch(
     if chunk is None:
         first = scenes if isinstance(scenes, Scene) else (scenes[0] if scenes else None)
         chunk = auto_chunk(first) if first is not None else 1
-    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral) or chunk < 1:
-        raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
-    chunk = int(chunk)
+    chunk = integer_at_least("chunk", chunk, 1)
     if isinstance(scenes, Scene):
         host = jax.tree_util.tree_map(np.asarray, scenes)
         n = batch_size(host)

@@ -51,7 +51,7 @@ from diffphong._scene_io import dumps_scene
 
 from ._batch import render_stacked, stack_host
 from ._config import SynthConfig
-from ._errors import DatasetError, DatasetExistsError, show
+from ._errors import DatasetError, DatasetExistsError, integer_at_least, show
 from ._noise import apply_noise
 from ._sampler import _check_seed, sample_host_scene, sample_keys
 
@@ -345,9 +345,7 @@ def generate_dataset(
     if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_SAMPLES:
         raise ValueError(f"n = {n!r}: must be an integer in [1, 2**32] (sample indices are "
                          f"32-bit)")
-    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral) or chunk < 1:
-        raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
-    n, chunk = int(n), int(chunk)
+    n, chunk = int(n), integer_at_least("chunk", chunk, 1)
     seed = _check_seed(seed)
     out = Path(out)
     size = min(chunk, n)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,14 @@ def _show(v: Any, depth: int = 0) -> str:
     if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
         return str(int(v))
     return repr(v)
+
+
+def integer_at_least(name: str, v: Any, least: int) -> int:
+    """``v`` as an int if it is an integer (numpy's too, not a bool) >= ``least``, else a
+    ``ValueError`` naming ``name`` and the value."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < least:
+        raise ValueError(f"{name} = {v!r}: must be an integer >= {least}")
+    return int(v)
 
 
 class ConfigError(ValueError):

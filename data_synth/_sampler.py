@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import math
-import numbers
 from collections.abc import Sequence
 
 import jax
@@ -31,7 +30,7 @@ from diffphong._colour import hsv_to_rgb
 from diffphong._scene import Camera, Lights, Materials, Planes, RenderOptions, Scene, Spheres
 
 from ._config import LightPrior, SynthConfig
-from ._errors import ConfigError
+from ._errors import ConfigError, integer_at_least
 from ._noise import host_rng
 
 #: Attempts at placing one sphere before the layout is started again, and layouts tried.
@@ -307,8 +306,6 @@ def sample_scenes(
     if indices is None:
         if n is None:
             raise TypeError("sample_scenes needs n or indices")
-        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
-            raise ValueError(f"n = {n!r}: must be an integer >= 0")  # (-1 had given [])
-        indices = range(int(n))
+        indices = range(integer_at_least("n", n, 0))  # (-1 had given [])
     keys = sample_keys(seed, indices)
     return [sample_scene(config, k[0]) for k in keys]

@@ -599,7 +599,9 @@ class Residual(eqx.Module):
         it. With ``space = "srgb"`` the encoded clip, as the prediction is encoded (it had
         been the linear clip: encoded predictions of a target clipped at 0.8 were held at
         or above 0.8 instead of 0.906, the encoding of 0.8)."""
-        return censor_level(self.clip, self.space)
+        if self.space == "srgb":  # (a float: the residual's program holds a constant)
+            return float(srgb_encode(np.float64(self.clip)))
+        return float(self.clip)
 
     @property
     def view(self) -> ParamView:
@@ -1040,14 +1042,6 @@ def _load_mask(mask, shape) -> np.ndarray:
     return m
 
 
-def censor_level(clip: float, space: str) -> float:
-    """The saturation-aware fit's clip in the comparison ``space``: ``clip`` itself, or
-    its sRGB encoding (a float, so that the residual's program holds it as a constant)."""
-    if space == "srgb":
-        return float(srgb_encode(np.float64(clip)))
-    return float(clip)
-
-
 def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aware, clip,
              space, nan_policy, poisson_floor):
     """Validate one target and build its (comparison-space target, weights, saturated)."""
@@ -1292,12 +1286,15 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     return _Setup(residual, view, theta0, args, n_used, tuple(notes))
 
 
-def _censored_at_solution(setup: _Setup, scenes) -> int:
-    """How many target values at the clip a saturation-aware fit's ``scenes`` predict at
-    or above it: their residual ``min(pred - clip, 0)`` is 0 there whatever the values,
-    so they are no residuals (an audit: counted, they made chi^2 / dof 0.69 at 31 %
-    clipped, and the pooled standard errors 1.2x too small)."""
+def _residuals_counted(setup: _Setup, scenes) -> int:
+    """The number of residuals of ``setup`` at its fitted ``scenes``: those weighted, less
+    the target values at the clip that a saturation-aware fit predicts at or above it:
+    their residual ``min(pred - clip, 0)`` is 0 there whatever the values, so they are no
+    residuals (an audit: counted, they made chi^2 / dof 0.69 at 31 % clipped, and the
+    pooled standard errors 1.2x too small)."""
     res = setup.residual
+    if not res.saturation_aware:
+        return setup.n_used
     count = 0
     for scene, w, sat in zip(scenes, setup.args[2], setup.args[3]):
         pred = np.asarray(dp.render(scene.replace_options(clamp=False)), np.float64)
@@ -1305,22 +1302,15 @@ def _censored_at_solution(setup: _Setup, scenes) -> int:
             pred = srgb_encode(np.clip(pred, 0.0, 1.0))
         count += int(np.sum(np.asarray(sat) & (np.asarray(w) > 0)
                             & (pred >= res.censor_level)))
-    return count
-
-
-def _residuals_counted(setup: _Setup, scenes) -> int:
-    """The number of residuals of ``setup`` at its fitted ``scenes``: those weighted, less
-    a saturation-aware fit's censored values predicted at or above the clip."""
-    if not setup.residual.saturation_aware:
-        return setup.n_used
-    return max(setup.n_used - _censored_at_solution(setup, scenes), 1)
+    return max(setup.n_used - count, 1)
 
 
 def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rss, t_solve,
-            solver, starts, absolute, rcond, stall=None) -> FitResult:
+            solver, starts, absolute, rcond, stall=None, counted=None) -> FitResult:
     """The result of one batch item from host (numpy) arrays: ``thetas`` ``(starts, p)``
     natural values of every start, ``gram`` (J^T J) and ``rss`` at the best one (``None``:
-    that start's loss)."""
+    that start's loss); ``counted``: :func:`_residuals_counted` there, if the stall test
+    has counted them already."""
     view = setup.view
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
     theta = thetas[best]
@@ -1337,7 +1327,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         g = np.zeros(theta.size)
         g[sl] = theta[sl]
         gauges.append(g)
-    n_used = _residuals_counted(setup, fitted_scenes)
+    n_used = _residuals_counted(setup, fitted_scenes) if counted is None else counted
     unc = analyse_gram(gram, rss, comp, bases, n_used, rcond=rcond,
                        scale_by_residuals=not absolute,
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
@@ -1423,10 +1413,12 @@ POISSON_PASSES = 3
 POISSON_TOLERANCE = 1e-3
 
 
-def _assess(residual, setups, host, numbers, dtype, absolute: bool):
-    """Per batch item of a solve: ``(J^T J, r^T r or None, stall)`` at its best start
-    (``None``: the solver's own r^T r, its loss; the stall test: :func:`stalled`), and the
-    residuals and Jacobian blocks if they had to be fetched (else ``None``). ``host``: the
+def _assess(residual, setups, host, numbers, dtype, absolute: bool, fitted):
+    """Per batch item of a solve: ``(J^T J, r^T r or None, stall, counted)`` at its best
+    start (``None``: the solver's own r^T r, its loss; the stall test: :func:`stalled`;
+    ``counted``: :func:`_residuals_counted`, where the stall test needed it), and the
+    residuals and Jacobian blocks if they had to be fetched (else ``None``); ``fitted``:
+    per item, the solve's scenes at its best start. ``host``: the
     first six of ``numbers`` (see :func:`_solve`) on the host."""
     thetas, codes, _, losses, grams, grads = host
     rows = max(y.size // 3 for y in setups[0].args[1])  # residuals per channel plane
@@ -1443,13 +1435,14 @@ def _assess(residual, setups, host, numbers, dtype, absolute: bool):
         best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
         # only a solve that claims convergence (not one capped by max_steps)
         converged = _result_message(int(codes[k][best]))[0] == "successful"
-        # (the variance estimate's count, as in _finish; only where it is used)
-        n = st.n_used if absolute or not converged else _residuals_counted(
-            st, residual.scenes(thetas[k][best], st.args[0]))
+        # (the variance estimate's count, as in _finish, which reuses it; only where it is
+        # used)
+        counted = None if absolute or not converged else _residuals_counted(st, fitted[k])
         stall = stalled(st.view, thetas[k][best], gram, grads[k],
-                        float(loss[best]) if rss is None else rss, n, absolute,
+                        float(loss[best]) if rss is None else rss,
+                        st.n_used if counted is None else counted, absolute,
                         2.0 * float(loss_floor(st.args))) if converged else None
-        found.append((gram, rss, stall))
+        found.append((gram, rss, stall, counted))
     return found, fetched
 
 
@@ -1639,8 +1632,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                                          batch_mode)
             host = jax.device_get(numbers[:6])
             total_steps = total_steps + np.asarray(host[2])
-            found, fetched = _assess(s0.residual, setups, host, numbers, dtype, absolute)
-            if all(stall is None for _, _, stall in found) or attempt == RESUMES:
+            found, fetched = _assess(s0.residual, setups, host, numbers, dtype, absolute,
+                                     fitted_all)
+            if all(stall is None for _, _, stall, _ in found) or attempt == RESUMES:
                 break
             # Resume every start from where it ended (inside the bounds, where the
             # reparameterisation's derivative is not vanishingly small).
@@ -1656,10 +1650,10 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     elapsed = (time.perf_counter() - t0) / b
     thetas, codes, _, losses = host[:4]
     out = []
-    for k, (st, (gram, rss, stall)) in enumerate(zip(setups, found)):
+    for k, (st, (gram, rss, stall, counted)) in enumerate(zip(setups, found)):
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            total_steps[k], np.asarray(losses[k], np.float64), gram, rss,
-                           elapsed, solver, int(starts), absolute, rcond, stall))
+                           elapsed, solver, int(starts), absolute, rcond, stall, counted))
     for res, w in zip(out, item_weights):  # (fitting.profile compares them with its own)
         res.preparation = {**prep, "weights": w, "scale_covariance": scale_covariance}
     return out

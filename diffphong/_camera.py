@@ -10,12 +10,18 @@ from ._safe import TINY, V3, cross, dot, safe_normalize, unit_direction
 from ._scene import Camera, _size
 
 
-def camera_frame(camera: Camera):
-    """``(f, r, u)``: forward, right and up unit vectors (as :class:`V3`) of the camera."""
+def _frame(camera: Camera) -> tuple[V3, V3, V3]:
     f = unit_direction(V3.of(camera.target) - V3.of(camera.eye))
     r = safe_normalize(cross(f, unit_direction(V3.of(camera.up))))
     u = cross(r, f)
     return f, r, u
+
+
+def camera_frame(camera: Camera) -> tuple[Array, Array, Array]:
+    """``(f, r, u)``: the camera's forward, right and up unit vectors, arrays ``(3,)``
+    (SPEC section 1: ``f = normalize(target - eye)``, ``r = normalize(cross(f, up))``,
+    ``u = cross(r, f)``). ``r`` and ``u`` are zero where ``up`` is parallel to ``f``."""
+    return tuple(jnp.stack(list(v)) for v in _frame(camera))
 
 
 def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
@@ -36,7 +42,7 @@ def primary_rays(camera: Camera, samples: int = 1, row0=0, rows: int | None = No
     """
     dtype = camera.eye.dtype
     W, H = camera.width, camera.height
-    f, r, u = camera_frame(camera)
+    f, r, u = _frame(camera)
     tan_half = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
     off = sample_offsets(samples, dtype)  # (k, 2)
     j = jnp.arange(W, dtype=dtype)[None, None, :] + off[:, 0, None, None]  # (k, 1, W)

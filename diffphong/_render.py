@@ -200,9 +200,10 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
     array, whose one-hot construction XLA fuses into every consumer (in forward-mode
     Jacobians that costs ~1.7x). The hits are not stored (see :func:`materialise`): the
     fitting Jacobian is one JVP per free parameter, and stored hits would keep them
-    from sharing their primal values (value and Jacobian 1.2x slower at 128^2); the
-    caller may store them once, outside its JVPs, and pass them as ``hits``
-    (:func:`primary_hits` of a scene with this camera and geometry).
+    from sharing their primal values (value and Jacobian 1.2x slower at 128^2).
+    ``hits``: the primary rays' hits, computed and stored once outside the JVPs; the
+    fitting residual passes them (``diffphong._render.primary_hits``, an internal helper)
+    when no free parameter moves the camera or the geometry. Leave it ``None``.
     """
     require_scene(scene)
     image = _image(scene, stored=False)

@@ -616,6 +616,21 @@ def test_primary_ray_directions():
             dp.generate_rays(cam, bad)
 
 
+def test_camera_frame_by_hand():
+    # eye (0, 0, 5) looking at the origin with up +y: f = -z, r = f x up = +x, u = r x f = +y
+    cam = dp.Camera([0.0, 0.0, 5.0], [0.0, 0.0, 0.0], [0.0, 3.0, 0.0], 40.0, 8, 6)
+    f, r, u = dp.camera_frame(cam)
+    for got, exp in zip((f, r, u), ([0, 0, -1], [1, 0, 0], [0, 1, 0])):
+        assert isinstance(got, jax.Array) and got.shape == (3,)
+        np.testing.assert_allclose(got, exp, atol=1e-15)
+    # a tilted up is made orthogonal to f: the frame of GENERIC, built in numpy
+    cam = dp.Camera(GENERIC["eye"], GENERIC["target"], GENERIC["up"], 50.0, 9, 7)
+    f_np = unit(np.subtract(GENERIC["target"], GENERIC["eye"]))
+    r_np = unit(np.cross(f_np, GENERIC["up"]))
+    for got, exp in zip(dp.camera_frame(cam), (f_np, r_np, np.cross(r_np, f_np))):
+        np.testing.assert_allclose(got, exp, rtol=1e-12, atol=1e-15)
+
+
 def test_known_world_point_orientation():
     """The top-left pixel of the downward camera looks towards -x (left) and +y (up)."""
     t = np.tan(np.radians(30.0))

@@ -164,7 +164,8 @@ class Dataset:
 
     def load_batch(self, indices: Sequence[int] | None = None) -> Batch:
         """Samples ``indices`` (default: all) stacked: images ``(n, H, W, 3)`` float32 and
-        one scene whose leaves have a leading ``n`` axis (for ``eqx.filter_vmap``)."""
+        one scene whose leaves have a leading ``n`` axis (for ``eqx.filter_vmap``, and as
+        the initial scenes of ``fitting.fit_batch``)."""
         indices = range(len(self)) if indices is None else list(indices)
         samples = [self[i] for i in indices]
         if not samples:

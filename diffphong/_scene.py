@@ -385,14 +385,29 @@ def structure_difference(a: Scene, b: Scene) -> str | None:
     return None
 
 
+def stacked_size(scene: Scene) -> int | None:
+    """The leading axis's length of a stacked batch of scenes (``data_synth.stack_scenes``,
+    ``Dataset.load_batch``), whose ``camera.eye`` is ``(n, 3)``; ``None`` for one scene."""
+    shape = np.shape(scene.camera.eye)
+    return int(shape[0]) if len(shape) == 2 else None
+
+
 def require_scene(value, what: str = "scene") -> None:
     """A ``TypeError`` naming ``what`` and the type given, unless ``value`` is a
-    :class:`Scene` (a scene file's path, for one, is read by ``load_scene``)."""
+    :class:`Scene` (a scene file's path, for one, is read by ``load_scene``); a
+    ``ValueError`` for a stacked batch of scenes (NumPy's or JAX's broadcasting errors
+    from inside the render had said nothing of the batch)."""
     if not isinstance(value, Scene):
         hint = (" (diffphong.load_scene reads a scene file)"
                 if isinstance(value, str | bytes | os.PathLike) else "")
         raise TypeError(f"{what} must be a diffphong.Scene, not {type(value).__name__} "
                         f"{_short_repr(value)}{hint}")
+    n = stacked_size(value)
+    if n is not None:
+        raise ValueError(f"{what} is a stacked batch of {n} scenes (its camera.eye has shape "
+                         f"{np.shape(value.camera.eye)}, not (3,)): take one with "
+                         f"data_synth.index_scene(scene, i), or map over them with "
+                         f"eqx.filter_vmap")
 
 
 def _short_repr(value) -> str:

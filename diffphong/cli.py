@@ -267,8 +267,8 @@ def _cmd_fit(args) -> int:
             raise CLIError(f"{target} is {image.shape[1]}x{image.shape[0]} pixels, but "
                            f"{path} renders {cam.width}x{cam.height} ([camera] width and "
                            f"height): give a scene of the target's size")
-    for target, scene, path in zip(targets, scenes, args.scenes):
-        note = _settings_mismatch(target, scene, path)
+    for target, image, scene, path in zip(targets, images, scenes, args.scenes):
+        note = _settings_mismatch(target, image, scene, path, args.saturation_aware)
         if note:
             print(f"warning: {note}", file=sys.stderr)
     opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
@@ -364,36 +364,57 @@ def _plot_extensions() -> tuple[str, ...]:
 RENDER_SWITCHES = ("model", "samples", "shadows", "clamp", "ambient_attenuation")
 
 
-def _settings_mismatch(target, scene, scene_path) -> str | None:
-    """A warning when ``target``'s header holds the scene it was rendered from (as
-    ``diffphong render`` writes it) and that scene's render switches differ from those of
-    the scene the fit renders; ``None`` otherwise (no header scene, or the same switches).
+def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False) -> str | None:
+    """A warning when the target was made with other render switches than the scene the
+    fit renders; ``None`` otherwise.
 
-    The fit always renders with its own scene's switches, and a target rendered with other
-    ones (Blinn-Phong, supersampling, shadows) is then fitted by a different model without
-    any error: the fitted values come out biased.
+    The switches are read from ``target``'s header, where it holds the scene it was
+    rendered from (as ``diffphong render`` writes it). The fit always renders with its own
+    scene's switches, and a target rendered with other ones (Blinn-Phong, supersampling,
+    shadows) is then fitted by a different model without any error: the fitted values
+    come out biased.
+
+    ``clamp`` is compared as the target's values are. An integer file (PNG, TIFF, JPEG)
+    is clipped at 1 by its format whatever its render's clamp (a PNG of a ``clamp =
+    false`` render is a clamped image): its header's clamp is not compared, and where it
+    holds values at exactly 1, header or not, an unclamped fit is warned about. A
+    saturation-aware fit compares clipped values as censored, which suits targets clamped
+    or not, so ``clamp`` is not compared there.
     """
-    from ._image_io import load_metadata
+    import numpy as np
+
+    from ._image_io import INTEGER_EXTENSIONS, load_metadata
     from ._scene_io import loads_scene
 
+    ext = os.path.splitext(str(target))[1].lower()
+    n_clipped = int(np.sum(np.asarray(image) == 1.0)) if ext in INTEGER_EXTENSIONS else 0
+    recorded = None
     text = load_metadata(target).get("scene")
-    if text is None:
-        return None
-    try:
-        recorded = loads_scene(text, source=f"{target} header").options
-    except ValueError:  # not a scene this version reads: nothing to compare
-        return None
-    keys = [k for k in RENDER_SWITCHES
-            if getattr(recorded, k) != getattr(scene.options, k)]
-    if not keys:
-        return None
+    if text is not None:
+        try:
+            recorded = loads_scene(text, source=f"{target} header").options
+        except ValueError:  # not a scene this version reads: nothing to compare
+            recorded = None
+    opts = scene.options
+    clamp_also = not saturation_aware and ext not in INTEGER_EXTENSIONS
+    keys = [] if recorded is None else [
+        k for k in RENDER_SWITCHES
+        if (k != "clamp" or clamp_also) and getattr(recorded, k) != getattr(opts, k)]
+    notes = []
+    if keys:
+        def said(options):
+            return ", ".join(f"{k}={getattr(options, k)}" for k in keys)
 
-    def said(options):
-        return ", ".join(f"{k}={getattr(options, k)}" for k in keys)
-
-    return (f"{target} was rendered with {said(recorded)} (its header), but the fit renders "
-            f"{scene_path} with {said(scene.options)}; set [render] in {scene_path} to "
-            f"fit the same model")
+        notes.append(f"{target} was rendered with {said(recorded)} (its header), but the "
+                     f"fit renders {scene_path} with {said(opts)}")
+    if n_clipped and not opts.clamp and not saturation_aware:
+        notes.append(f"{target} holds {n_clipped} value(s) clipped at 1 by its {ext} "
+                     f"format, but the fit renders {scene_path} with clamp=False and "
+                     f"compares them unclipped (set clamp = true, or use "
+                     f"--saturation-aware)")
+    if not notes:
+        return None
+    return f"{'; '.join(notes)}; set [render] in {scene_path} to fit the same model"
 
 
 def _sensor_inputs(args, images):

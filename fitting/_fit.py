@@ -28,7 +28,7 @@ from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
-from diffphong._scene import require_scene, structure_difference
+from diffphong._scene import require_scene, stacked_size, structure_difference
 
 from ._bounds import (
     NUDGE,
@@ -1238,7 +1238,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     for k, sc in enumerate(scenes):
         try:
             require_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]")
-        except TypeError as e:
+        except (TypeError, ValueError) as e:
             raise FitError(str(e)) from None
         for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
             if not np.all(np.isfinite(np.asarray(leaf))):
@@ -1699,9 +1699,10 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     (vmapped on accelerators; on CPU lax.mapped, except BFGS and Adam over several items,
     which are vmapped; option ``batch``).
 
-    ``scene`` is the initial scene of every item, or one scene per item (same structure);
-    ``weights`` likewise one array for every item or a list of arrays, one per item (for
-    example each sample's ``data_synth`` sensor weights).
+    ``scene`` is the initial scene of every item, one scene per item (same structure), or
+    a stacked batch of them (``data_synth.Dataset.load_batch``'s scene: item ``i`` starts
+    from its scene ``i``); ``weights`` likewise one array for every item or a list of
+    arrays, one per item (for example each sample's ``data_synth`` sensor weights).
     """
     if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:
         raise FitError(f"targets of shape {np.shape(targets)}: fit_batch needs a batch "
@@ -1709,7 +1710,11 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     targets = list(targets)
     if not targets:
         raise FitError("fit_batch was given no targets")
-    scenes = list(scene) if isinstance(scene, list | tuple) else [scene] * len(targets)
+    n_stacked = stacked_size(scene) if isinstance(scene, Scene) else None
+    if n_stacked is not None:  # (its leaves had reached NumPy's broadcasting as they were)
+        scenes = [jax.tree_util.tree_map(lambda x, i=i: x[i], scene) for i in range(n_stacked)]
+    else:
+        scenes = list(scene) if isinstance(scene, list | tuple) else [scene] * len(targets)
     if len(scenes) != len(targets):
         raise FitError(f"{len(targets)} targets but {len(scenes)} scenes")
     return _run([[t] for t in targets], [[s] for s in scenes], free, **options)

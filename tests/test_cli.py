@@ -424,11 +424,61 @@ def test_fit_warns_when_the_target_was_rendered_with_other_switches(tmp_path, sc
     # The scene file set to the target's switches: nothing to warn about.
     same = tmp_path / "same.toml"
     same.write_text(SCENE + '\n[render]\nmodel = "blinn-phong"\nsamples = 2\n')
-    assert _settings_mismatch(target, dp.load_scene(same), same) is None
+    assert _settings_mismatch(target, dp.load_image(target), dp.load_scene(same),
+                              same) is None
     # A target without a header scene (written by save_image) is not compared.
     plain = tmp_path / "plain.exr"
     dp.save_image(plain, dp.load_image(target))
-    assert _settings_mismatch(plain, dp.load_scene(scene_file), scene_file) is None
+    assert _settings_mismatch(plain, dp.load_image(plain), dp.load_scene(scene_file),
+                              scene_file) is None
+
+
+def test_fit_clamp_warning_follows_the_targets_values(tmp_path, scene_file, capsys):
+    """An audit: a PNG of a ``clamp = false`` render is clipped at 1 by its format. The
+    warning had told a saturation-aware fit, which was right, to set clamp = false, and a
+    fit that did so (unclamped, not saturation-aware) ended at kd 1 instead of 0.6 without
+    a word."""
+    hdr = tmp_path / "hdr.toml"
+    bright = SCENE.replace("diffuse = 20", "diffuse = 60").replace("specular = 20",
+                                                                    "specular = 60")
+    hdr.write_text(bright + "\n[render]\nclamp = false\n")
+    png, exr = tmp_path / "t.png", tmp_path / "t.exr"
+    for out in (png, exr):
+        assert main(["render", str(hdr), "-o", str(out)]) == 0
+    import OpenImageIO as oiio
+
+    codes = oiio.ImageBuf(str(png)).get_pixels(oiio.UINT8)[..., :3]
+    n_255 = int(np.sum(codes == 255))
+    assert n_255 > 0  # the scene's highlight is brighter than 1
+    scene_file.write_text(bright)
+    clamped, unclamped = dp.load_scene(scene_file), dp.load_scene(hdr)
+    image = dp.load_image(png)
+
+    def note(target, scene, path, aware=False):
+        return _settings_mismatch(target, dp.load_image(target), scene, path, aware)
+
+    # The PNG is a clamped image: a clamped or a saturation-aware fit is the same model.
+    assert note(png, clamped, scene_file) is None
+    assert note(png, clamped, scene_file, True) is None
+    assert note(png, unclamped, hdr, True) is None
+    # An unclamped fit compares the clipped values unclipped: warned, with their count.
+    said = note(png, unclamped, hdr)
+    assert said == (f"{png} holds {n_255} value(s) clipped at 1 by its .png format, but the "
+                    f"fit renders {hdr} with clamp=False and compares them unclipped (set "
+                    f"clamp = true, or use --saturation-aware); set [render] in {hdr} to "
+                    f"fit the same model")
+    # The same PNG values without a header: the same warning.
+    plain = tmp_path / "plain.png"
+    dp.save_image(plain, image)
+    assert f"{plain} holds {n_255} value(s) clipped at 1" in note(plain, unclamped, hdr)
+    # An EXR keeps values above 1: its header's clamp is compared, unless saturation-aware.
+    assert "clamp=False (its header)" in note(exr, clamped, scene_file)
+    assert note(exr, clamped, scene_file, True) is None
+    assert note(exr, unclamped, hdr) is None
+    # Through the command line: no warning for the saturation-aware fit of the PNG.
+    assert main(["fit", str(png), "--scene", str(scene_file), "--free", "materials.blue.kd",
+                 "--saturation-aware", "-o", str(tmp_path / "fit.toml")]) == 2
+    assert "warning:" not in capsys.readouterr().err
 
 
 def test_output_names_too_long_or_under_a_file(tmp_path, scene_file, capsys):

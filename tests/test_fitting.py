@@ -284,6 +284,33 @@ def test_batch_fit_takes_one_weight_array_per_item(noise_study):
         fitting.fit_batch(noisy[:2], start, MATERIAL, weights=w + w[:1])
 
 
+def test_batch_fit_takes_a_stacked_scene(noise_study, scene_a):
+    """A stacked batch (``Dataset.load_batch``'s scene) starts item i from its scene i; it
+    had reached NumPy's broadcasting ("could not broadcast input array from shape (12,)
+    into shape (3,)"), and ``dp.render`` and ``fitting.fit`` JAX's."""
+    from data_synth import stack_scenes
+
+    noisy, start, batch = noise_study
+    other = perturbed(scene_a, MATERIAL, seed=1)
+    kw = dict(sigma=SIGMA, scale_covariance=False)
+    res = fitting.fit_batch(noisy[:2], stack_scenes([start, other]), MATERIAL, **kw)
+    for r, s in zip(res, (start, other)):
+        np.testing.assert_array_equal(flat(r.initial, MATERIAL), theta_of(s, MATERIAL))
+    assert not np.array_equal(theta_of(start, MATERIAL), theta_of(other, MATERIAL))
+    np.testing.assert_allclose(flat(res[0].value, MATERIAL), flat(batch[0].value, MATERIAL),
+                               rtol=1e-6, atol=1e-9)
+    assert res[1].success
+    stacked = stack_scenes([start, other, start])
+    said = ("is a stacked batch of 3 scenes (its camera.eye has shape (3, 3), not (3,)): take "
+            "one with data_synth.index_scene(scene, i), or map over them with eqx.filter_vmap")
+    with pytest.raises(ValueError, match=re.escape("scene " + said)):
+        dp.render(stacked)
+    with pytest.raises(FitError, match=re.escape("the initial scene " + said)):
+        fitting.fit(noisy[0], stacked, MATERIAL)
+    with pytest.raises(FitError, match="2 targets but 3 scenes"):
+        fitting.fit_batch(noisy[:2], stacked, MATERIAL)
+
+
 def test_vmapped_batch_equals_mapped_batch(noise_study):
     # "map" (lax.map, the CPU default) and "vmap" (lock step) solve the same problems.
     noisy, start, mapped = noise_study

@@ -177,8 +177,9 @@ def _add_fit(sub):
     p.add_argument("--sensor", dest="sensors", action="append", default=[],
                    metavar="NOISE.json",
                    help="weight by the sensor model of a diffphong synth sample's noise "
-                   "record (per-pixel 1/sigma, no rescaling; the target is divided by its "
-                   "exposure); one for every target or one per target, in order")
+                   "record (per-value 1/sigma from the model's predictions, no rescaling; "
+                   "the target is divided by its exposure); one for every target or one "
+                   "per target, in order")
     p.add_argument("--saturation-aware", action="store_true",
                    help="treat pixels at the clip value as censored (render unclamped)")
     p.add_argument("--space", default="linear", choices=("linear", "srgb"),
@@ -277,7 +278,7 @@ def _cmd_fit(args) -> int:
     if args.sigma is not None:
         opts["scale_covariance"] = False
     if args.sensors:
-        images, opts["weights"] = _sensor_inputs(args, images)
+        images, opts["variance"] = _sensor_inputs(args, images)
         opts["scale_covariance"] = False
     profiled = None
     if args.profile is not None:
@@ -418,7 +419,8 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False)
 
 
 def _sensor_inputs(args, images):
-    """Targets divided by their exposure and their 1/sigma weights, from --sensor files."""
+    """Targets divided by their exposure and their noise variance functions (the fit's
+    option ``variance``: weights from the model's predictions), from --sensor files."""
     import json
 
     from data_synth import ConfigError, SensorModel
@@ -429,7 +431,7 @@ def _sensor_inputs(args, images):
         raise CLIError(f"{len(args.sensors)} --sensor files for {len(images)} target(s): "
                        f"give one for all or one per target")
     files = args.sensors * len(images) if len(args.sensors) == 1 else args.sensors
-    targets, weights = [], []
+    targets, variances = [], []
     for path, image in zip(files, images):
         try:
             with open(path, encoding="utf-8-sig") as f:  # (a byte-order mark skipped)
@@ -437,7 +439,7 @@ def _sensor_inputs(args, images):
             if not isinstance(record, dict):
                 raise ValueError("not a JSON object")
             sensor = SensorModel.from_record(record)
-            target, w = sensor.fit_inputs(image)
+            target, _ = sensor.fit_inputs(image)  # (also refuses a sensor without noise)
         except FileNotFoundError:
             raise CLIError(f"--sensor {path}: no such file") from None
         except IsADirectoryError:
@@ -449,8 +451,8 @@ def _sensor_inputs(args, images):
         except RecursionError:
             raise CLIError(f"--sensor {path}: JSON nested too deeply to read") from None
         targets.append(target)
-        weights.append(w)
-    return targets, (weights[0] if len(weights) == 1 else weights)
+        variances.append(sensor.target_variance)
+    return targets, (variances[0] if len(variances) == 1 else variances)
 
 
 # ---------------------------------------------------------------------------- synth

@@ -6,8 +6,9 @@ The dataset (default: in a temporary directory) has two spheres over a floor, a 
 a directional light, shot and read noise and 16-bit PNG observations. For each sample the
 true scene, with sphere 0's material reset to a neutral guess (kd = 0.5, ks = 0.3,
 alpha = 20), is fitted to the observed image with ``fitting.fit``, weighted by the
-sample's recorded sensor model (``Dataset.sensor(i).fit_inputs``: the observed image over
-its exposure and its ``1 / sigma`` weights; shot noise makes highlights
+sample's recorded sensor model (``Dataset.sensor(i)``: the observed image over its
+exposure, ``fit_inputs``, and ``1 / sigma`` weights from the noise variance at the model's
+predictions, ``target_variance``; shot noise makes highlights
 noisier than shadows, so one pooled residual variance would understate the errors of ks
 and alpha by up to 2-3x); the script prints the truth, the fit and its standard error, and
 a summary of the errors over the dataset, with the median of |error| / standard error
@@ -76,10 +77,11 @@ def recover(out: Path, n: int, size: int, seed: int, force: bool = False) -> lis
     data = ds.Dataset(out)
     rows = []
     for i, (observed, _clean, scene) in enumerate(data):
-        # the render's scale (observed / exposure) and its 1 / sigma weights
-        target, weights = data.sensor(i).fit_inputs(observed)
-        fit = fitting.fit(target, neutral_guess(scene), free=FREE, weights=weights,
-                          scale_covariance=False)
+        # the render's scale (observed / exposure), weighted by the sensor's noise
+        sensor = data.sensor(i)
+        target, _ = sensor.fit_inputs(observed)
+        fit = fitting.fit(target, neutral_guess(scene), free=FREE,
+                          variance=sensor.target_variance)
         truth, value, stderr = truth_of(scene), fitted_values(fit), fit.stderr
         print(f"sample {i}: status {fit.status}, {fit.iterations} iterations")
         for name in FREE:

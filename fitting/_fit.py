@@ -1043,7 +1043,7 @@ def _load_mask(mask, shape) -> np.ndarray:
 
 
 def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aware, clip,
-             space, nan_policy, poisson_floor):
+             space, nan_policy, poisson_floor, variance=None):
     """Validate one target and build its (comparison-space target, weights, saturated)."""
     if isinstance(target, str | bytes | os.PathLike):
         raise FitError(f"target image = {target!r}: must be an image array "
@@ -1086,6 +1086,8 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                            f"(the lowest {float(y[negative].min()):.4g}): Poisson noise has "
                            f"none; clip the image at 0 or use noise='gaussian' (--noise gaussian)")
         w = w / np.sqrt(np.maximum(y, poisson_floor))
+    if variance is not None:  # (its options are checked by _check_options)
+        w = w * _variance_factor(variance, y, m[..., None])
     if weights is not None:
         try:
             wu = np.asarray(weights, dtype=np.float64)
@@ -1115,10 +1117,27 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     _check_weighted_range(y, w, dt, sigma, weights is not None)
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
-    plain = everywhere and weights is None and noise != "poisson"
+    plain = everywhere and weights is None and noise != "poisson" and variance is None
     w = w.astype(dt)  # (weights below its smallest normal number are 0 there: not used)
     n_used = y.size if plain else int((w > 0).sum())
     return y.astype(dt), w, np.asarray(sat), n_used
+
+
+def _variance_factor(variance, mean, used=True) -> np.ndarray:
+    """``1 / sqrt(variance(mean))`` (``mean``: linear values ``(H, W, 3)``, float64), 1
+    where not ``used``; a :class:`FitError` for a variance that is not one finite number
+    > 0 per used value."""
+    v = np.asarray(variance(mean), dtype=np.float64)
+    if v.shape != mean.shape:
+        raise FitError(f"variance returned an array of shape {v.shape} for values of shape "
+                       f"{mean.shape}: it must give one variance per value")
+    used = np.broadcast_to(used, mean.shape)
+    bad = used & ~(np.isfinite(v) & (v > 0))
+    if bad.any():
+        raise FitError(f"variance returned {int(bad.sum())} value(s) that are not finite "
+                       f"and > 0 (the first {float(v[bad][0])!r}, at the value "
+                       f"{float(mean[bad][0]):.6g}): the weights are 1 / sqrt(variance)")
+    return np.where(used, 1.0 / np.sqrt(np.where(used, v, 1.0)), 1.0)
 
 
 def _check_weighted_range(y, w, dt, sigma, weighted=True) -> None:
@@ -1178,6 +1197,18 @@ class _Setup:
     args: tuple
     n_used: int
     notes: tuple[str, ...] = ()  # warnings about the set-up itself
+    variances: tuple = ()  # per target: its variance function (option variance), or None
+
+
+def _variance_each(variance, n: int, of: str, per: str) -> list:
+    """Option ``variance`` for each of ``n`` targets or batch items: a list (or tuple) of
+    functions gives one each and must have ``n`` of them; one function is shared."""
+    if not isinstance(variance, list | tuple):
+        return [variance] * n
+    if len(variance) != n:
+        raise FitError(f"{len(variance)} variance functions for {of}: give one per {per}, "
+                       f"or one function for all")
+    return list(variance)
 
 
 def _weights_each(weights, n: int, of: str, per: str) -> list:
@@ -1266,9 +1297,11 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     ys, ws, sats, n_used = [], [], [], 0
     per_target = _weights_each(prep.get("weights"), len(targets), f"{len(targets)} targets",
                                "target")
-    for i, (t, sc, wt) in enumerate(zip(targets, scenes, per_target)):
+    variances = _variance_each(prep.get("variance"), len(targets), f"{len(targets)} targets",
+                               "target")
+    for i, (t, sc, wt, vt) in enumerate(zip(targets, scenes, per_target, variances)):
         try:
-            y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt})
+            y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt, "variance": vt})
         except FitError as e:
             if len(targets) == 1:
                 raise
@@ -1283,7 +1316,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                         saturation_aware=prep["saturation_aware"], space=prep["space"],
                         clip=float(prep["clip"]))
     args = (tuple(scenes), tuple(ys), tuple(ws), tuple(sats))
-    return _Setup(residual, view, theta0, args, n_used, tuple(notes))
+    return _Setup(residual, view, theta0, args, n_used, tuple(notes), tuple(variances))
 
 
 def _residuals_counted(setup: _Setup, scenes) -> int:
@@ -1452,20 +1485,30 @@ def _restart(setups, thetas, dtype, nudge: float) -> np.ndarray:
                      for k, st in enumerate(setups)]).astype(np.dtype(dtype))
 
 
-def _poisson_base(st, floor: float) -> list[np.ndarray]:
-    """Each target's weights without their Poisson factor ``1 / sqrt(max(y, floor))``
-    (the user's weights times the mask)."""
-    return [np.asarray(w, np.float64) * np.sqrt(np.maximum(np.asarray(y, np.float64), floor))
-            for y, w in zip(st.args[1], st.args[2])]
+def _model_factor(st, t: int, floor: float | None):
+    """The model-dependent factor of target ``t``'s weights, as a function of the values
+    ``mu`` (float64): ``1 / sqrt(max(mu, floor))`` for Poisson noise (``floor`` given),
+    else ``1 / sqrt(variance(mu))`` of option ``variance``."""
+    if floor is not None:
+        return lambda mu: 1.0 / np.sqrt(np.maximum(mu, floor))
+    return lambda mu: _variance_factor(st.variances[t], mu)
 
 
-def _reweighted(setups, base, r, floor: float):
-    """``setups`` with Poisson weights from the predictions ``y + r / w`` of the residual
-    parts ``r`` (leading batch axis; part ``j``: channel ``j % 3`` of target ``j // 3``),
-    and the largest relative change of a weight. Values observed as 0 where the model
-    predicts at most ``floor`` (background) have no residual and no variance: they leave
-    the count of residuals (else the pooled variance comes out low, by 25 % in an audit
-    whose images were a quarter background)."""
+def _reweight_base(st, floor: float | None) -> list[np.ndarray]:
+    """Each target's weights without their model-dependent factor (:func:`_model_factor`
+    at the observed values): the user's weights times the mask."""
+    return [np.asarray(w, np.float64) / _model_factor(st, t, floor)(np.asarray(y, np.float64))
+            for t, (y, w) in enumerate(zip(st.args[1], st.args[2]))]
+
+
+def _reweighted(setups, base, r, floor: float | None):
+    """``setups`` with weights from the predictions ``y + r / w`` of the residual parts
+    ``r`` (leading batch axis; part ``j``: channel ``j % 3`` of target ``j // 3``): Poisson
+    weights (``floor`` given) or option ``variance``'s; and the largest relative change
+    of a weight. Poisson values observed as 0 where the model predicts at most ``floor``
+    (background) have no residual and no variance: they leave the count of residuals
+    (else the pooled variance comes out low, by 25 % in an audit whose images were a
+    quarter background)."""
     out, change = [], 0.0
     for k, st in enumerate(setups):
         scenes, ys, ws, sats = st.args
@@ -1475,8 +1518,9 @@ def _reweighted(setups, base, r, floor: float):
             res = np.stack([np.asarray(r[3 * t + c][k], np.float64).reshape(y.shape[:2])
                             for c in range(3)], axis=-1)
             pred = y64 + np.divide(res, w64, out=np.zeros_like(res), where=w64 > 0)
-            nw = np.where(w64 > 0, b / np.sqrt(np.maximum(pred, floor)), 0.0)
-            n_used += int(np.sum((nw > 0) & ~((y64 == 0) & (pred <= floor))))
+            nw = np.where(w64 > 0, b * _model_factor(st, t, floor)(pred), 0.0)
+            silent = (y64 == 0) & (pred <= floor) if floor is not None else False
+            n_used += int(np.sum((nw > 0) & ~silent))
             change = max(change, float(np.max(np.abs(nw - w64) / np.where(w64 > 0, w64, 1.0))))
             new_ws.append(nw.astype(np.asarray(w).dtype))
         out.append(dataclasses.replace(st, args=(scenes, ys, tuple(new_ws), sats),
@@ -1489,7 +1533,8 @@ def _number(v) -> bool:
 
 
 def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noise,
-                   poisson_floor, nan_policy, free, clip, saturation_aware=False) -> None:
+                   poisson_floor, nan_policy, free, clip, saturation_aware=False,
+                   variance=None, space="linear") -> None:
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
         raise FitError(f"{name} = {value!r}: must be {what}")
@@ -1522,6 +1567,18 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         bad("nan_policy", nan_policy, "'error' or 'mask'")
     if not isinstance(saturation_aware, bool | np.bool_):  # ("no" had been true)
         bad("saturation_aware", saturation_aware, "True or False")
+    if variance is not None:
+        each = variance if isinstance(variance, list | tuple) else [variance]
+        if not each or not all(callable(f) for f in each):
+            bad("variance", variance, "a function of the predicted linear values (H, W, 3) "
+                "giving their noise variance, or a list of them, one per target")
+        if noise != "gaussian" or sigma is not None:
+            given = f"sigma = {sigma!r}" if sigma is not None else f"noise = {noise!r}"
+            raise FitError(f"variance gives the noise model: it does not go with {given}")
+        if space != "linear" or saturation_aware:
+            given = "saturation_aware = True" if saturation_aware else f"space = {space!r}"
+            raise FitError(f"variance weights linear values from the model's predictions: "
+                           f"it does not go with {given}")
     names = [free] if isinstance(free, str) else free
     if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
         bad("free", free, "parameter names: a list of strings or a comma-separated string")
@@ -1531,7 +1588,7 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
 #: their defaults; ``weights`` is one of them, given per target or per batch item.
 PREPARATION = dict(mask=None, weights=None, noise="gaussian", sigma=None,
                    saturation_aware=False, clip=1.0, space="linear", nan_policy="error",
-                   poisson_floor=1e-3)
+                   poisson_floor=1e-3, variance=None)
 
 
 def preparation(**given) -> dict:
@@ -1542,9 +1599,10 @@ def preparation(**given) -> dict:
     return {**PREPARATION, **given}
 
 
-def absolute_weights(scale_covariance, sigma) -> bool:
-    """Whether the weighted residuals are in noise sigmas (a known ``sigma``, or
-    ``scale_covariance=False``), so that covariances are not scaled by their variance.
+def absolute_weights(scale_covariance, sigma, variance=None) -> bool:
+    """Whether the weighted residuals are in noise sigmas (a known ``sigma`` or
+    ``variance``, or ``scale_covariance=False``), so that covariances are not scaled by
+    their variance.
     Anything but None, True and False is a :class:`FitError` (0 and 1 had passed a
     ``in (None, True, False)`` check, and 0 then scaled)."""
     if isinstance(scale_covariance, np.bool_):
@@ -1552,7 +1610,8 @@ def absolute_weights(scale_covariance, sigma) -> bool:
     if not (scale_covariance is None or isinstance(scale_covariance, bool)):
         raise FitError(f"scale_covariance = {scale_covariance!r}: must be None (scale unless "
                        f"sigma is given), True or False")
-    return scale_covariance is False or (scale_covariance is None and sigma is not None)
+    known = sigma is not None or variance is not None
+    return scale_covariance is False or (scale_covariance is None and known)
 
 
 def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None, atol=None,
@@ -1570,14 +1629,18 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
                    learning_rate=learning_rate, sigma=sigma, noise=noise,
                    poisson_floor=poisson_floor, nan_policy=prep["nan_policy"], free=free,
-                   clip=prep["clip"], saturation_aware=prep["saturation_aware"])
+                   clip=prep["clip"], saturation_aware=prep["saturation_aware"],
+                   variance=prep["variance"], space=prep["space"])
     prep["saturation_aware"] = bool(prep["saturation_aware"])
     b = len(targets_b)
     # fit_batch: one weight array per item; a single item passes a list on to its targets
     item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1
                     else [weights])
-    setups = [_setup(t, s, free, boxes=boxes, weights=w, **prep)
-              for t, s, w in zip(targets_b, scenes_b, item_weights)]
+    variance = prep.pop("variance")
+    item_variances = (_variance_each(variance, b, f"a batch of {b}", "item") if b > 1
+                      else [variance])
+    setups = [_setup(t, s, free, boxes=boxes, weights=w, variance=v, **prep)
+              for t, s, w, v in zip(targets_b, scenes_b, item_weights, item_variances)]
     s0 = setups[0]
     for k, item in enumerate(scenes_b[1:], 1):  # (had been a pytree error from stacking)
         for sa, sb in zip(scenes_b[0], item):
@@ -1620,12 +1683,15 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
 
     args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
     # A known sigma makes the residuals noise sigmas: absolute errors unless asked otherwise
-    absolute = absolute_weights(scale_covariance, sigma)
+    absolute = absolute_weights(scale_covariance, sigma, variance)
     t0 = time.perf_counter()
     total_steps = 0
-    # Poisson weights from the model, by iterative reweighting (see POISSON_PASSES)
-    reweight = noise == "poisson" and prep["space"] == "linear" and not prep["saturation_aware"]
-    base = [_poisson_base(st, poisson_floor) for st in setups] if reweight else None
+    # Poisson or option variance's weights from the model, by iterative reweighting (see
+    # POISSON_PASSES)
+    floor = poisson_floor if variance is None else None
+    reweight = variance is not None or (
+        noise == "poisson" and prep["space"] == "linear" and not prep["saturation_aware"])
+    base = [_reweight_base(st, floor) for st in setups] if reweight else None
     for rpass in range(POISSON_PASSES + 1 if reweight else 1):
         for attempt in range(RESUMES + 1):
             numbers, fitted_all = _solve(s0.residual, opt, u0, args, bound, np.asarray(True),
@@ -1642,7 +1708,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         if not reweight or rpass == POISSON_PASSES:
             break
         r = jax.device_get(numbers[6]) if fetched is None else fetched[0]
-        setups, change = _reweighted(setups, base, r, poisson_floor)
+        setups, change = _reweighted(setups, base, r, floor)
         if change < POISSON_TOLERANCE:
             break
         args = jax.tree_util.tree_map(stack, *[st.args for st in setups])
@@ -1654,8 +1720,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
         out.append(_finish(st, fitted_all[k], np.asarray(thetas[k], np.float64), codes[k],
                            total_steps[k], np.asarray(losses[k], np.float64), gram, rss,
                            elapsed, solver, int(starts), absolute, rcond, stall, counted))
-    for res, w in zip(out, item_weights):  # (fitting.profile compares them with its own)
-        res.preparation = {**prep, "weights": w, "scale_covariance": scale_covariance}
+    for res, w, v in zip(out, item_weights, item_variances):  # (fitting.profile compares
+        res.preparation = {**prep, "weights": w, "variance": v,  # them with its own)
+                           "scale_covariance": scale_covariance}
     return out
 
 
@@ -1671,6 +1738,10 @@ def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult
     or (H, W, 3)), ``noise`` (gaussian: residuals ``pred - y``, times ``1 / sigma`` if
     ``sigma`` is given; poisson: times ``1 / sqrt(max(mu, poisson_floor))``, refitted
     from the model's ``mu``; none: as gaussian, without a sigma), ``sigma``,
+    ``variance`` (a function of the predicted linear values ``(H, W, 3)`` giving their
+    noise variance, e.g. a ``data_synth`` sample's ``sensor.target_variance``, or a list,
+    one per target: residuals times ``1 / sqrt(variance)``, from the observed values first
+    and refitted from the model's, as for poisson; absolute standard errors),
     ``poisson_floor`` (default 1e-3), ``saturation_aware``, ``clip``, ``space`` (linear
     | srgb), ``nan_policy`` (error | mask), ``scale_covariance``, ``rcond``, ``batch``
     (auto | vmap | map: how several starts or batch items share the compiled solve, see
@@ -1702,7 +1773,8 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     ``scene`` is the initial scene of every item, one scene per item (same structure), or
     a stacked batch of them (``data_synth.Dataset.load_batch``'s scene: item ``i`` starts
     from its scene ``i``); ``weights`` likewise one array for every item or a list of
-    arrays, one per item (for example each sample's ``data_synth`` sensor weights).
+    arrays, one per item, and ``variance`` one function or a list of them (for example
+    each sample's ``data_synth`` ``sensor.target_variance``).
     """
     if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:
         raise FitError(f"targets of shape {np.shape(targets)}: fit_batch needs a batch "

@@ -155,10 +155,12 @@ def _checked(scenes, free, components, level, max_fits, options):
     if not (isinstance(max_fits, numbers.Integral) and not isinstance(max_fits, bool)
             and max_fits >= 2):
         raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
-    if options.get("noise") == "poisson":
-        raise FitError("noise = 'poisson' reweights the residuals from the model, so "
-                       "profile losses at different values are not comparable: profile a "
-                       "fit with fixed weights (weights = 1 / sigma per value)")
+    for reweighted, what in ((options.get("noise") == "poisson", "noise = 'poisson'"),
+                             (options.get("variance") is not None, "variance")):
+        if reweighted:
+            raise FitError(f"{what} reweights the residuals from the model, so profile "
+                           f"losses at different values are not comparable: profile a fit "
+                           f"with fixed weights (weights = 1 / sigma per value)")
     view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
     gauged = [sp.name for sp in view.specs if sp.scale_free]
     return view, _components(view.names, view.component_names(), components, gauged)

@@ -311,6 +311,64 @@ def test_batch_fit_takes_a_stacked_scene(noise_study, scene_a):
         fitting.fit_batch(noisy[:2], stacked, MATERIAL)
 
 
+def shot_variance(mu):
+    """Shot and read noise: variance ``mu / 300 + 0.002^2`` (a function of the model)."""
+    return np.maximum(mu, 0.0) / 300.0 + 0.002**2
+
+
+def test_variance_weights_come_from_the_model(scene_a, target_a):
+    """Option ``variance``: the fit ends at its own fixed point, where the weights are
+    ``1 / sqrt(variance)`` of its own prediction (the score equations of the Gaussian
+    likelihood with the model's variance): a fit with those weights held fixed ends there
+    too, with the same (absolute) standard errors. Weights from the noisy observations
+    end elsewhere (ka 5 standard errors away here)."""
+    rng = np.random.default_rng(7)
+    noisy = target_a + np.sqrt(shot_variance(target_a)) * rng.standard_normal(target_a.shape)
+    start = perturbed(scene_a, MATERIAL)
+    res = fitting.fit(noisy, start, MATERIAL, variance=shot_variance)
+    assert res.success
+    w = 1.0 / np.sqrt(shot_variance(render(res.scene)))
+    held = fitting.fit(noisy, start, MATERIAL, weights=w, scale_covariance=False)
+    se = flat(held.stderr, MATERIAL)
+    assert np.all(np.abs(flat(res.value, MATERIAL) - flat(held.value, MATERIAL)) < 1e-3 * se)
+    np.testing.assert_allclose(flat(res.stderr, MATERIAL), se, rtol=1e-3)
+    plug_in = fitting.fit(noisy, start, MATERIAL, weights=1 / np.sqrt(shot_variance(noisy)),
+                          scale_covariance=False)
+    assert np.max(np.abs(flat(plug_in.value, MATERIAL) - flat(held.value, MATERIAL)) / se) > 1
+    # A list gives one function per target (fit_multi, fit_batch), as weights do.
+    both = fitting.fit_multi([noisy, noisy], [start, start], MATERIAL,
+                             variance=[shot_variance, lambda mu: 4 * shot_variance(mu)])
+    # (the second image's weights are half the first's: 1.25x the information of one)
+    np.testing.assert_allclose(flat(both.value, MATERIAL), flat(res.value, MATERIAL),
+                               rtol=1e-4)
+    np.testing.assert_allclose(flat(both.stderr, MATERIAL) * np.sqrt(1.25),
+                               flat(res.stderr, MATERIAL), rtol=0.01)
+
+
+def test_variance_option_errors(scene_a, target_a):
+    cases = [
+        (dict(variance=0.01), "variance = 0.01: must be a function of the predicted linear "
+         "values (H, W, 3) giving their noise variance, or a list of them, one per target"),
+        (dict(variance=shot_variance, sigma=0.1),
+         "variance gives the noise model: it does not go with sigma = 0.1"),
+        (dict(variance=shot_variance, noise="poisson"),
+         "variance gives the noise model: it does not go with noise = 'poisson'"),
+        (dict(variance=shot_variance, space="srgb"), "variance weights linear values from "
+         "the model's predictions: it does not go with space = 'srgb'"),
+        (dict(variance=lambda mu: mu[..., 0]), "variance returned an array of shape (32, 32) "
+         "for values of shape (32, 32, 3): it must give one variance per value"),
+        (dict(variance=lambda mu: mu - mu), "variance returned 3072 value(s) that are not "
+         "finite and > 0 (the first 0.0, at the value "),
+        (dict(variance=[shot_variance] * 2), "2 variance functions for 1 targets"),
+    ]
+    for options, message in cases:
+        with pytest.raises(FitError, match=re.escape(message)):
+            fitting.fit(target_a, scene_a, KD, **options)
+    with pytest.raises(FitError, match=re.escape("variance reweights the residuals from the "
+                                                 "model")):
+        fitting.profile(target_a, scene_a, KD, variance=shot_variance)
+
+
 def test_vmapped_batch_equals_mapped_batch(noise_study):
     # "map" (lax.map, the CPU default) and "vmap" (lock step) solve the same problems.
     noisy, start, mapped = noise_study

@@ -510,8 +510,8 @@ def test_cli_fit_weights_by_a_sample_sensor(tmp_path, capsys):
             "-o", str(tmp_path / "fit.toml"), "--report", str(report)]
     assert main(argv + ["--sensor", str(files["noise"])]) == 0
     got = json.loads(report.read_text())
-    want = fitting.fit(observed, scene, free, weights=data.sensor(0).weights(observed),
-                       scale_covariance=False)
+    target, _ = data.sensor(0).fit_inputs(observed)
+    want = fitting.fit(target, scene, free, variance=data.sensor(0).target_variance)
     np.testing.assert_allclose(got["parameters"][free]["stderr"], want.stderr[free], rtol=1e-4)
     plain = fitting.fit(observed, scene, free)  # pooled variance: different errors
     assert not np.allclose(plain.stderr[free], want.stderr[free], rtol=0.05)
@@ -530,7 +530,10 @@ def test_cli_fit_weights_by_a_sample_sensor(tmp_path, capsys):
 
 def test_sensor_weighted_fits_have_calibrated_standard_errors():
     """Shot noise makes highlights noisier than shadows: fits weighted by the sensor's
-    variance report standard errors that match the spread over repeated noise draws."""
+    variance at the model's predictions report standard errors that match the spread over
+    repeated noise draws, and are unbiased. (Weights from the observed values, the plug-in
+    that the command line's --sensor had used: kd's green and blue means 2.0 and 1.9 of
+    their standard errors low over these draws, and 1.8 over 200.)"""
     import fitting
     from tests import helpers
 
@@ -543,8 +546,7 @@ def test_sensor_weighted_fits_have_calibrated_standard_errors():
     values, stderrs = [], []
     for k in range(draws):
         obs, _ = ds.apply_noise(clean, sensor, jax.random.key(100 + k))
-        res = fitting.fit(obs, start, free, weights=sensor.weights(obs),
-                          scale_covariance=False)
+        res = fitting.fit(obs, start, free, variance=sensor.target_variance)
         assert res.success
         values.append(np.concatenate([np.ravel(res.value[n]) for n in free]))
         stderrs.append(np.concatenate([np.ravel(res.stderr[n]) for n in free]))
@@ -552,6 +554,12 @@ def test_sensor_weighted_fits_have_calibrated_standard_errors():
     # The sample std of n draws has relative standard deviation ~ 1 / sqrt(2 (n - 1)).
     ratio = values.std(axis=0, ddof=1) / stderrs.mean(axis=0)
     assert np.all(np.abs(ratio - 1.0) < 3.0 / np.sqrt(2 * (draws - 1))), ratio
+    # The mean of n standard normal z-scores has standard deviation 1 / sqrt(n). Left out:
+    # ks's red component, whose highlight clamps at 1 in 3 values (the clip bias, README).
+    m = truth.materials
+    true = np.concatenate([np.ravel(np.asarray(x)) for x in (m.kd[0], m.ks[0], m.alpha[0])])
+    z = ((values - true) / stderrs).mean(axis=0)
+    assert np.all(np.abs(np.delete(z, 3)) < 3.0 / np.sqrt(draws)), z
 
 
 def eqx_replace_material(scene, *, kd, ks, alpha):

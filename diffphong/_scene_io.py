@@ -956,12 +956,24 @@ def load_scene(path: str | os.PathLike) -> Scene:
 # --------------------------------------------------------------------------------------
 
 
+def shortest_floats(a) -> np.ndarray:
+    """``a`` as float64 with, for a narrower float type (float32), each value's shortest
+    decimal form in that type: 0.1 in float32 is written 0.1, not its float64 widening
+    0.10000000149011612 (the same float32 value when read back in float32)."""
+    arr = np.asarray(a)
+    if np.issubdtype(arr.dtype, np.floating) and arr.dtype.itemsize < 8:
+        # (format_float_scientific: str() follows np.set_printoptions)
+        return np.array([float(np.format_float_scientific(x, unique=True))
+                         for x in arr.reshape(-1)]).reshape(arr.shape)
+    return np.asarray(arr, dtype=np.float64)
+
+
 def _floats(a) -> list[float]:
-    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
+    return [float(x) for x in shortest_floats(a).reshape(-1)]
 
 
 def _scalar(a) -> float:
-    return float(np.asarray(a, dtype=np.float64))
+    return float(shortest_floats(a))
 
 
 def _rgb_out(a) -> float | list[float]:
@@ -978,7 +990,8 @@ def scene_to_dict(scene: Scene) -> dict:
     """The scene as a TOML-ready dictionary of plain Python values (the inverse of
     :func:`scene_from_dict`).
 
-    Floats are Python floats (exact copies of the leaves, widened to float64). Planes are
+    Floats are Python floats: float64 leaves exactly, float32 leaves as their shortest
+    decimal forms (the same float32 values when read in float32). Planes are
     written as ``equation`` (the model keeps only equations); RGB values with three equal
     channels become a scalar; each light gets only the keys its type uses; ``[render]`` is
     complete; ``ke`` is omitted where it is zero; empty object lists are omitted.

@@ -335,7 +335,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     def _judge(self, options, state, y_eval, dy, size, gram, grad, r_eval, hold):
         """Accept the trial step (never where ``hold``)? Returns ``(accept, converged,
         new trust-region size)``."""
-        predicted = grad @ dy + 0.5 * dy @ (gram @ dy)  # < 0 for descent
+        predicted = _dot(grad, dy) + 0.5 * _dot(dy, _dot(gram, dy))  # < 0 for descent
         # term by term, (a - b)(a + b): resolved far below eps times the loss, which the
         # difference of the two sums is not (a float32 fit of 2e6 residuals stopped with a
         # weakly measured value 10 standard errors off: every step's gain was rounding)
@@ -415,6 +415,13 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return y, aux, {}
 
 
+def _dot(a, b):
+    """``a @ b`` at full precision: a float32 product on a GPU may otherwise use TF32
+    (10-bit mantissas), and the covariance trusts the solver's Gram only where its float32
+    rounding cannot matter (:func:`solver_gram`). The same as ``@`` on a CPU."""
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
 def _gram_grad(rows, res, p):
     """``J^T J`` and ``J^T r`` from :meth:`Residual.jacobian_rows` ``rows[j]`` (index,
     ``(m_j, n_j)`` rows of ``J^T``) of each residual part ``res[j]``."""
@@ -424,8 +431,8 @@ def _gram_grad(rows, res, p):
         if part is None:
             continue
         index, a = part
-        gram = gram.at[index[:, None], index[None, :]].add(a @ a.T)
-        grad = grad.at[index].add(a @ x.reshape(-1))
+        gram = gram.at[index[:, None], index[None, :]].add(_dot(a, a.T))
+        grad = grad.at[index].add(_dot(a, x.reshape(-1)))
     return gram, grad
 
 
@@ -798,7 +805,7 @@ def _fused_jvp(primals, tangents):
     r, blocks = _materialised(gate, residual.value_and_jacobian, u, args)
     if du is None:
         return r, jax.tree_util.tree_map(jnp.zeros_like, r)
-    return r, tuple(jnp.zeros_like(x) if part is None else du[part[0]] @ part[1]  # J_j du
+    return r, tuple(jnp.zeros_like(x) if part is None else _dot(du[part[0]], part[1])  # J du
                     for part, x in zip(residual.jacobian_rows(blocks), r))
 
 
@@ -1118,9 +1125,18 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
     plain = everywhere and weights is None and noise != "poisson" and variance is None
-    w = w.astype(dt)  # (weights below its smallest normal number are 0 there: not used)
+    w = _flushed(w, dt)
     n_used = y.size if plain else int((w > 0).sum())
     return y.astype(dt), w, np.asarray(sat), n_used
+
+
+def _flushed(w, dt) -> np.ndarray:
+    """Weights ``w`` as ``dt``, those below its smallest normal number 0. XLA:CPU flushes
+    them to 0 in the solve; kept in NumPy (which holds subnormals) they had counted as
+    residuals: a float32 fit weighted 1e-40 outside a half had 2x the residuals of its
+    masked twin, the same loss, and pooled standard errors 1.41x too small (an audit)."""
+    w = np.asarray(w, dtype=dt)
+    return np.where(w >= np.finfo(dt).tiny, w, np.zeros((), dt))
 
 
 def _variance_factor(variance, mean, used=True) -> np.ndarray:
@@ -1395,14 +1411,19 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         warnings.insert(0, f"stalled: {msg}")
     spread = None
     if starts > 1:
+        # Starts at the best minimum: a loss within 1e-6 of the best or a tenth of one
+        # residual variance (a chi^2 0.1 above the best: points within 0.32 standard errors
+        # of it). In float32 the loss's rounding, ~1e-2 chi^2 units at sigma 1e-3, had left
+        # out starts at the same minimum under 1e-6 alone (an audit).
+        var = 1.0 if absolute else float(rss) / max(n_used - theta.size, 1)
+        close = max(1e-6 * abs(float(losses[best])), 0.1 * var, 1e-30)
         spread = {
             "losses": np.asarray(losses, dtype=float).tolist(),
             "best": best,
             "std": view.split(np.nanstd(thetas, axis=0)),
             "min": view.split(np.nanmin(thetas, axis=0)),
             "max": view.split(np.nanmax(thetas, axis=0)),
-            "n_at_best": int(np.sum(np.abs(losses - losses[best])
-                                    <= 1e-6 * max(abs(float(losses[best])), 1e-30) + 1e-12)),
+            "n_at_best": int(np.sum(np.abs(losses - losses[best]) <= close)),
         }
     loss = float(rss)
     return FitResult(
@@ -1519,10 +1540,11 @@ def _reweighted(setups, base, r, floor: float | None):
                             for c in range(3)], axis=-1)
             pred = y64 + np.divide(res, w64, out=np.zeros_like(res), where=w64 > 0)
             nw = np.where(w64 > 0, b * _model_factor(st, t, floor)(pred), 0.0)
+            nw = _flushed(nw, np.asarray(w).dtype).astype(np.float64)
             silent = (y64 == 0) & (pred <= floor) if floor is not None else False
             n_used += int(np.sum((nw > 0) & ~silent))
             change = max(change, float(np.max(np.abs(nw - w64) / np.where(w64 > 0, w64, 1.0))))
-            new_ws.append(nw.astype(np.asarray(w).dtype))
+            new_ws.append(nw.astype(np.asarray(w).dtype))  # (exact: flushed in its type)
         out.append(dataclasses.replace(st, args=(scenes, ys, tuple(new_ws), sats),
                                        n_used=max(n_used, 1)))
     return out, change

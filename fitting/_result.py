@@ -12,6 +12,7 @@ import numpy as np
 
 from diffphong import Scene
 from diffphong._files import write_atomic
+from diffphong._scene_io import shortest_floats
 
 
 def _jsonable(x: Any):
@@ -79,6 +80,9 @@ class FitResult:
     #: first call of a problem's shape includes the solve's compilation
     time_s: float
     solver: str
+    #: with several starts: their ``losses``, the ``best``'s index, the ``std``, ``min``
+    #: and ``max`` of their values by name, and ``n_at_best``, the starts whose loss is
+    #: within 1e-6 of the best's or a tenth of one residual variance (1 in noise sigmas)
     starts: dict | None
     scenes: list[Scene]
     n_residuals: int
@@ -152,10 +156,17 @@ class FitResult:
         return rows
 
     def to_dict(self) -> dict:
+        # the initial and fitted values of a float32 fit are float32 numbers: written in
+        # their shortest decimal forms (0.3, not 0.30000001192092896), as scene files are
+        dt = self.scenes[0].camera.eye.dtype if self.scenes else np.float64
+
+        def short(v):
+            return shortest_floats(np.asarray(v, np.float64).astype(dt))
+
         params = {
             n: {
-                "initial": _scalar_or_list(self.initial[n]),
-                "value": _scalar_or_list(self.value[n]),
+                "initial": _scalar_or_list(short(self.initial[n])),
+                "value": _scalar_or_list(short(self.value[n])),
                 "stderr": _scalar_or_list(self.stderr[n]),
             }
             for n in self.names

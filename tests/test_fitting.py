@@ -369,6 +369,47 @@ def test_variance_option_errors(scene_a, target_a):
         fitting.profile(target_a, scene_a, KD, variance=shot_variance)
 
 
+def test_subnormal_weights_are_masked_values(scene_a, target_a):
+    """float32 weights below its smallest normal number are 0 in the solve (XLA:CPU
+    flushes them): they are not residuals either. Weighted 1e-40 outside the left half,
+    a fit had counted 3072 residuals where its masked twin counts 32 x 16 x 3 = 1536."""
+    scene = scene_a.astype(jnp.float32)
+    w = np.ones(target_a.shape)
+    w[:, W // 2:] = 1e-40
+    mask = np.zeros(target_a.shape[:2], bool)
+    mask[:, : W // 2] = True
+    noisy = target_a + 0.01 * np.random.default_rng(3).standard_normal(target_a.shape)
+    weighted = fitting.fit(noisy.astype(np.float32), scene, KD, weights=w)
+    masked = fitting.fit(noisy.astype(np.float32), scene, KD, mask=mask)
+    assert weighted.n_residuals == masked.n_residuals == 32 * 16 * 3
+    np.testing.assert_allclose(flat(weighted.stderr, KD), flat(masked.stderr, KD), rtol=1e-5)
+
+
+def test_starts_at_the_best_loss_are_counted_alike_in_float32():
+    """``starts["n_at_best"]`` counts the starts that reached the best minimum. In float32
+    the loss carries rounding noise of ~1e-2 chi^2 units at sigma 1e-3, far above 1e-6 of
+    the loss, and starts at the same minimum had not been counted (3 of float64's 4 in an
+    audit's fit). Whatever the type, the count is float64's."""
+    scene = helpers.example_scene(width=48, height=36)
+    clean = render(scene)
+    noisy = clean + 1e-3 * np.random.default_rng(0).standard_normal(clean.shape)
+    free = KD + POSITION
+    counts = [fitting.fit(noisy, scene.astype(dt), free, starts=8, seed=1, sigma=1e-3)
+              .starts["n_at_best"] for dt in (jnp.float32, jnp.float64)]
+    assert counts[0] == counts[1] >= 2, counts
+
+
+def test_float32_report_values_in_short_decimals(scene_a, target_a):
+    """A float32 fit's report writes its initial and fitted values as float32 numbers in
+    their shortest decimal forms: kd's initial 0.2 had been 0.20000000298023224."""
+    scene = scene_a.astype(jnp.float32)
+    res = fitting.fit(target_a.astype(np.float32), scene, KD, max_steps=1)
+    row = res.to_dict()["parameters"]["materials.red.kd"]
+    assert row["initial"] == [0.7, 0.2, 0.2]  # the example scene's kd, as written in it
+    assert np.float32(row["value"]).tobytes() == np.float32(res.value[KD[0]]).tobytes()
+    assert all(len(repr(v)) <= 12 for v in row["value"])  # at most 9 digits, 0. and e-x
+
+
 def test_vmapped_batch_equals_mapped_batch(noise_study):
     # "map" (lax.map, the CPU default) and "vmap" (lock step) solve the same problems.
     noisy, start, mapped = noise_study

@@ -21,6 +21,7 @@ from diffphong._scene_io import (
     save_scene,
     scene_from_dict,
     scene_to_dict,
+    shortest_floats,
 )
 from tests import helpers
 
@@ -417,6 +418,20 @@ def test_round_trip_float32_scene():
     back = loads_scene(text).astype(np.float32)
     for x, y in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(s32)):
         assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+def test_float32_scene_written_in_short_decimals():
+    """A float32 scene's values are written as their shortest decimal forms: the example's
+    text is the float64 scene's, not 0.10000000149011612 for ka = 0.1 (an audit), and any
+    float32 value reads back as itself in float32."""
+    s64 = loads_scene(EXAMPLE)
+    assert dumps_scene(s64.astype(np.float32)) == dumps_scene(s64)
+    assert "ka = 0.1\n" in dumps_scene(s64.astype(np.float32))
+    bits = np.random.default_rng(0).integers(0, 2**32, 20000, dtype=np.uint64)
+    x = bits.astype(np.uint32).view(np.float32)
+    x = np.concatenate([x[np.isfinite(x)], np.float32([0.0, -0.0, 1e-45, 3.4028235e38])])
+    back = shortest_floats(x).astype(np.float32)
+    assert back.tobytes() == x.tobytes()
 
 
 def test_written_form():

@@ -284,7 +284,8 @@ def save_image(
 
     Integer formats: values are clipped to ``[0, 1]``, sRGB-encoded and rounded to
     the nearest code value.  Float formats store the values unchanged (float32,
-    or half), except ``.hdr`` (RGBE: ~1% relative precision, no negatives).
+    or half), except ``.hdr`` (RGBE: ~1% of a pixel's largest channel, whose exponent
+    the three share; no negatives).
     The file is tagged with ``oiio:ColorSpace`` (``lin_rec709_scene`` or
     ``srgb_rec709_scene``).
 

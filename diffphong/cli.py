@@ -156,9 +156,9 @@ def _add_fit(sub):
                    metavar="T", help="another target image (pairs with the next --scene)")
     p.add_argument("--scene", dest="scenes", action="append", default=[], required=True,
                    metavar="INIT.toml", help="initial scene (one per target)")
-    p.add_argument("--free", required=True, metavar="NAMES",
+    p.add_argument("--free", required=True, action="append", metavar="NAMES",
                    help="comma-separated parameter names or prefixes, e.g. "
-                   "materials.red.kd,lights.0.position")
+                   "materials.red.kd,lights.0.position (repeated: all of them)")
     p.add_argument("-o", "--output", required=True, metavar="FIT.toml",
                    help="the initial scene with the fitted values (several targets: FIT.toml "
                    "for the first, FIT.1.toml, ... for the others)")
@@ -244,6 +244,8 @@ def _cmd_fit(args) -> int:
     from ._render import render
     from ._scene_io import load_scene
 
+    # (a repeated --free had kept only the last)
+    args.free = ",".join(args.free)
     targets = ([args.target] if args.target else []) + args.targets
     if not targets:
         raise CLIError("no target image: give TARGET_IMAGE or --target T")

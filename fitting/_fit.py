@@ -1101,12 +1101,13 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
         except (TypeError, ValueError):
             raise FitError(f"weights = {weights!r:.60}: must be an array of numbers (H, W) or "
                            f"(H, W, 3), or a list of them, one per target") from None
+        given = wu.shape  # (the message had named the shape with an axis added)
         if wu.ndim == 2:
             wu = wu[..., None]
         try:
             w = w * np.broadcast_to(wu, y.shape)
         except ValueError:
-            raise FitError(f"weights of shape {wu.shape} do not match the target "
+            raise FitError(f"weights of shape {given} do not match the target "
                            f"{y.shape}") from None
         if not np.all(np.isfinite(wu) & (wu >= 0)):
             raise FitError("weights must be finite and >= 0")

@@ -481,6 +481,17 @@ def test_fit_clamp_warning_follows_the_targets_values(tmp_path, scene_file, caps
     assert "warning:" not in capsys.readouterr().err
 
 
+def test_fit_takes_every_repeated_free(tmp_path, scene_file, capsys):
+    """``--free A --free B`` fits A and B: it had kept only B, without a word."""
+    target = tmp_path / "t.exr"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    capsys.readouterr()
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free", "materials.nope.kd",
+                 "--free", "lights.0.position", "-o", str(tmp_path / "fit.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "materials.nope.kd" in err and "unknown" in err.lower(), err
+
+
 def test_output_names_too_long_or_under_a_file(tmp_path, scene_file, capsys):
     """A name that fits the file system but not with its temporary file's 18 more bytes
     had failed after the whole fit, naming the temporary file; a parent that is a file had

@@ -361,6 +361,9 @@ def test_variance_option_errors(scene_a, target_a):
          "finite and > 0 (the first 0.0, at the value "),
         (dict(variance=[shot_variance] * 2), "2 variance functions for 1 targets"),
     ]
+    # (the shape as given: it had been named (10, 10, 1))
+    cases.append((dict(weights=np.ones((10, 10))),
+                  "weights of shape (10, 10) do not match the target (32, 32, 3)"))
     for options, message in cases:
         with pytest.raises(FitError, match=re.escape(message)):
             fitting.fit(target_a, scene_a, KD, **options)

@@ -71,6 +71,42 @@ def _describe_direction(n: np.ndarray, w: np.ndarray, names: list[str],
     return f"{involved[0]} is identifiable only up to a change along", terms, big
 
 
+def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The same subspace as the null directions ``scaled`` (column-scaled units, rows of
+    unit length) and ``naturals`` (the same directions in natural units), in a basis for
+    the warnings: reduced row-echelon form by complete pivoting on ``scaled`` (each
+    direction has a largest share on a component that no other direction has; rows of
+    unit length again), the natural ones transformed alike. Any basis of a space of
+    degeneracies is one, and the singular vectors of one that is degenerate per colour
+    channel mix the channels: kd and a light's diffuse both free had read "+1 diffuse[g],
+    +0.383 diffuse[r], -0.012 kd[g], ..." (an audit); this basis gives one channel per
+    direction."""
+    if not scaled:
+        return [], []
+    W = np.array(scaled, dtype=np.float64)
+    N = np.array(naturals, dtype=np.float64)
+    k = len(W)
+    left = list(range(k))
+    order = []
+    for _ in range(k):
+        sub = np.abs(W[left])
+        r, col = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        i = left.pop(int(r))
+        piv = W[i, col]
+        W[i], N[i] = W[i] / piv, N[i] / piv
+        for j in range(k):
+            if j != i:
+                f = W[j, col]
+                W[j], N[j] = W[j] - f * W[i], N[j] - f * N[i]
+        order.append(i)
+    out_n, out_w = [], []
+    for i in order:
+        norm = max(np.linalg.norm(W[i]), 1e-300)
+        out_w.append(W[i] / norm)
+        out_n.append(N[i] / max(np.linalg.norm(N[i]), 1e-300))
+    return out_n, out_w
+
+
 def _single(names: list[str], dead: bool, effect: float) -> str:
     """The warning for components unidentifiable each by itself (one parameter's)."""
     one = len(names) == 1
@@ -255,10 +291,11 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             f"{'too small' if variance > 1 else 'too large'} {off} "
             f"(leave sigma out to scale them by the residuals)")
     # one warning per set of parameters involved, listing every direction (per-channel
-    # degeneracies give one per colour channel); components alone get their own
+    # degeneracies give one per colour channel: _sparse_basis); components alone get
+    # their own
     grouped: dict[str, list[str]] = {}
     named = set(alone)
-    for n, w in zip(free_directions, null_directions):
+    for n, w in zip(*_sparse_basis(free_directions, null_directions)):
         k = int(np.argmax(np.abs(w)))
         if k in alone and abs(w[k]) > 0.99:
             continue

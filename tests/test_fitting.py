@@ -1778,6 +1778,21 @@ def test_every_direction_of_a_per_channel_degeneracy_is_listed():
                         "the same along")
     assert all(f"ka[{c}]" in w and f"la[{c}]" in w for c in "rgb")
     assert w.count(" and along ") == 2
+    # one channel per direction, la_c = -ka_c (their columns are equal), when the measured
+    # sums ka_c + la_c share pixels: the null space's singular vectors had mixed the
+    # channels (an audit: kd and a light's diffuse)
+    rows = np.random.default_rng(0).standard_normal((20, 3))
+    jac = rows @ np.hstack([np.eye(3), np.eye(3)])
+    w = fitting.analyse_gram(jac.T @ jac, 1.0, names, bases, 50).warnings[0]
+    alongs = w.split("stay the same along ")[1].split(" and along ")
+    channels = []
+    for a in alongs:
+        terms = dict(reversed(t.split(" ")) for t in a.split(", "))
+        c = next(iter(terms))[-2]
+        assert set(terms) == {f"ka[{c}]", f"la[{c}]"}, alongs
+        assert sorted(float(v) for v in terms.values()) == [-1.0, 1.0], alongs
+        channels.append(c)
+    assert sorted(channels) == ["b", "g", "r"]
     # a third parameter with a 5 % share in the null direction of a and b
     v = np.array([1.0, -1.0, 0.05]) / np.sqrt(2.0025)
     gram = np.eye(3) - np.outer(v, v)

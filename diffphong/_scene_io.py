@@ -75,6 +75,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
@@ -969,11 +971,11 @@ def shortest_floats(a) -> np.ndarray:
 
 
 def _floats(a) -> list[float]:
-    return [float(x) for x in shortest_floats(a).reshape(-1)]
+    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
 
 
 def _scalar(a) -> float:
-    return float(shortest_floats(a))
+    return float(np.asarray(a, dtype=np.float64))
 
 
 def _rgb_out(a) -> float | list[float]:
@@ -986,17 +988,23 @@ def _all_zero(a) -> bool:
     return all(repr(x) == "0.0" for x in _floats(a))
 
 
-def scene_to_dict(scene: Scene) -> dict:
+def scene_to_dict(scene: Scene, short_floats: bool = False) -> dict:
     """The scene as a TOML-ready dictionary of plain Python values (the inverse of
     :func:`scene_from_dict`).
 
-    Floats are Python floats: float64 leaves exactly, float32 leaves as their shortest
-    decimal forms (the same float32 values when read in float32). Planes are
+    Floats are Python floats, exact copies of the leaves (float32 ones widened to float64:
+    0.1 in float32 is 0.10000000149011612, the value a float64 program reads back); with
+    ``short_floats``, float32 leaves become their shortest decimal forms
+    (:func:`shortest_floats`: 0.1, the same float32 value when read in float32), as fitted
+    scenes are written. Planes are
     written as ``equation`` (the model keeps only equations); RGB values with three equal
     channels become a scalar; each light gets only the keys its type uses; ``[render]`` is
     complete; ``ke`` is omitted where it is zero; empty object lists are omitted.
     """
     require_scene(scene)
+    if short_floats:
+        scene = jax.tree_util.tree_map(
+            lambda x: shortest_floats(x) if eqx.is_inexact_array(x) else x, scene)
     cam = scene.camera
     opts = scene.options
     out: dict[str, Any] = {
@@ -1083,18 +1091,22 @@ def _join_array(match: re.Match) -> str:
     return "[" + ", ".join(items) + "]"
 
 
-def dumps_scene(scene: Scene) -> str:
-    """The scene as TOML text; ``loads_scene(dumps_scene(s))`` reproduces every leaf exactly.
+def dumps_scene(scene: Scene, short_floats: bool = False) -> str:
+    """The scene as TOML text; ``loads_scene(dumps_scene(s))`` reproduces every leaf exactly
+    (with ``short_floats``, float32 leaves in their shortest decimal forms: exactly when
+    read in float32, see :func:`scene_to_dict`).
 
     Planes are written in ``equation`` form (see :func:`scene_to_dict`). The values are not
     re-validated: a scene holding, say, ``ka = 1.2`` is written, and reading it back fails.
     """
-    text = tomli_w.dumps(scene_to_dict(scene))
+    text = tomli_w.dumps(scene_to_dict(scene, short_floats))
     return _HEADER + _NUMERIC_ARRAY.sub(_join_array, text)
 
 
-def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False) -> None:
-    """Write the scene to ``path`` as TOML (see :func:`dumps_scene`).
+def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False,
+               short_floats: bool = False) -> None:
+    """Write the scene to ``path`` as TOML (see :func:`dumps_scene`, and its
+    ``short_floats``).
 
     An existing file is refused (``FileExistsError``) unless ``overwrite`` is true, and so
     are a directory and a missing parent directory (see
@@ -1102,4 +1114,4 @@ def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False) -
     file in the same directory, then renamed over ``path``, so a reader never sees a
     partial file and a failure leaves none behind.
     """
-    write_atomic(path, dumps_scene(scene).encode("utf-8"), overwrite)
+    write_atomic(path, dumps_scene(scene, short_floats).encode("utf-8"), overwrite)

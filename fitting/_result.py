@@ -203,10 +203,12 @@ class FitResult:
         return text
 
     def save_scene(self, path, overwrite: bool = False, index: int = 0) -> None:
-        """Write the fitted scene as a TOML scene file (loadable as any scene)."""
+        """Write the fitted scene as a TOML scene file (loadable as any scene), float32
+        values in their shortest decimal forms (an untouched ``ka = 0.1`` stays ``0.1``;
+        ``diffphong.save_scene``'s ``short_floats``)."""
         from diffphong._scene_io import save_scene
 
         if not -len(self.scenes) <= index < len(self.scenes):
             raise IndexError(f"index = {index}: this fit has {len(self.scenes)} scene(s)")
-        save_scene(self.scenes[index], path, overwrite=overwrite)
+        save_scene(self.scenes[index], path, overwrite=overwrite, short_floats=True)
 

@@ -402,15 +402,17 @@ def test_starts_at_the_best_loss_are_counted_alike_in_float32():
     assert counts[0] == counts[1] >= 2, counts
 
 
-def test_float32_report_values_in_short_decimals(scene_a, target_a):
-    """A float32 fit's report writes its initial and fitted values as float32 numbers in
-    their shortest decimal forms: kd's initial 0.2 had been 0.20000000298023224."""
+def test_float32_report_values_in_short_decimals(scene_a, target_a, tmp_path):
+    """A float32 fit's report and fitted scene file write its values as float32 numbers
+    in their shortest decimal forms: kd's initial 0.2 had been 0.20000000298023224."""
     scene = scene_a.astype(jnp.float32)
     res = fitting.fit(target_a.astype(np.float32), scene, KD, max_steps=1)
     row = res.to_dict()["parameters"]["materials.red.kd"]
     assert row["initial"] == [0.7, 0.2, 0.2]  # the example scene's kd, as written in it
     assert np.float32(row["value"]).tobytes() == np.float32(res.value[KD[0]]).tobytes()
     assert all(len(repr(v)) <= 12 for v in row["value"])  # at most 9 digits, 0. and e-x
+    res.save_scene(tmp_path / "fit.toml")
+    assert "kd = [0.3, 0.6, 0.3]\n" in (tmp_path / "fit.toml").read_text()  # the floor's
 
 
 def test_vmapped_batch_equals_mapped_batch(noise_study):

@@ -421,12 +421,17 @@ def test_round_trip_float32_scene():
 
 
 def test_float32_scene_written_in_short_decimals():
-    """A float32 scene's values are written as their shortest decimal forms: the example's
-    text is the float64 scene's, not 0.10000000149011612 for ka = 0.1 (an audit), and any
-    float32 value reads back as itself in float32."""
+    """With ``short_floats`` (fitted scenes) a float32 scene's values are written as their
+    shortest decimal forms: the example's text is the float64 scene's, not
+    0.10000000149011612 for ka = 0.1 (an audit), and any float32 value reads back as
+    itself in float32. By default they are written exactly (ground truth read in float64
+    is the value rendered in float32)."""
     s64 = loads_scene(EXAMPLE)
-    assert dumps_scene(s64.astype(np.float32)) == dumps_scene(s64)
-    assert "ka = 0.1\n" in dumps_scene(s64.astype(np.float32))
+    s32 = s64.astype(np.float32)
+    assert dumps_scene(s32, short_floats=True) == dumps_scene(s64)
+    assert "ka = 0.1\n" in dumps_scene(s32, short_floats=True)
+    assert "ka = 0.10000000149011612\n" in dumps_scene(s32)
+    assert dumps_scene(s64, short_floats=True) == dumps_scene(s64)  # float64 untouched
     bits = np.random.default_rng(0).integers(0, 2**32, 20000, dtype=np.uint64)
     x = bits.astype(np.uint32).view(np.float32)
     x = np.concatenate([x[np.isfinite(x)], np.float32([0.0, -0.0, 1e-45, 3.4028235e38])])

@@ -21,6 +21,9 @@ def camera_frame(camera: Camera) -> tuple[Array, Array, Array]:
     """``(f, r, u)``: the camera's forward, right and up unit vectors, arrays ``(3,)``
     (SPEC section 1: ``f = normalize(target - eye)``, ``r = normalize(cross(f, up))``,
     ``u = cross(r, f)``). ``r`` and ``u`` are zero where ``up`` is parallel to ``f``."""
+    if jnp.ndim(camera.eye) != 1:  # (a stacked camera's rows had been taken for x, y, z)
+        raise ValueError(f"camera.eye has shape {jnp.shape(camera.eye)}, not (3,): one "
+                         f"camera, not a stacked batch of them (eqx.filter_vmap maps over one)")
     return tuple(jnp.stack(list(v)) for v in _frame(camera))
 
 

@@ -271,7 +271,8 @@ def _cmd_fit(args) -> int:
                            f"{path} renders {cam.width}x{cam.height} ([camera] width and "
                            f"height): give a scene of the target's size")
     for target, image, scene, path in zip(targets, images, scenes, args.scenes):
-        note = _settings_mismatch(target, image, scene, path, args.saturation_aware)
+        note = _settings_mismatch(target, image, scene, path, args.saturation_aware,
+                                  args.space)
         if note:
             print(f"warning: {note}", file=sys.stderr)
     opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
@@ -280,6 +281,9 @@ def _cmd_fit(args) -> int:
     if args.sigma is not None:
         opts["scale_covariance"] = False
     if args.sensors:
+        if args.space != "linear":
+            raise CLIError(f"--sensor gives the noise of linear values: it does not go with "
+                           f"--space {args.space} (whose residuals are sRGB-encoded)")
         images, opts["variance"] = _sensor_inputs(args, images)
         opts["scale_covariance"] = False
     profiled = None
@@ -291,7 +295,9 @@ def _cmd_fit(args) -> int:
             raise CLIError(f"--profile {args.profile!r}: give component or parameter names, "
                            f"or all")
         asked = None if asked == ["all"] else asked
-        profiled = check(scenes, args.free, asked, level=args.level, **opts)
+        # (--sensor: profiled with the weights held at the fit's predictions, below)
+        profiled = check(scenes, args.free, asked, level=args.level,
+                         **{k: v for k, v in opts.items() if k != "variance"})
         if not profiled:  # (only 'all' can come back empty)
             raise CLIError("--profile all: every free value is a direction or plane equation "
                            "free as a whole, whose components have flat profiles (their "
@@ -317,8 +323,21 @@ def _cmd_fit(args) -> int:
     if profiled:
         print(f"profiling {len(profiled)} component(s) ...", file=sys.stderr)
         many = len(images) > 1
-        profiles = fitting.profile(images if many else images[0], scenes if many else scenes[0],
-                                   args.free, profiled, result=result, level=args.level, **opts)
+        given, starts = opts, scenes
+        if opts.get("variance") is not None:
+            # --sensor reweights from the model: a profile holds the weights at the fit's
+            # predictions (its losses at other values must be comparable), and refits
+            # from the fit's scenes with them
+            fns = opts["variance"] if many else [opts["variance"]]
+            held = [1.0 / np.sqrt(f(np.asarray(render(sc), np.float64)))
+                    for f, sc in zip(fns, result.scenes)]
+            given = {**opts, "variance": None, "weights": held if many else held[0]}
+            starts, result_given = result.scenes, None
+        else:
+            result_given = result
+        profiles = fitting.profile(images if many else images[0],
+                                   starts if many else starts[0], args.free, profiled,
+                                   result=result_given, level=args.level, **given)
         result.profiles = {k: p.to_dict() for k, p in profiles.items()}
         print(_profile_table(profiles, args.level))
         for p in profiles.values():
@@ -367,7 +386,8 @@ def _plot_extensions() -> tuple[str, ...]:
 RENDER_SWITCHES = ("model", "samples", "shadows", "clamp", "ambient_attenuation")
 
 
-def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False) -> str | None:
+def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
+                       space="linear") -> str | None:
     """A warning when the target was made with other render switches than the scene the
     fit renders; ``None`` otherwise.
 
@@ -382,7 +402,8 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False)
     false`` render is a clamped image): its header's clamp is not compared, and where it
     holds values at exactly 1, header or not, an unclamped fit is warned about. A
     saturation-aware fit compares clipped values as censored, which suits targets clamped
-    or not, so ``clamp`` is not compared there.
+    or not, so ``clamp`` is not compared there, nor in an sRGB comparison (``space``),
+    which clips the render to [0, 1].
     """
     import numpy as np
 
@@ -399,7 +420,7 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False)
         except ValueError:  # not a scene this version reads: nothing to compare
             recorded = None
     opts = scene.options
-    clamp_also = not saturation_aware and ext not in INTEGER_EXTENSIONS
+    clamp_also = not saturation_aware and space == "linear" and ext not in INTEGER_EXTENSIONS
     keys = [] if recorded is None else [
         k for k in RENDER_SWITCHES
         if (k != "clamp" or clamp_also) and getattr(recorded, k) != getattr(opts, k)]
@@ -410,7 +431,7 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False)
 
         notes.append(f"{target} was rendered with {said(recorded)} (its header), but the "
                      f"fit renders {scene_path} with {said(opts)}")
-    if n_clipped and not opts.clamp and not saturation_aware:
+    if n_clipped and not opts.clamp and not saturation_aware and space == "linear":
         notes.append(f"{target} holds {n_clipped} value(s) clipped at 1 by its {ext} "
                      f"format, but the fit renders {scene_path} with clamp=False and "
                      f"compares them unclipped (set clamp = true, or use "

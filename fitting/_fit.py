@@ -1093,8 +1093,6 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                            f"(the lowest {float(y[negative].min()):.4g}): Poisson noise has "
                            f"none; clip the image at 0 or use noise='gaussian' (--noise gaussian)")
         w = w / np.sqrt(np.maximum(y, poisson_floor))
-    if variance is not None:  # (its options are checked by _check_options)
-        w = w * _variance_factor(variance, y, m[..., None])
     if weights is not None:
         try:
             wu = np.asarray(weights, dtype=np.float64)
@@ -1111,6 +1109,8 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
                            f"{y.shape}") from None
         if not np.all(np.isfinite(wu) & (wu >= 0)):
             raise FitError("weights must be finite and >= 0")
+    if variance is not None:  # (its options are checked by _check_options)
+        w = w / _variance_sigma(variance, y, m[..., None] & (w > 0))
     everywhere = bool(m.all())
     if not everywhere:
         w = w * m[..., None]
@@ -1140,10 +1140,10 @@ def _flushed(w, dt) -> np.ndarray:
     return np.where(w >= np.finfo(dt).tiny, w, np.zeros((), dt))
 
 
-def _variance_factor(variance, mean, used=True) -> np.ndarray:
-    """``1 / sqrt(variance(mean))`` (``mean``: linear values ``(H, W, 3)``, float64), 1
-    where not ``used``; a :class:`FitError` for a variance that is not one finite number
-    > 0 per used value."""
+def _variance_sigma(variance, mean, used=True) -> np.ndarray:
+    """``sqrt(variance(mean))`` (``mean``: linear values ``(H, W, 3)``, float64), 1 where
+    not ``used`` (masked, weight 0: not looked at); a :class:`FitError` for a variance
+    that is not one finite number > 0 per used value."""
     v = np.asarray(variance(mean), dtype=np.float64)
     if v.shape != mean.shape:
         raise FitError(f"variance returned an array of shape {v.shape} for values of shape "
@@ -1154,7 +1154,7 @@ def _variance_factor(variance, mean, used=True) -> np.ndarray:
         raise FitError(f"variance returned {int(bad.sum())} value(s) that are not finite "
                        f"and > 0 (the first {float(v[bad][0])!r}, at the value "
                        f"{float(mean[bad][0]):.6g}): the weights are 1 / sqrt(variance)")
-    return np.where(used, 1.0 / np.sqrt(np.where(used, v, 1.0)), 1.0)
+    return np.where(used, np.sqrt(np.where(used, v, 1.0)), 1.0)
 
 
 def _check_weighted_range(y, w, dt, sigma, weighted=True) -> None:
@@ -1284,9 +1284,14 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     if not targets:
         raise FitError("no target image given")
     for k, sc in enumerate(scenes):
+        what = "the initial scene" if len(scenes) == 1 else f"scenes[{k}]"
+        if isinstance(sc, Scene) and (n := stacked_size(sc)) is not None:
+            raise FitError(f"{what} is a stacked batch of {n} scenes (its camera.eye has "
+                           f"shape {np.shape(sc.camera.eye)}, not (3,)): fitting.fit_batch "
+                           f"fits one target per scene of it")
         try:
-            require_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]")
-        except (TypeError, ValueError) as e:
+            require_scene(sc, what)
+        except TypeError as e:
             raise FitError(str(e)) from None
         for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
             if not np.all(np.isfinite(np.asarray(leaf))):
@@ -1417,7 +1422,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         # of it). In float32 the loss's rounding, ~1e-2 chi^2 units at sigma 1e-3, had left
         # out starts at the same minimum under 1e-6 alone (an audit).
         var = 1.0 if absolute else float(rss) / max(n_used - theta.size, 1)
-        close = max(1e-6 * abs(float(losses[best])), 0.1 * var, 1e-30)
+        close = max(1e-6 * abs(float(losses[best])) + 1e-12, 0.1 * var)
         spread = {
             "losses": np.asarray(losses, dtype=float).tolist(),
             "best": best,
@@ -1507,20 +1512,24 @@ def _restart(setups, thetas, dtype, nudge: float) -> np.ndarray:
                      for k, st in enumerate(setups)]).astype(np.dtype(dtype))
 
 
-def _model_factor(st, t: int, floor: float | None):
-    """The model-dependent factor of target ``t``'s weights, as a function of the values
-    ``mu`` (float64): ``1 / sqrt(max(mu, floor))`` for Poisson noise (``floor`` given),
-    else ``1 / sqrt(variance(mu))`` of option ``variance``."""
+def _model_sigma(st, t: int, floor: float | None):
+    """The model-dependent noise sigma of target ``t``'s weights (``1 / sigma``), as a
+    function of the values ``mu`` (float64) and of where they are ``used``:
+    ``sqrt(max(mu, floor))`` for Poisson noise (``floor`` given), else
+    ``sqrt(variance(mu))`` of option ``variance`` (1 where not used)."""
     if floor is not None:
-        return lambda mu: 1.0 / np.sqrt(np.maximum(mu, floor))
-    return lambda mu: _variance_factor(st.variances[t], mu)
+        return lambda mu, used: np.sqrt(np.maximum(mu, floor))
+    return lambda mu, used: _variance_sigma(st.variances[t], mu, used)
 
 
 def _reweight_base(st, floor: float | None) -> list[np.ndarray]:
-    """Each target's weights without their model-dependent factor (:func:`_model_factor`
+    """Each target's weights without their model-dependent factor (:func:`_model_sigma`
     at the observed values): the user's weights times the mask."""
-    return [np.asarray(w, np.float64) / _model_factor(st, t, floor)(np.asarray(y, np.float64))
-            for t, (y, w) in enumerate(zip(st.args[1], st.args[2]))]
+    out = []
+    for t, (y, w) in enumerate(zip(st.args[1], st.args[2])):
+        w64 = np.asarray(w, np.float64)
+        out.append(w64 * _model_sigma(st, t, floor)(np.asarray(y, np.float64), w64 > 0))
+    return out
 
 
 def _reweighted(setups, base, r, floor: float | None):
@@ -1540,7 +1549,7 @@ def _reweighted(setups, base, r, floor: float | None):
             res = np.stack([np.asarray(r[3 * t + c][k], np.float64).reshape(y.shape[:2])
                             for c in range(3)], axis=-1)
             pred = y64 + np.divide(res, w64, out=np.zeros_like(res), where=w64 > 0)
-            nw = np.where(w64 > 0, b * _model_factor(st, t, floor)(pred), 0.0)
+            nw = np.where(w64 > 0, b / _model_sigma(st, t, floor)(pred, w64 > 0), 0.0)
             nw = _flushed(nw, np.asarray(w).dtype).astype(np.float64)
             silent = (y64 == 0) & (pred <= floor) if floor is not None else False
             n_used += int(np.sum((nw > 0) & ~silent))
@@ -1598,10 +1607,9 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         if noise != "gaussian" or sigma is not None:
             given = f"sigma = {sigma!r}" if sigma is not None else f"noise = {noise!r}"
             raise FitError(f"variance gives the noise model: it does not go with {given}")
-        if space != "linear" or saturation_aware:
-            given = "saturation_aware = True" if saturation_aware else f"space = {space!r}"
-            raise FitError(f"variance weights linear values from the model's predictions: "
-                           f"it does not go with {given}")
+        if space != "linear":
+            raise FitError(f"variance gives the noise of linear values: it does not go with "
+                           f"space = {space!r} (whose residuals are sRGB-encoded)")
     names = [free] if isinstance(free, str) else free
     if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
         bad("free", free, "parameter names: a list of strings or a comma-separated string")
@@ -1712,8 +1720,8 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     # Poisson or option variance's weights from the model, by iterative reweighting (see
     # POISSON_PASSES)
     floor = poisson_floor if variance is None else None
-    reweight = variance is not None or (
-        noise == "poisson" and prep["space"] == "linear" and not prep["saturation_aware"])
+    reweight = ((variance is not None or noise == "poisson") and prep["space"] == "linear"
+                and not prep["saturation_aware"])
     base = [_reweight_base(st, floor) for st in setups] if reweight else None
     for rpass in range(POISSON_PASSES + 1 if reweight else 1):
         for attempt in range(RESUMES + 1):

@@ -155,12 +155,15 @@ def _checked(scenes, free, components, level, max_fits, options):
     if not (isinstance(max_fits, numbers.Integral) and not isinstance(max_fits, bool)
             and max_fits >= 2):
         raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
-    for reweighted, what in ((options.get("noise") == "poisson", "noise = 'poisson'"),
-                             (options.get("variance") is not None, "variance")):
+    for reweighted, what, held in (
+            (options.get("noise") == "poisson", "noise = 'poisson'", ""),
+            (options.get("variance") is not None, "variance",
+             ": weights = 1 / sqrt(variance(render(fit.scene))) hold those of a fit, with "
+             "scale_covariance = False")):
         if reweighted:
             raise FitError(f"{what} reweights the residuals from the model, so profile "
                            f"losses at different values are not comparable: profile a fit "
-                           f"with fixed weights (weights = 1 / sigma per value)")
+                           f"with fixed weights (weights = 1 / sigma per value{held})")
     view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
     gauged = [sp.name for sp in view.specs if sp.scale_free]
     return view, _components(view.names, view.component_names(), components, gauged)

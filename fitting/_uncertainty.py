@@ -73,8 +73,10 @@ def _describe_direction(n: np.ndarray, w: np.ndarray, names: list[str],
 
 def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The same subspace as the null directions ``scaled`` (column-scaled units, rows of
-    unit length) and ``naturals`` (the same directions in natural units), in a basis for
-    the warnings: reduced row-echelon form by complete pivoting on ``scaled`` (each
+    unit length) and ``naturals`` (the same directions in natural units, each scaled as
+    its ``scaled`` row is, so that a combination of rows is a combination of the same
+    directions in both; unit natural rows had printed directions that are none), in a
+    basis for the warnings: reduced row-echelon form by complete pivoting on ``scaled`` (each
     direction has a largest share on a component that no other direction has; rows of
     unit length again), the natural ones transformed alike. Any basis of a space of
     degeneracies is one, and the singular vectors of one that is degenerate per colour
@@ -91,6 +93,8 @@ def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]
     for _ in range(k):
         sub = np.abs(W[left])
         r, col = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        if not sub[r, col] > 1e-9:  # the rows left lie in the span of those chosen (a
+            break  # one-pixel image's 13 directions)
         i = left.pop(int(r))
         piv = W[i, col]
         W[i], N[i] = W[i] / piv, N[i] / piv
@@ -99,6 +103,8 @@ def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]
                 f = W[j, col]
                 W[j], N[j] = W[j] - f * W[i], N[j] - f * N[i]
         order.append(i)
+    if not (np.isfinite(W).all() and np.isfinite(N).all()):
+        return ([n / max(np.linalg.norm(n), 1e-300) for n in naturals], list(scaled))
     out_n, out_w = [], []
     for i in order:
         norm = max(np.linalg.norm(W[i]), 1e-300)
@@ -244,10 +250,12 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     cov = s2 * cov_u
     estimable = cov.copy()
     free_directions, null_directions = [], []
+    described = []  # each natural direction at its w's scale, for _sparse_basis
     unconstrained = np.zeros(p, bool)
     for v in null:
         n = T @ (v / colr_safe)  # natural units, perpendicular to every gauge
-        n = n / max(np.linalg.norm(n), 1e-300)
+        n_len = max(np.linalg.norm(n), 1e-300)
+        n = n / n_len
         # its components' shares in column-scaled units: an ordinary component's scaled
         # coordinate, and for a gauged value the direction's own scaled size on the value's
         # rotation axes (Gram-orthogonal), spread over its components in natural units
@@ -260,11 +268,13 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             nb = np.linalg.norm(n[block])
             if nb > 0:
                 w[block] = n[block] * (np.linalg.norm(v[sl]) / nb)
-        w = w / max(np.linalg.norm(w), 1e-300)
+        w_len = max(np.linalg.norm(w), 1e-300)
+        w = w / w_len
         if any(abs(w @ m) > 0.99 for m in null_directions):
             continue  # (a weak rotation that the singular values found as well)
         free_directions.append(n)
         null_directions.append(w)
+        described.append(n * (n_len / w_len))  # (T v / colr) / |w|: linear in v, as w is
         unconstrained |= np.abs(w) > 1e-3
     var = np.diag(cov).copy()
     var[unconstrained] = np.inf
@@ -295,7 +305,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # their own
     grouped: dict[str, list[str]] = {}
     named = set(alone)
-    for n, w in zip(*_sparse_basis(free_directions, null_directions)):
+    for n, w in zip(*_sparse_basis(described, null_directions)):
         k = int(np.argmax(np.abs(w)))
         if k in alone and abs(w[k]) > 0.99:
             continue

@@ -305,7 +305,9 @@ def test_batch_fit_takes_a_stacked_scene(noise_study, scene_a):
             "one with data_synth.index_scene(scene, i), or map over them with eqx.filter_vmap")
     with pytest.raises(ValueError, match=re.escape("scene " + said)):
         dp.render(stacked)
-    with pytest.raises(FitError, match=re.escape("the initial scene " + said)):
+    with pytest.raises(FitError, match=re.escape(
+            "the initial scene is a stacked batch of 3 scenes (its camera.eye has shape (3, 3), "
+            "not (3,)): fitting.fit_batch fits one target per scene of it")):
         fitting.fit(noisy[0], stacked, MATERIAL)
     with pytest.raises(FitError, match="2 targets but 3 scenes"):
         fitting.fit_batch(noisy[:2], stacked, MATERIAL)
@@ -345,6 +347,29 @@ def test_variance_weights_come_from_the_model(scene_a, target_a):
                                flat(res.stderr, MATERIAL), rtol=0.01)
 
 
+def test_variance_is_not_asked_where_nothing_is_fitted(scene_a, target_a):
+    """Masked values (and values of weight 0) are not given to the variance's checks: a
+    variance undefined below 0 had failed on masked negative values (a review)."""
+    y = target_a + 0.01
+    y[:, :4] = -1.0
+    mask = np.ones(y.shape[:2], bool)
+    mask[:, :4] = False
+    w = np.ones(y.shape)
+    w[:, 4:8] = 0.0
+    y[:, 4:8] = -1.0
+    res = fitting.fit(y, scene_a, KD, mask=mask, weights=w,
+                      variance=lambda mu: np.where(mu >= 0, mu / 300 + 1e-6, np.nan))
+    assert res.success and res.n_residuals == 32 * 24 * 3
+
+
+def test_noise_free_starts_at_the_minimum_are_counted(scene_a, target_a):
+    """Every start that reaches a noise-free fit's zero loss is at the best minimum (a
+    review: with an absolute floor of 1e-30 only the best of losses 0 to 1.6e-29 was)."""
+    res = fitting.fit(target_a, scene_a, KD + POSITION, starts=6, seed=1)
+    losses = np.array(res.starts["losses"])
+    assert res.starts["n_at_best"] == int(np.sum(losses < 1e-20)) >= 2, losses
+
+
 def test_variance_option_errors(scene_a, target_a):
     cases = [
         (dict(variance=0.01), "variance = 0.01: must be a function of the predicted linear "
@@ -353,8 +378,8 @@ def test_variance_option_errors(scene_a, target_a):
          "variance gives the noise model: it does not go with sigma = 0.1"),
         (dict(variance=shot_variance, noise="poisson"),
          "variance gives the noise model: it does not go with noise = 'poisson'"),
-        (dict(variance=shot_variance, space="srgb"), "variance weights linear values from "
-         "the model's predictions: it does not go with space = 'srgb'"),
+        (dict(variance=shot_variance, space="srgb"), "variance gives the noise of linear "
+         "values: it does not go with space = 'srgb' (whose residuals are sRGB-encoded)"),
         (dict(variance=lambda mu: mu[..., 0]), "variance returned an array of shape (32, 32) "
          "for values of shape (32, 32, 3): it must give one variance per value"),
         (dict(variance=lambda mu: mu - mu), "variance returned 3072 value(s) that are not "
@@ -1795,6 +1820,23 @@ def test_every_direction_of_a_per_channel_degeneracy_is_listed():
         assert sorted(float(v) for v in terms.values()) == [-1.0, 1.0], alongs
         channels.append(c)
     assert sorted(channels) == ["b", "g", "r"]
+    # columns of different scales, b = a and c = 100 a: every printed direction is one
+    # along which the images stay the same (a review: (+0.842 a, -1 b) had been printed,
+    # from natural rows combined at scales other than the column-scaled rows')
+    x, y = np.random.default_rng(0).standard_normal((2, 50))
+    jac = np.stack([x, x, 100 * x, y], axis=1)
+    names = ["p.a", "q.b", "r.c", "s.d"]
+    warnings = fitting.analyse_gram(jac.T @ jac, 1.0, names, ["p", "q", "r", "s"],
+                                    50).warnings
+    printed = [a for w in warnings for a in w.split("stay the same along ")[1].split(
+        " and along ")]
+    assert len(printed) == 2
+    for a in printed:
+        d = np.zeros(4)
+        for term in a.split(", "):
+            value, name = term.split(" ")
+            d[names.index(name)] = float(value)
+        assert np.linalg.norm(jac @ d) < 1e-3 * np.linalg.norm(jac) * np.linalg.norm(d), a
     # a third parameter with a 5 % share in the null direction of a and b
     v = np.array([1.0, -1.0, 0.05]) / np.sqrt(2.0025)
     gram = np.eye(3) - np.outer(v, v)

@@ -12,6 +12,8 @@ parked below the plane, out of sight and out of every shadow ray, unless a test 
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -629,6 +631,10 @@ def test_camera_frame_by_hand():
     r_np = unit(np.cross(f_np, GENERIC["up"]))
     for got, exp in zip(dp.camera_frame(cam), (f_np, r_np, np.cross(r_np, f_np))):
         np.testing.assert_allclose(got, exp, rtol=1e-12, atol=1e-15)
+    # a stacked camera's rows had been taken for x, y and z (a review)
+    two = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), cam)
+    with pytest.raises(ValueError, match=re.escape("camera.eye has shape (2, 3), not (3,)")):
+        dp.camera_frame(two)
 
 
 def test_known_world_point_orientation():

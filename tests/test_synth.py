@@ -517,10 +517,27 @@ def test_cli_fit_weights_by_a_sample_sensor(tmp_path, capsys):
     assert not np.allclose(plain.stderr[free], want.stderr[free], rtol=0.05)
     capsys.readouterr()
 
+    # --profile holds the weights at the fit's predictions: its interval is the profile
+    # of that fixed-weight fit (it had been refused), and contains the fitted value
+    assert main(argv + ["--force", "--sensor", str(files["noise"]), "--profile",
+                        f"{free}[g]"]) == 0
+    got = json.loads(report.read_text())
+    held = 1 / np.sqrt(data.sensor(0).target_variance(np.asarray(dp.render(want.scene))))
+    fixed = fitting.profile(target, want.scene, free, [f"{free}[g]"], weights=held,
+                            scale_covariance=False)[f"{free}[g]"]
+    prof = got["profiles"][f"{free}[g]"]
+    np.testing.assert_allclose([prof["lower"], prof["upper"]], [fixed.lower, fixed.upper],
+                               rtol=1e-4)
+    assert prof["lower"] < float(np.ravel(want.value[free])[1]) < prof["upper"]
+    capsys.readouterr()
+
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     for extra, message in [(["--sensor", str(files["noise"]), "--sigma", "0.1"],
                             "--sensor sets the noise model"),
+                           (["--sensor", str(files["noise"]), "--space", "srgb"],
+                            "--sensor gives the noise of linear values: it does not go with "
+                            "--space srgb"),
                            (["--sensor", str(bad)], f"--sensor {bad}: "),
                            (["--sensor", str(tmp_path / "none.json")], "no such file")]:
         assert main(argv + ["--force"] + extra) == 2

@@ -295,9 +295,7 @@ def _cmd_fit(args) -> int:
             raise CLIError(f"--profile {args.profile!r}: give component or parameter names, "
                            f"or all")
         asked = None if asked == ["all"] else asked
-        # (--sensor: profiled with the weights held at the fit's predictions, below)
-        profiled = check(scenes, args.free, asked, level=args.level,
-                         **{k: v for k, v in opts.items() if k != "variance"})
+        profiled = check(scenes, args.free, asked, level=args.level, **opts)
         if not profiled:  # (only 'all' can come back empty)
             raise CLIError("--profile all: every free value is a direction or plane equation "
                            "free as a whole, whose components have flat profiles (their "
@@ -323,21 +321,9 @@ def _cmd_fit(args) -> int:
     if profiled:
         print(f"profiling {len(profiled)} component(s) ...", file=sys.stderr)
         many = len(images) > 1
-        given, starts = opts, scenes
-        if opts.get("variance") is not None:
-            # --sensor reweights from the model: a profile holds the weights at the fit's
-            # predictions (its losses at other values must be comparable), and refits
-            # from the fit's scenes with them
-            fns = opts["variance"] if many else [opts["variance"]]
-            held = [1.0 / np.sqrt(f(np.asarray(render(sc), np.float64)))
-                    for f, sc in zip(fns, result.scenes)]
-            given = {**opts, "variance": None, "weights": held if many else held[0]}
-            starts, result_given = result.scenes, None
-        else:
-            result_given = result
-        profiles = fitting.profile(images if many else images[0],
-                                   starts if many else starts[0], args.free, profiled,
-                                   result=result_given, level=args.level, **given)
+        # (--sensor: profiled with the weights held at the fit's predictions)
+        profiles = fitting.profile(images if many else images[0], scenes if many else scenes[0],
+                                   args.free, profiled, result=result, level=args.level, **opts)
         result.profiles = {k: p.to_dict() for k, p in profiles.items()}
         print(_profile_table(profiles, args.level))
         for p in profiles.values():

@@ -155,18 +155,36 @@ def _checked(scenes, free, components, level, max_fits, options):
     if not (isinstance(max_fits, numbers.Integral) and not isinstance(max_fits, bool)
             and max_fits >= 2):
         raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
-    for reweighted, what, held in (
-            (options.get("noise") == "poisson", "noise = 'poisson'", ""),
-            (options.get("variance") is not None, "variance",
-             ": weights = 1 / sqrt(variance(render(fit.scene))) hold those of a fit, with "
-             "scale_covariance = False")):
-        if reweighted:
-            raise FitError(f"{what} reweights the residuals from the model, so profile "
-                           f"losses at different values are not comparable: profile a fit "
-                           f"with fixed weights (weights = 1 / sigma per value{held})")
+    if options.get("noise") == "poisson":
+        raise FitError("noise = 'poisson' reweights the residuals from the model, so "
+                       "profile losses at different values are not comparable: profile a "
+                       "fit with fixed weights (weights = 1 / sigma per value)")
     view = ParamView(free_specs(list(scenes), free, options.get("boxes"))[0])
     gauged = [sp.name for sp in view.specs if sp.scale_free]
     return view, _components(view.names, view.component_names(), components, gauged)
+
+
+def _held(targets, result: FitResult, options: dict) -> dict:
+    """``options`` with option ``variance`` replaced by fixed weights, ``1 / sqrt(variance)``
+    at ``result``'s predictions (times any user ``weights``), and absolute errors."""
+    from diffphong import render
+
+    variance = options["variance"]
+    fns = list(variance) if isinstance(variance, list | tuple) else [variance] * len(targets)
+    user = options.get("weights")
+    users = (list(user) if isinstance(user, list | tuple) and user
+             and all(hasattr(x, "shape") for x in user) else [user] * len(targets))
+    held = []
+    for f, sc, w in zip(fns, result.scenes, users):
+        pred = np.asarray(render(sc), np.float64)
+        v = np.asarray(f(pred), np.float64)
+        h = 1.0 / np.sqrt(np.where(np.isfinite(v) & (v > 0), v, np.inf))
+        if w is not None:
+            wu = np.asarray(w, np.float64)
+            h = h * (wu[..., None] if wu.ndim == 2 else wu)
+        held.append(h)
+    return {**options, "variance": None, "weights": held if len(held) > 1 else held[0],
+            "scale_covariance": False}
 
 
 def profile(target, scene, free, components=None, *, result: FitResult | None = None,
@@ -184,6 +202,19 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     many = isinstance(target, list | tuple)
     targets = list(target) if many else [target]
     scenes = list(scene) if many else [scene]
+    if options.get("variance") is not None:
+        # Weights from the model (option variance) change with every profile point, and
+        # its losses would not be comparable: the weights are held at the fit's
+        # predictions, and the fit of those fixed weights is profiled (the approximation
+        # the standard errors make too). From the fit's scenes, its own minimum.
+        if result is None:
+            result = (fit_multi(targets, scenes, free, **options) if many
+                      else fit(targets[0], scenes[0], free, **options))
+        elif not isinstance(result, FitResult):
+            raise FitError(f"result = {result!r}: must be the FitResult of a fit of these "
+                           f"data")
+        options = _held(targets, result, options)
+        scenes, result = list(result.scenes), None
     view, chosen = _checked(scenes, free, components, level, max_fits, options)
 
     def run(scs, fr, **more):

@@ -337,6 +337,13 @@ def test_variance_weights_come_from_the_model(scene_a, target_a):
     plug_in = fitting.fit(noisy, start, MATERIAL, weights=1 / np.sqrt(shot_variance(noisy)),
                           scale_covariance=False)
     assert np.max(np.abs(flat(plug_in.value, MATERIAL) - flat(held.value, MATERIAL)) / se) > 1
+    # A profile holds the weights at the fit's predictions: the profile of ``held``.
+    kd_g = "materials.red.kd[g]"
+    got = fitting.profile(noisy, start, MATERIAL, [kd_g], result=res, variance=shot_variance)
+    want = fitting.profile(noisy, start, MATERIAL, [kd_g], result=held, weights=w,
+                           scale_covariance=False)
+    np.testing.assert_allclose([got[kd_g].lower, got[kd_g].upper],
+                               [want[kd_g].lower, want[kd_g].upper], rtol=1e-6)
     # A list gives one function per target (fit_multi, fit_batch), as weights do.
     both = fitting.fit_multi([noisy, noisy], [start, start], MATERIAL,
                              variance=[shot_variance, lambda mu: 4 * shot_variance(mu)])
@@ -392,9 +399,6 @@ def test_variance_option_errors(scene_a, target_a):
     for options, message in cases:
         with pytest.raises(FitError, match=re.escape(message)):
             fitting.fit(target_a, scene_a, KD, **options)
-    with pytest.raises(FitError, match=re.escape("variance reweights the residuals from the "
-                                                 "model")):
-        fitting.profile(target_a, scene_a, KD, variance=shot_variance)
 
 
 def test_subnormal_weights_are_masked_values(scene_a, target_a):

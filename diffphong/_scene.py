@@ -392,11 +392,16 @@ def stacked_size(scene: Scene) -> int | None:
     return int(shape[0]) if len(shape) == 2 else None
 
 
-def require_scene(value, what: str = "scene") -> None:
+#: What to do with a stacked batch where one scene is needed (:func:`require_scene`).
+ONE_OF_STACKED = ("take one with data_synth.index_scene(scene, i), or map over them with "
+                  "eqx.filter_vmap")
+
+
+def require_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> None:
     """A ``TypeError`` naming ``what`` and the type given, unless ``value`` is a
     :class:`Scene` (a scene file's path, for one, is read by ``load_scene``); a
-    ``ValueError`` for a stacked batch of scenes (NumPy's or JAX's broadcasting errors
-    from inside the render had said nothing of the batch)."""
+    ``ValueError`` for a stacked batch of scenes, with the advice ``stacked`` (NumPy's or
+    JAX's broadcasting errors from inside the render had said nothing of the batch)."""
     if not isinstance(value, Scene):
         hint = (" (diffphong.load_scene reads a scene file)"
                 if isinstance(value, str | bytes | os.PathLike) else "")
@@ -405,9 +410,7 @@ def require_scene(value, what: str = "scene") -> None:
     n = stacked_size(value)
     if n is not None:
         raise ValueError(f"{what} is a stacked batch of {n} scenes (its camera.eye has shape "
-                         f"{np.shape(value.camera.eye)}, not (3,)): take one with "
-                         f"data_synth.index_scene(scene, i), or map over them with "
-                         f"eqx.filter_vmap")
+                         f"{np.shape(value.camera.eye)}, not (3,)): {stacked}")
 
 
 def _short_repr(value) -> str:

@@ -406,7 +406,8 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
         except ValueError:  # not a scene this version reads: nothing to compare
             recorded = None
     opts = scene.options
-    clamp_also = not saturation_aware and space == "linear" and ext not in INTEGER_EXTENSIONS
+    compares_clamp = not saturation_aware and space == "linear"
+    clamp_also = compares_clamp and ext not in INTEGER_EXTENSIONS
     keys = [] if recorded is None else [
         k for k in RENDER_SWITCHES
         if (k != "clamp" or clamp_also) and getattr(recorded, k) != getattr(opts, k)]
@@ -417,7 +418,7 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
 
         notes.append(f"{target} was rendered with {said(recorded)} (its header), but the "
                      f"fit renders {scene_path} with {said(opts)}")
-    if n_clipped and not opts.clamp and not saturation_aware and space == "linear":
+    if n_clipped and not opts.clamp and compares_clamp:
         notes.append(f"{target} holds {n_clipped} value(s) clipped at 1 by its {ext} "
                      f"format, but the fit renders {scene_path} with clamp=False and "
                      f"compares them unclipped (set clamp = true, or use "

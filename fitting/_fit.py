@@ -1217,29 +1217,21 @@ class _Setup:
     variances: tuple = ()  # per target: its variance function (option variance), or None
 
 
-def _variance_each(variance, n: int, of: str, per: str) -> list:
-    """Option ``variance`` for each of ``n`` targets or batch items: a list (or tuple) of
-    functions gives one each and must have ``n`` of them; one function is shared."""
-    if not isinstance(variance, list | tuple):
-        return [variance] * n
-    if len(variance) != n:
-        raise FitError(f"{len(variance)} variance functions for {of}: give one per {per}, "
-                       f"or one function for all")
-    return list(variance)
-
-
-def _weights_each(weights, n: int, of: str, per: str) -> list:
-    """``weights`` for each of ``n`` targets or batch items: a list (or tuple) of arrays
-    gives one each and must have ``n`` of them (a nested list of numbers is one weight
-    map); anything else is shared. ``of``, ``per``: the error's words ("2 targets",
-    "target")."""
-    if not (isinstance(weights, list | tuple) and weights
-            and all(hasattr(x, "shape") for x in weights)):
-        return [weights] * n
-    if len(weights) != n:
-        raise FitError(f"{len(weights)} weight arrays for {of}: give one per {per}, or "
-                       f"one array for all")
-    return list(weights)
+def _each(value, n: int, of: str, per: str, *, variance: bool = False) -> list:
+    """Option ``weights`` (or, with ``variance``, option ``variance``) for each of ``n``
+    targets or batch items: a list (or tuple) of arrays (of functions) gives one each and
+    must have ``n`` of them (a nested list of numbers is one weight map); anything else
+    is shared. ``of``, ``per``: the error's words ("2 targets", "target")."""
+    one_each = isinstance(value, list | tuple) and (
+        variance or (value and all(hasattr(x, "shape") for x in value)))
+    if not one_each:
+        return [value] * n
+    if len(value) != n:
+        what, one = (("variance functions", "function") if variance
+                     else ("weight arrays", "array"))
+        raise FitError(f"{len(value)} {what} for {of}: give one per {per}, or one {one} "
+                       f"for all")
+    return list(value)
 
 
 def free_specs(scenes, free, boxes=None):
@@ -1284,14 +1276,10 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     if not targets:
         raise FitError("no target image given")
     for k, sc in enumerate(scenes):
-        what = "the initial scene" if len(scenes) == 1 else f"scenes[{k}]"
-        if isinstance(sc, Scene) and (n := stacked_size(sc)) is not None:
-            raise FitError(f"{what} is a stacked batch of {n} scenes (its camera.eye has "
-                           f"shape {np.shape(sc.camera.eye)}, not (3,)): fitting.fit_batch "
-                           f"fits one target per scene of it")
         try:
-            require_scene(sc, what)
-        except TypeError as e:
+            require_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]",
+                          stacked="fitting.fit_batch fits one target per scene of it")
+        except (TypeError, ValueError) as e:
             raise FitError(str(e)) from None
         for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
             if not np.all(np.isfinite(np.asarray(leaf))):
@@ -1317,10 +1305,9 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
              f"started from the first scene's that has it" for n in notes]
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
-    per_target = _weights_each(prep.get("weights"), len(targets), f"{len(targets)} targets",
-                               "target")
-    variances = _variance_each(prep.get("variance"), len(targets), f"{len(targets)} targets",
-                               "target")
+    of = f"{len(targets)} targets"
+    per_target = _each(prep.get("weights"), len(targets), of, "target")
+    variances = _each(prep.get("variance"), len(targets), of, "target", variance=True)
     for i, (t, sc, wt, vt) in enumerate(zip(targets, scenes, per_target, variances)):
         try:
             y, w, sat, n = _prepare(t, sc, **{**prep, "weights": wt, "variance": vt})
@@ -1512,14 +1499,14 @@ def _restart(setups, thetas, dtype, nudge: float) -> np.ndarray:
                      for k, st in enumerate(setups)]).astype(np.dtype(dtype))
 
 
-def _model_sigma(st, t: int, floor: float | None):
-    """The model-dependent noise sigma of target ``t``'s weights (``1 / sigma``), as a
-    function of the values ``mu`` (float64) and of where they are ``used``:
-    ``sqrt(max(mu, floor))`` for Poisson noise (``floor`` given), else
-    ``sqrt(variance(mu))`` of option ``variance`` (1 where not used)."""
+def _model_sigma(st, t: int, floor: float | None, mu, used) -> np.ndarray:
+    """The model-dependent noise sigma of target ``t``'s weights (``1 / sigma``) at the
+    values ``mu`` (float64), ``used`` where the weights are > 0: ``sqrt(max(mu, floor))``
+    for Poisson noise (``floor`` given), else ``sqrt(variance(mu))`` of option
+    ``variance`` (1 where not used)."""
     if floor is not None:
-        return lambda mu, used: np.sqrt(np.maximum(mu, floor))
-    return lambda mu, used: _variance_sigma(st.variances[t], mu, used)
+        return np.sqrt(np.maximum(mu, floor))
+    return _variance_sigma(st.variances[t], mu, used)
 
 
 def _reweight_base(st, floor: float | None) -> list[np.ndarray]:
@@ -1528,7 +1515,7 @@ def _reweight_base(st, floor: float | None) -> list[np.ndarray]:
     out = []
     for t, (y, w) in enumerate(zip(st.args[1], st.args[2])):
         w64 = np.asarray(w, np.float64)
-        out.append(w64 * _model_sigma(st, t, floor)(np.asarray(y, np.float64), w64 > 0))
+        out.append(w64 * _model_sigma(st, t, floor, np.asarray(y, np.float64), w64 > 0))
     return out
 
 
@@ -1549,7 +1536,7 @@ def _reweighted(setups, base, r, floor: float | None):
             res = np.stack([np.asarray(r[3 * t + c][k], np.float64).reshape(y.shape[:2])
                             for c in range(3)], axis=-1)
             pred = y64 + np.divide(res, w64, out=np.zeros_like(res), where=w64 > 0)
-            nw = np.where(w64 > 0, b / _model_sigma(st, t, floor)(pred, w64 > 0), 0.0)
+            nw = np.where(w64 > 0, b / _model_sigma(st, t, floor, pred, w64 > 0), 0.0)
             nw = _flushed(nw, np.asarray(w).dtype).astype(np.float64)
             silent = (y64 == 0) & (pred <= floor) if floor is not None else False
             n_used += int(np.sum((nw > 0) & ~silent))
@@ -1665,10 +1652,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     prep["saturation_aware"] = bool(prep["saturation_aware"])
     b = len(targets_b)
     # fit_batch: one weight array per item; a single item passes a list on to its targets
-    item_weights = (_weights_each(weights, b, f"a batch of {b}", "item") if b > 1
-                    else [weights])
+    item_weights = _each(weights, b, f"a batch of {b}", "item") if b > 1 else [weights]
     variance = prep.pop("variance")
-    item_variances = (_variance_each(variance, b, f"a batch of {b}", "item") if b > 1
+    item_variances = (_each(variance, b, f"a batch of {b}", "item", variance=True) if b > 1
                       else [variance])
     setups = [_setup(t, s, free, boxes=boxes, weights=w, variance=v, **prep)
               for t, s, w, v in zip(targets_b, scenes_b, item_weights, item_variances)]

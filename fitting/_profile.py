@@ -34,6 +34,7 @@ from diffphong import Scene
 from ._bounds import component_bounds
 from ._fit import (
     PREPARATION,
+    _each,
     _setup,
     absolute_weights,
     fit,
@@ -169,11 +170,9 @@ def _held(targets, result: FitResult, options: dict) -> dict:
     at ``result``'s predictions (times any user ``weights``), and absolute errors."""
     from diffphong import render
 
-    variance = options["variance"]
-    fns = list(variance) if isinstance(variance, list | tuple) else [variance] * len(targets)
-    user = options.get("weights")
-    users = (list(user) if isinstance(user, list | tuple) and user
-             and all(hasattr(x, "shape") for x in user) else [user] * len(targets))
+    n, of = len(targets), f"{len(targets)} targets"
+    fns = _each(options["variance"], n, of, "target", variance=True)
+    users = _each(options.get("weights"), n, of, "target")
     held = []
     for f, sc, w in zip(fns, result.scenes, users):
         pred = np.asarray(render(sc), np.float64)

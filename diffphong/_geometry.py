@@ -1,10 +1,11 @@
 """Ray intersection with spheres and planes (SPEC section 2).
 
 Following pbrt and Mitsuba, the hit test is cheap and returns only distances; the shading
-frame (point, normal) is built once, for the nearest hit. Objects are visited in a loop
-unrolled at trace time (scenes hold a handful of analytic shapes), so every operation is
-elementwise over the rays. Internally rays are :class:`V3` triples of arrays; the public
-functions take and return the usual ``(..., 3)`` layout.
+frame (point, normal) is built once, for the nearest hit. Up to :data:`UNROLL_OBJECTS`
+spheres (and, separately, planes) are visited in a loop unrolled at trace time, so every
+operation is elementwise over the rays; more are visited by a ``lax.fori_loop`` and the
+hit object's values are gathered (:func:`each_object`). Internally rays are :class:`V3`
+triples of arrays; the public functions take and return the usual ``(..., 3)`` layout.
 """
 
 from __future__ import annotations
@@ -32,6 +33,36 @@ from ._scene import Planes, Spheres
 T_EPSILON = 1e-4
 #: Grazing threshold: a discriminant below this counts as a miss (keeps gradients finite).
 DISC_EPSILON = 1e-12
+
+
+#: Up to this many spheres (and, separately, planes, and materials) the per-object steps
+#: are unrolled at trace time; more are visited by a loop (:func:`each_object`). Unrolled,
+#: compilation grows with the number of objects (a 50-sphere scene took 4.3 s to compile
+#: its render and 22 s its gradient, 2026-12-24) and so, from a few dozen, does the time
+#: of every render.
+UNROLL_OBJECTS = 8
+
+
+def looped(n: int) -> bool:
+    """Whether ``n`` objects of one kind are visited by a loop rather than unrolled."""
+    return n > UNROLL_OBJECTS
+
+
+def each_object(n: int, carry, body):
+    """``carry = body(carry, i)`` for ``i = 0 .. n-1`` in order: unrolled (``i`` a Python
+    int) up to :data:`UNROLL_OBJECTS`, a ``lax.fori_loop`` (``i`` traced) above."""
+    if not looped(n):
+        for i in range(n):
+            carry = body(carry, i)
+        return carry
+    return jax.lax.fori_loop(0, n, lambda i, c: body(c, i), carry)
+
+
+def gathered(values, index, n: int):
+    """Per-point rows ``values[index]`` (``index`` clipped into ``0 .. n-1``; a
+    :class:`V3` for rows of 3 or 4 values, the first three), for looped objects."""
+    rows = values[jnp.clip(index, 0, n - 1)]
+    return V3.from_last(rows[..., :3]) if values.ndim == 2 else rows
 
 
 def sphere_t(o: V3, d: V3, center, radius):
@@ -118,6 +149,9 @@ def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes):
 
 
 def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes):
+    ns, n_pl = len(spheres), len(planes)
+    if looped(ns) or looped(n_pl):
+        return _nearest_looped(o, d, spheres, planes)
     shape = jnp.shape(d.x)
     ts = object_distances(o, d, spheres, planes)
     t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
@@ -127,6 +161,25 @@ def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes):
         t_best = jnp.where(closer, t, t_best)
         idx = jnp.where(closer, i, idx)
     return t_best, idx
+
+
+def _nearest_looped(o: V3, d: V3, spheres: Spheres, planes: Planes):
+    """:func:`_nearest` with the objects visited by :func:`each_object` (the same
+    selection: spheres first, the first of equal distances kept)."""
+    shape = jnp.broadcast_shapes(*map(jnp.shape, (*o, *d)))
+    dtype = jnp.result_type(*o, *d, spheres.center, planes.equation)
+    ns = len(spheres)
+
+    def closer(carry, i, t):
+        t_best, idx = carry
+        nearer = t < t_best
+        return jnp.where(nearer, t, t_best).astype(dtype), jnp.where(nearer, i, idx)
+
+    carry = (jnp.full(shape, jnp.inf, dtype), jnp.full(shape, -1, jnp.int32))
+    carry = each_object(ns, carry, lambda c, i: closer(
+        c, i, sphere_t(o, d, spheres.center[i], spheres.radius[i])))
+    return each_object(len(planes), carry, lambda c, i: closer(
+        c, ns + i, plane_t(o, d, planes.equation[i])))
 
 
 def _zero(x) -> bool:
@@ -151,7 +204,16 @@ def _nearest_distance_jvp(primals, tangents):
     if step is not None:
         move = step * ts if move is None else move + step * ts
     dt = jnp.zeros(jnp.shape(ts), ts.dtype)
-    for i in range(len(spheres)):
+    ns, n_pl = len(spheres), len(planes)
+    if looped(ns):  # the hit sphere's values gathered per point
+        pc = p - gathered(spheres.center, idx, ns)
+        num = 0.0 if move is None else dot(pc, move)
+        if not _zero(dsph.center):
+            num = num - dot(pc, gathered(dsph.center, idx, ns))
+        if not _zero(dsph.radius):
+            num = num - gathered(spheres.radius, idx, ns) * gathered(dsph.radius, idx, ns)
+        dt = jnp.where((idx >= 0) & (idx < ns), -safe_div(num, dot(pc, d)), dt)
+    for i in range(0 if looped(ns) else ns):
         pc = p - V3.of(spheres.center[i])  # grad F / 2
         num = 0.0 if move is None else dot(pc, move)
         if not _zero(dsph.center):
@@ -159,8 +221,14 @@ def _nearest_distance_jvp(primals, tangents):
         if not _zero(dsph.radius):
             num = num - spheres.radius[i] * dsph.radius[i]
         dt = jnp.where(idx == i, -safe_div(num, dot(pc, d)), dt)
-    ns = len(spheres)
-    for i in range(len(planes)):
+    if looped(n_pl):
+        n = gathered(planes.equation, idx - ns, n_pl)
+        num = 0.0 if move is None else dot(n, move)
+        if not _zero(dpl.equation):
+            de = dpl.equation[jnp.clip(idx - ns, 0, n_pl - 1)]
+            num = num + dot(V3.from_last(de), p) + de[..., 3]
+        dt = jnp.where(idx >= ns, -safe_div(num, dot(n, d)), dt)
+    for i in range(0 if looped(n_pl) else n_pl):
         n = V3.of(planes.equation[i])
         num = 0.0 if move is None else dot(n, move)
         if not _zero(dpl.equation):
@@ -190,13 +258,19 @@ def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = F
     t = jnp.where(hit, t_best, 0.0)
     p = o + d * t
 
-    ns = len(spheres)
+    ns, n_pl = len(spheres), len(planes)
     normal = V3(0.0, 0.0, 0.0)
-    for i in range(ns):
+    if looped(ns):  # the hit sphere's centre and radius gathered per point
+        r = gathered(spheres.radius, idx, ns)
+        normal = (p - gathered(spheres.center, idx, ns)) * (1.0 / jnp.where(r > 0, r, 1.0))
+    for i in range(0 if looped(ns) else ns):
         r = spheres.radius[i]
         n_i = (p - V3.of(spheres.center[i])) * (1.0 / jnp.where(r > 0, r, 1.0))
         normal = n_i if i == 0 else where3(idx == i, n_i, normal)
-    for i in range(len(planes)):
+    if looped(n_pl):
+        n = gathered(planes.equation, idx - ns, n_pl)
+        normal = where3(idx >= ns, n * safe_inv_norm(n), normal) if ns else n * safe_inv_norm(n)
+    for i in range(0 if looped(n_pl) else n_pl):
         n = V3.of(planes.equation[i])
         n_i = n * safe_inv_norm(n)
         normal = n_i if ns + i == 0 else where3(idx == ns + i, n_i, normal)
@@ -273,6 +347,14 @@ def _plane_blocks(o: V3, d: V3, t_max, equation):
 def occluded_v3(o: V3, d: V3, t_max, spheres: Spheres, planes: Planes):
     """Whether any surface lies on ``o + t d`` for ``T_EPSILON < t < t_max`` (V3 rays with
     unit directions ``d``, as shadow rays are)."""
+    if looped(len(spheres)) or looped(len(planes)):
+        # (a yes/no answer: no derivative enters the loops)
+        o, d, t_max, spheres, planes = jax.lax.stop_gradient((o, d, t_max, spheres, planes))
+        shape = jnp.broadcast_shapes(*map(jnp.shape, (*o, *d, t_max)))
+        blocked = each_object(len(spheres), jnp.zeros(shape, bool), lambda b, i: b | (
+            _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])))
+        return each_object(len(planes), blocked, lambda b, i: b | (
+            _plane_blocks(o, d, t_max, planes.equation[i])))
     blocked = jnp.zeros(jnp.shape(t_max), bool)
     for i in range(len(spheres)):
         blocked = blocked | _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])

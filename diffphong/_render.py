@@ -7,11 +7,19 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import primary_rays
 from ._compile import jit
-from ._geometry import _public, _split, live_distance, nearest_distance, nearest_hit
+from ._geometry import (
+    _public,
+    _split,
+    live_distance,
+    looped,
+    nearest_distance,
+    nearest_hit,
+)
 from ._safe import V3, materialise, unit_direction, where3
 from ._scene import Scene, require_scene
 from ._shading import shade_v3
@@ -35,6 +43,9 @@ class RenderOutput(eqx.Module):
 
 def _material_index(scene: Scene, object_id):
     mats = scene.spheres.material + scene.planes.material
+    if looped(len(mats)):  # a table lookup; 0 where nothing was hit, as below
+        table = jnp.asarray(np.asarray(mats, np.int32))
+        return jnp.where(object_id >= 0, table[jnp.clip(object_id, 0, len(mats) - 1)], 0)
     idx = jnp.zeros(jnp.shape(object_id), jnp.int32)
     for obj, m in enumerate(mats):
         if m:

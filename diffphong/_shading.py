@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import T_EPSILON, Hit, occluded_v3
+from ._geometry import T_EPSILON, Hit, gathered, looped, occluded_v3
 from ._safe import (
     V3,
     dot,
@@ -100,7 +100,10 @@ def _lit_stored_jvp(primals, tangents):
 
 
 def _select(values, index, n_rows):
-    """Per-point rows of ``values`` ``(m, 3)`` (as V3) or ``(m,)`` chosen by ``index``."""
+    """Per-point rows of ``values`` ``(m, 3)`` (as V3) or ``(m,)`` chosen by ``index``
+    (gathered above :data:`~diffphong._geometry.UNROLL_OBJECTS` rows)."""
+    if looped(n_rows):
+        return gathered(values, index, n_rows)
     if values.ndim == 2:
         out = V3.of(values[0])
         for k in range(1, n_rows):

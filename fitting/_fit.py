@@ -1122,7 +1122,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     if space == "srgb":
         y = srgb_encode(np.clip(y, 0.0, 1.0))
     dt = np.dtype(scene.camera.eye.dtype)  # host arrays: one transfer per batch, in _run
-    _check_weighted_range(y, w, dt, sigma, weights is not None)
+    _check_weighted_range(y, w, dt, sigma, weights is not None, variance is not None)
     # Gaussian weights are 1 or 1 / sigma (> 0): without a mask or user weights every
     # residual counts
     plain = everywhere and weights is None and noise != "poisson" and variance is None
@@ -1157,20 +1157,28 @@ def _variance_sigma(variance, mean, used=True) -> np.ndarray:
     return np.where(used, np.sqrt(np.where(used, v, 1.0)), 1.0)
 
 
-def _check_weighted_range(y, w, dt, sigma, weighted=True) -> None:
+def _check_weighted_range(y, w, dt, sigma, weighted=True, variance=False) -> None:
     """A :class:`FitError` where the weighted residuals cannot be held in ``dt``: weights
     that are all 0 there (``sigma`` so large that ``1 / sigma`` underflows) or so small
     that the residuals' squares underflow (the fit would see no data and report success),
     or residuals whose squares, summed, overflow it (a tiny ``sigma`` or huge target
     values: the loss would be inf from the first step). Single weights below the smallest
     normal number (the tail of a soft weight map) are 0 there, as if masked: allowed.
-    A residual is taken as at most ``|y| + 1`` (predictions of the target's order)."""
+    A residual is taken as at most ``|y| + 1`` (predictions of the target's order).
+    ``variance``: the weights come (also) from option ``variance``, which the message
+    names then."""
     info = np.finfo(dt)
     used = w > 0
     if not used.any():
         return
-    what = f"sigma = {sigma!r} (weights 1 / sigma)" if sigma is not None else "the weights"
-    fix = "a smaller sigma" if sigma is not None else "larger weights"
+    if sigma is not None:
+        what, fix = f"sigma = {sigma!r} (weights 1 / sigma)", "a smaller sigma"
+    elif variance:
+        what = ("the weights 1 / sqrt(variance)" + (" times the given weights" if weighted
+                                                    else ""))
+        fix = "a smaller variance"
+    else:
+        what, fix = "the weights", "larger weights"
     if not np.any(w[used] >= info.tiny):
         raise FitError(f"{what}: every weight (at most {float(w[used].max()):.3g}) is 0 in "
                        f"{info.dtype} (below {float(info.tiny):.3g}): give {fix}, or targets "
@@ -1186,6 +1194,7 @@ def _check_weighted_range(y, w, dt, sigma, weighted=True) -> None:
     if total > float(info.max) / 4:
         big = float(np.max(np.abs(y[used])))
         more = (", or give a larger sigma" if sigma is not None
+                else ", or give a larger variance" if variance
                 else ", or give smaller weights" if weighted else "")
         raise FitError(f"the weighted residuals (up to ~{top:.3g}: target values up to "
                        f"{big:.3g}, {what} up to {float(w[used].max()):.3g}) overflow "
@@ -1217,6 +1226,11 @@ class _Setup:
     variances: tuple = ()  # per target: its variance function (option variance), or None
 
 
+def counted(n: int, noun: str) -> str:
+    """``"1 target"``, ``"2 targets"``: a count and its noun, plural unless one."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _each(value, n: int, of: str, per: str, *, variance: bool = False) -> list:
     """Option ``weights`` (or, with ``variance``, option ``variance``) for each of ``n``
     targets or batch items: a list (or tuple) of arrays (of functions) gives one each and
@@ -1227,10 +1241,10 @@ def _each(value, n: int, of: str, per: str, *, variance: bool = False) -> list:
     if not one_each:
         return [value] * n
     if len(value) != n:
-        what, one = (("variance functions", "function") if variance
-                     else ("weight arrays", "array"))
-        raise FitError(f"{len(value)} {what} for {of}: give one per {per}, or one {one} "
-                       f"for all")
+        what, one = (("variance function", "function") if variance
+                     else ("weight array", "array"))
+        raise FitError(f"{counted(len(value), what)} for {of}: give one per {per}, or one "
+                       f"{one} for all")
     return list(value)
 
 
@@ -1305,7 +1319,7 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
              f"started from the first scene's that has it" for n in notes]
     check_initial(view, theta0)
     ys, ws, sats, n_used = [], [], [], 0
-    of = f"{len(targets)} targets"
+    of = counted(len(targets), "target")
     per_target = _each(prep.get("weights"), len(targets), of, "target")
     variances = _each(prep.get("variance"), len(targets), of, "target", variance=True)
     for i, (t, sc, wt, vt) in enumerate(zip(targets, scenes, per_target, variances)):

@@ -37,6 +37,7 @@ from ._fit import (
     _each,
     _setup,
     absolute_weights,
+    counted,
     fit,
     fit_multi,
     free_specs,
@@ -170,7 +171,7 @@ def _held(targets, result: FitResult, options: dict) -> dict:
     at ``result``'s predictions (times any user ``weights``), and absolute errors."""
     from diffphong import render
 
-    n, of = len(targets), f"{len(targets)} targets"
+    n, of = len(targets), counted(len(targets), "target")
     fns = _each(options["variance"], n, of, "target", variance=True)
     users = _each(options.get("weights"), n, of, "target")
     held = []

@@ -391,7 +391,7 @@ def test_variance_option_errors(scene_a, target_a):
          "for values of shape (32, 32, 3): it must give one variance per value"),
         (dict(variance=lambda mu: mu - mu), "variance returned 3072 value(s) that are not "
          "finite and > 0 (the first 0.0, at the value "),
-        (dict(variance=[shot_variance] * 2), "2 variance functions for 1 targets"),
+        (dict(variance=[shot_variance] * 2), "2 variance functions for 1 target:"),
     ]
     # (the shape as given: it had been named (10, 10, 1))
     cases.append((dict(weights=np.ones((10, 10))),
@@ -1083,6 +1083,8 @@ def test_fit_multi_takes_one_weight_array_per_target(scene_a):
         f"the first scene's that has it" for n in MATERIAL]
     with pytest.raises(FitError, match="3 weight arrays for 2 targets"):
         fitting.fit_multi(targets, starts, MATERIAL, weights=[ones] * 3)
+    with pytest.raises(FitError, match="1 weight array for 2 targets: give one per target"):
+        fitting.fit_multi(targets, starts, MATERIAL, weights=[ones])
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -1358,6 +1360,18 @@ def test_weights_the_working_float_cannot_hold_are_an_error():
         with pytest.raises(FitError) as info:
             _check_weighted_range(huge, ones, np.float32, None, weighted)
         assert str(info.value).endswith(f"(~1e+60): {advice}")
+    # weights from option variance (1 / sqrt(1e40) = 1e-20, 1 / sqrt(1e-60) = 1e30): the
+    # message names it and the advice is about it, not about weights the user did not give
+    with pytest.raises(FitError, match=re.escape(
+            "the weights 1 / sqrt(variance): the weighted residuals are at most ~1.5e-20, "
+            "whose squares float32 cannot resolve (below 1.18e-38): the loss would be 0; "
+            "give a smaller variance")):
+        _check_weighted_range(y, ones / np.sqrt(1e40), np.float32, None, False, True)
+    with pytest.raises(FitError) as info:
+        _check_weighted_range(y, ones / np.sqrt(1e-60), np.float32, None, True, True)
+    assert "the weights 1 / sqrt(variance) times the given weights up to 1e+30" in str(
+        info.value)
+    assert str(info.value).endswith("rescale the target, or give a larger variance")
     _check_weighted_range(y, ones / 0.01, np.float32, 0.01)
     _check_weighted_range(huge, ones, np.float64, None)  # 1e60: fine in float64
     _check_weighted_range(y, np.zeros_like(y), np.float32, None)  # all masked: elsewhere

@@ -3,7 +3,9 @@
     I = ke + ka G_a + sum_i [ ka La_i + f_i spot_i (kd Ld_i max(l.n, 0) + ks Ls_i S_i) ]
 
 Each light is shaded by its own code path, chosen by its static ``kind``; the loop over
-lights is unrolled at trace time. Vectors and colours are :class:`V3` triples.
+lights is unrolled at trace time, except over the lights of a kind with more than
+:data:`~diffphong._geometry.UNROLL_OBJECTS` of them (a ``lax.fori_loop``). Vectors and
+colours are :class:`V3` triples.
 """
 
 from __future__ import annotations
@@ -136,11 +138,12 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
 
     out = ke + ka * V3.of(opts.global_ambient)
     L = scene.lights
-    for i, kind in enumerate(L.kind):
+
+    def add(out: V3, i, kind: str) -> V3:
+        """``out`` plus light ``i``'s terms (``i`` a Python int, or traced in a loop)."""
         ambient_term = ka * V3.of(L.ambient[i])
         if kind == "ambient":
-            out = out + ambient_term
-            continue
+            return out + ambient_term
         if kind == "directional":
             l = -unit_direction(V3.of(L.direction[i]))
             spot, den = 1.0, None
@@ -173,8 +176,27 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
             diffuse, spec = diffuse / den, spec / den
             if opts.ambient_attenuation:
                 ambient_term = ambient_term * (spot / den)
-        out = (out + ambient_term + kd * V3.of(L.diffuse[i]) * diffuse
-               + ks * V3.of(L.specular[i]) * spec)
+        return (out + ambient_term + kd * V3.of(L.diffuse[i]) * diffuse
+                + ks * V3.of(L.specular[i]) * spec)
+
+    if not any(looped(L.kind.count(k)) for k in L.kind):  # unrolled, in file order
+        for i, kind in enumerate(L.kind):
+            out = add(out, i, kind)
+        return out
+    # The lights of a kind with more than UNROLL_OBJECTS of them are visited by a loop,
+    # a kind at a time (the sum's order, not its terms, differs from the file's).
+    shape = jnp.broadcast_shapes(*map(jnp.shape, (*out, *p, *n, *d)))
+    dtype = jnp.result_type(*out, L.position, scene.materials.kd)
+    out = out.map(lambda c: jnp.broadcast_to(c, shape).astype(dtype))
+    for kind in dict.fromkeys(L.kind):
+        which = [i for i, k in enumerate(L.kind) if k == kind]
+        if not looped(len(which)):
+            for i in which:
+                out = add(out, i, kind)
+            continue
+        table = jnp.asarray(np.asarray(which, np.int32))
+        out = jax.lax.fori_loop(0, len(which), lambda j, o, kind=kind, table=table: add(
+            o, table[j], kind).map(lambda c: jnp.broadcast_to(c, shape).astype(dtype)), out)
     return out
 
 

@@ -1,8 +1,8 @@
-"""Scenes of many objects: above ``UNROLL_OBJECTS`` spheres, planes or materials the
-renderer visits them in a loop and gathers the hit object's values instead of unrolling
-one step per object. The looped path is checked against the unrolled one (which the
-hand-computed tests check) by forcing it on small scenes, and on a large scene against
-finite differences."""
+"""Scenes of many objects: above ``UNROLL_OBJECTS`` spheres, planes, materials or lights
+of one kind the renderer visits them in a loop and gathers the hit object's values
+instead of unrolling one step per object. The looped path is checked against the
+unrolled one (which the hand-computed tests check) by forcing it on small scenes, and on
+a large scene against finite differences."""
 
 from __future__ import annotations
 
@@ -18,18 +18,24 @@ from tests import helpers
 from tests.test_gradients import FAST_COMPILE
 
 
-def _lights():
+def _lights(n_point=0):
+    rows = [dict(position=[-1, 5, 2], direction=[0.2, -1, -0.4], cutoff=35, smooth=6,
+                 exponent=2, diffuse=6, specular=4, ambient=0.05, attenuation=[0.5, 0.1, 0.4]),
+            dict(direction=[-1, -1, -0.5], diffuse=0.3, specular=0.2),
+            dict(ambient=[0.02, 0.03, 0.04]),
+            dict(position=[2, 4, 1], direction=[-0.3, -1, -0.2], cutoff=25, diffuse=4,
+                 specular=2),
+            dict(ambient=0.01)]
+    rows += [dict(position=[0.5 * i - 2, 3, 2], diffuse=0.5, specular=0.5)
+             for i in range(n_point)]
     return helpers.lights_from_rows(
-        ("spot", "directional", "ambient"),
-        [dict(position=[-1, 5, 2], direction=[0.2, -1, -0.4], cutoff=35, smooth=6,
-              exponent=2, diffuse=6, specular=4, ambient=0.05, attenuation=[0.5, 0.1, 0.4]),
-         dict(direction=[-1, -1, -0.5], diffuse=0.3, specular=0.2),
-         dict(ambient=[0.02, 0.03, 0.04])])
+        ("spot", "directional", "ambient", "spot", "ambient") + ("point",) * n_point, rows)
 
 
-def _scene(n_spheres, n_planes, shadows=True, samples=1, width=20, height=16):
-    """Spheres in a row over a floor and two walls, five materials, three light kinds (a
-    point light is a spot light without the cone)."""
+def _scene(n_spheres, n_planes, shadows=True, samples=1, width=20, height=16, n_point=0):
+    """Spheres in a row over a floor and two walls, five materials, two spot lights (one
+    with a hard cone), a directional and two ambient lights (a point light is a spot light
+    without the cone)."""
     k = 5
     rng = np.random.default_rng(7)
     mats = dp.Materials(ka=rng.uniform(0.05, 0.2, (k, 3)), kd=rng.uniform(0.2, 0.8, (k, 3)),
@@ -44,7 +50,7 @@ def _scene(n_spheres, n_planes, shadows=True, samples=1, width=20, height=16):
     cam = dp.Camera([0.3, 1.6, 5], [0, 0.2, 0], [0, 1, 0], 50, width, height)
     opts = dp.RenderOptions(global_ambient=[0.03] * 3, shadows=shadows, samples=samples,
                             background=[0.1, 0.0, 0.2])
-    return dp.Scene(cam, mats, spheres, planes, _lights(), opts)
+    return dp.Scene(cam, mats, spheres, planes, _lights(n_point), opts)
 
 
 def _programs(scene, t, w):
@@ -67,7 +73,7 @@ def _programs(scene, t, w):
 
 
 @pytest.mark.parametrize("n_spheres, n_planes, unroll, shadows, samples", [
-    (3, 2, 1, True, 1),   # spheres, planes and materials all looped
+    (3, 2, 1, True, 1),   # spheres, planes, materials and spot and ambient lights looped
     (3, 2, 2, False, 2),  # spheres and materials looped, planes unrolled
     (3, 0, 1, True, 1),   # spheres only
     (0, 3, 1, True, 1),   # planes only
@@ -107,14 +113,15 @@ def test_looped_objects_match_the_unrolled_render(monkeypatch, n_spheres, n_plan
 def test_program_size_does_not_grow_with_the_number_of_looped_objects():
     # Unrolled, each sphere adds its intersection, normal and shadow steps to the program
     # (and to its compile time: a 50-sphere gradient took 22 s to compile); looped, 12
-    # and 40 spheres give programs of the same size.
-    def size(n):
+    # and 40 spheres give programs of the same size, as do 12 and 40 point lights.
+    def size(n, n_point=0):
         f = eqx.filter_grad(lambda s: jnp.sum(dp.render_nojit(s)))
-        jaxpr = jax.make_jaxpr(f)(_scene(n, 4, shadows=True)).jaxpr
+        jaxpr = jax.make_jaxpr(f)(_scene(n, 4, shadows=True, n_point=n_point)).jaxpr
         return sum(helpers.primitive_counts(jaxpr).values())
 
     assert G.looped(12) and not G.looped(G.UNROLL_OBJECTS)
     assert size(12) == size(40)
+    assert size(12, n_point=12) == size(12, n_point=40)  # lights of one kind, too
 
 
 def test_large_shadowed_scene_forward_derivative_matches_finite_differences():

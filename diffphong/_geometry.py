@@ -35,11 +35,11 @@ T_EPSILON = 1e-4
 DISC_EPSILON = 1e-12
 
 
-#: Up to this many spheres (and, separately, planes, and materials) the per-object steps
-#: are unrolled at trace time; more are visited by a loop (:func:`each_object`). Unrolled,
-#: compilation grows with the number of objects (a 50-sphere scene took 4.3 s to compile
-#: its render and 22 s its gradient, 2026-12-24) and so, from a few dozen, does the time
-#: of every render.
+#: Up to this many spheres (and, separately, planes, materials, and lights of one kind)
+#: the per-object steps are unrolled at trace time; more are visited by a loop
+#: (:func:`each_object`). Unrolled, compilation grows with the number of objects (a
+#: 50-sphere scene took 4.3 s to compile its render and 22 s its gradient, 2026-12-24)
+#: and so, from a few dozen, does the time of every render.
 UNROLL_OBJECTS = 8
 
 

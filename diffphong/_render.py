@@ -43,7 +43,8 @@ class RenderOutput(eqx.Module):
 
 def _material_index(scene: Scene, object_id):
     mats = scene.spheres.material + scene.planes.material
-    if looped(len(mats)):  # a table lookup; 0 where nothing was hit, as below
+    if looped(len(scene.spheres)) or looped(len(scene.planes)):  # a table lookup; 0 where
+        # nothing was hit, as below
         table = jnp.asarray(np.asarray(mats, np.int32))
         return jnp.where(object_id >= 0, table[jnp.clip(object_id, 0, len(mats) - 1)], 0)
     idx = jnp.zeros(jnp.shape(object_id), jnp.int32)
@@ -84,7 +85,7 @@ def radiance(scene: Scene, origin, direction):
     o, d = _split(origin, direction)
     d, sc = unit_direction(d), _rescaled(scene)
     colour, h = radiance_v3(scene, o, d, given=live_distance(o, d, sc.spheres, sc.planes))
-    shape = jnp.shape(direction)[:-1]
+    shape = jnp.broadcast_shapes(jnp.shape(origin)[:-1], jnp.shape(direction)[:-1])
     return jnp.broadcast_to(colour.stack(), shape + (3,)), _public(h)
 
 

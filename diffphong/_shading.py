@@ -104,8 +104,9 @@ def _lit_stored_jvp(primals, tangents):
 def _select(values, index, n_rows):
     """Per-point rows of ``values`` ``(m, 3)`` (as V3) or ``(m,)`` chosen by ``index``
     (gathered above :data:`~diffphong._geometry.UNROLL_OBJECTS` rows)."""
-    if looped(n_rows):
-        return gathered(values, index, n_rows)
+    if looped(n_rows):  # an index out of range gives row 0, as the chain below does
+        valid = (index >= 0) & (index < n_rows)
+        return gathered(values, jnp.where(valid, index, 0), n_rows)
     if values.ndim == 2:
         out = V3.of(values[0])
         for k in range(1, n_rows):

@@ -124,10 +124,35 @@ def test_program_size_does_not_grow_with_the_number_of_looped_objects():
     assert size(12, n_point=12) == size(12, n_point=40)  # lights of one kind, too
 
 
+def test_scenes_of_up_to_eight_objects_of_each_kind_keep_the_unrolled_program(monkeypatch):
+    # 8 spheres and 4 planes (12 objects, each kind within the threshold): the program is
+    # the one traced with nothing looped (the object-to-material lookup had counted
+    # spheres and planes together and switched to a table above 8 objects)
+    def text():
+        f = eqx.filter_grad(lambda s: jnp.sum(dp.render_nojit(s)))
+        return str(jax.make_jaxpr(f)(_scene(8, 4, shadows=True, n_point=8)))
+
+    default = text()
+    monkeypatch.setattr(G, "UNROLL_OBJECTS", 1 << 30)
+    assert text() == default
+
+
+def test_material_rows_out_of_range_are_the_first_as_unrolled():
+    # (an index a traced caller of dp.shade got wrong: the unrolled chain gives row 0)
+    from diffphong._shading import _select
+
+    values = jnp.arange(30.0).reshape(10, 3)
+    index = jnp.asarray([12, -1, 3, 9])
+    looped = _select(values, index, 10)
+    np.testing.assert_array_equal(np.stack(looped, -1), values[jnp.asarray([0, 0, 3, 9])])
+    np.testing.assert_array_equal(_select(values[:, 0], index, 10), [0.0, 0.0, 9.0, 27.0])
+
+
 def test_large_shadowed_scene_forward_derivative_matches_finite_differences():
     # 12 spheres and 10 planes, point, spot and directional lights with shadows. Unrolled,
     # XLA:CPU (jaxlib 0.10.2) compiled this forward-mode derivative wrongly: the tangent
-    # of the second light's attenuation was up to 30 % off at a few pixels (the same
+    # of the second light's attenuation was off at a few pixels (up to 30 % at 64^2, 0.16 %
+    # at 4 of these 32^2 pixels, against an atol of 1e-7 of the largest; the same
     # program evaluated op by op, or with the fusion emitters off, was right). Checked
     # against central differences of the render itself.
     n_s, n_p = 12, 10

@@ -827,6 +827,14 @@ def test_radiance_of_a_ray_does_not_depend_on_the_length_of_its_direction():
         np.testing.assert_allclose(np.asarray(h.t), np.asarray(hit.t), rtol=1e-12)
     _, along = jax.jvp(lambda x: dp.radiance(s, o, x)[0], (d,), (d,))
     np.testing.assert_allclose(np.asarray(along), 0.0, atol=1e-12)
+    # origins and directions broadcast against each other (the output's shape had been
+    # the direction's alone: origins (2, 1, 3) with directions (1, 3, 3) failed)
+    eyes = jnp.asarray([[[0.0, 1.5, 5.0]], [[0.2, 1.4, 5.0]]])
+    both, h = dp.radiance(s, eyes, d[None])
+    assert both.shape == (2, 3, 3) and h.t.shape == (2, 3)
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(both[k]), np.asarray(
+            dp.radiance(s, eyes[k, 0], d)[0]), rtol=1e-12)
     # a zero direction is the background, also from the sphere's centre (it had hit the
     # sphere at its radius and been shaded there)
     colour, h = dp.radiance(s, jnp.asarray([0.0, 0.5, 0.0]), jnp.zeros(3))

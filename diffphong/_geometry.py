@@ -347,17 +347,12 @@ def _plane_blocks(o: V3, d: V3, t_max, equation):
 def occluded_v3(o: V3, d: V3, t_max, spheres: Spheres, planes: Planes):
     """Whether any surface lies on ``o + t d`` for ``T_EPSILON < t < t_max`` (V3 rays with
     unit directions ``d``, as shadow rays are)."""
+    shape = jnp.shape(t_max)
     if looped(len(spheres)) or looped(len(planes)):
         # (a yes/no answer: no derivative enters the loops)
         o, d, t_max, spheres, planes = jax.lax.stop_gradient((o, d, t_max, spheres, planes))
         shape = jnp.broadcast_shapes(*map(jnp.shape, (*o, *d, t_max)))
-        blocked = each_object(len(spheres), jnp.zeros(shape, bool), lambda b, i: b | (
-            _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])))
-        return each_object(len(planes), blocked, lambda b, i: b | (
-            _plane_blocks(o, d, t_max, planes.equation[i])))
-    blocked = jnp.zeros(jnp.shape(t_max), bool)
-    for i in range(len(spheres)):
-        blocked = blocked | _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])
-    for i in range(len(planes)):
-        blocked = blocked | _plane_blocks(o, d, t_max, planes.equation[i])
-    return blocked
+    blocked = each_object(len(spheres), jnp.zeros(shape, bool), lambda b, i: b | (
+        _sphere_blocks(o, d, t_max, spheres.center[i], spheres.radius[i])))
+    return each_object(len(planes), blocked, lambda b, i: b | (
+        _plane_blocks(o, d, t_max, planes.equation[i])))

@@ -7,7 +7,6 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import primary_rays
@@ -15,6 +14,7 @@ from ._compile import jit
 from ._geometry import (
     _public,
     _split,
+    gathered,
     live_distance,
     looped,
     nearest_distance,
@@ -45,8 +45,8 @@ def _material_index(scene: Scene, object_id):
     mats = scene.spheres.material + scene.planes.material
     if looped(len(scene.spheres)) or looped(len(scene.planes)):  # a table lookup; 0 where
         # nothing was hit, as below
-        table = jnp.asarray(np.asarray(mats, np.int32))
-        return jnp.where(object_id >= 0, table[jnp.clip(object_id, 0, len(mats) - 1)], 0)
+        table = jnp.asarray(mats, jnp.int32)
+        return jnp.where(object_id >= 0, gathered(table, object_id, len(mats)), 0)
     idx = jnp.zeros(jnp.shape(object_id), jnp.int32)
     for obj, m in enumerate(mats):
         if m:

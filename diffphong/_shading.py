@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import T_EPSILON, Hit, gathered, looped, occluded_v3
+from ._geometry import T_EPSILON, Hit, each_object, gathered, looped, occluded_v3
 from ._safe import (
     V3,
     dot,
@@ -188,16 +188,15 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
     # a kind at a time (the sum's order, not its terms, differs from the file's).
     shape = jnp.broadcast_shapes(*map(jnp.shape, (*out, *p, *n, *d)))
     dtype = jnp.result_type(*out, L.position, scene.materials.kd)
-    out = out.map(lambda c: jnp.broadcast_to(c, shape).astype(dtype))
+
+    def settled(o: V3) -> V3:  # a loop's carry keeps one shape and type
+        return o.map(lambda c: jnp.broadcast_to(c, shape).astype(dtype))
+
+    out = settled(out)
     for kind in dict.fromkeys(L.kind):
-        which = [i for i, k in enumerate(L.kind) if k == kind]
-        if not looped(len(which)):
-            for i in which:
-                out = add(out, i, kind)
-            continue
-        table = jnp.asarray(np.asarray(which, np.int32))
-        out = jax.lax.fori_loop(0, len(which), lambda j, o, kind=kind, table=table: add(
-            o, table[j], kind).map(lambda c: jnp.broadcast_to(c, shape).astype(dtype)), out)
+        which = jnp.asarray([i for i, k in enumerate(L.kind) if k == kind], jnp.int32)
+        out = each_object(len(which), out, lambda o, j, kind=kind, which=which: settled(
+            add(o, which[j], kind)))
     return out
 
 

@@ -473,6 +473,20 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     return np.ascontiguousarray(srgb_decode(encoded), dtype=np.float32)
 
 
+def stores_integers(path: str | os.PathLike) -> bool:
+    """Whether an image file's pixels are integers (so clipped to [0, 1] by the file), read
+    from its pixel format, not its extension: a TIFF may hold floats.
+
+    Raises:
+        ImageIOError: The file is missing or unreadable.
+    """
+    inp = _open_input(Path(path))
+    try:
+        return inp.spec().format.basetype not in _FLOAT_BASETYPES
+    finally:
+        inp.close()
+
+
 def load_metadata(path: str | os.PathLike) -> dict[str, str]:
     """Return the ``diffphong:*`` string attributes of an image file.
 

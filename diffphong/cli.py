@@ -272,7 +272,7 @@ def _cmd_fit(args) -> int:
                            f"height): give a scene of the target's size")
     for target, image, scene, path in zip(targets, images, scenes, args.scenes):
         note = _settings_mismatch(target, image, scene, path, args.saturation_aware,
-                                  args.space)
+                                  args.space, args.mask)
         if note:
             print(f"warning: {note}", file=sys.stderr)
     opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
@@ -373,7 +373,7 @@ RENDER_SWITCHES = ("model", "samples", "shadows", "clamp", "ambient_attenuation"
 
 
 def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
-                       space="linear") -> str | None:
+                       space="linear", mask=None) -> str | None:
     """A warning when the target was made with other render switches than the scene the
     fit renders; ``None`` otherwise.
 
@@ -386,18 +386,24 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
     ``clamp`` is compared as the target's values are. An integer file (PNG, TIFF, JPEG)
     is clipped at 1 by its format whatever its render's clamp (a PNG of a ``clamp =
     false`` render is a clamped image): its header's clamp is not compared, and where it
-    holds values at exactly 1, header or not, an unclamped fit is warned about. A
+    holds values at exactly 1 in the pixels the fit compares (``mask``), header or not,
+    an unclamped fit is warned about. Integer or float is read from the file's pixel
+    format (a TIFF may hold floats). A
     saturation-aware fit compares clipped values as censored, which suits targets clamped
     or not, so ``clamp`` is not compared there, nor in an sRGB comparison (``space``),
     which clips the render to [0, 1].
     """
     import numpy as np
 
-    from ._image_io import INTEGER_EXTENSIONS, load_metadata
+    from fitting._fit import _load_mask
+
+    from ._image_io import load_metadata, stores_integers
     from ._scene_io import loads_scene
 
     ext = os.path.splitext(str(target))[1].lower()
-    n_clipped = int(np.sum(np.asarray(image) == 1.0)) if ext in INTEGER_EXTENSIONS else 0
+    integers = stores_integers(target)
+    used = _load_mask(mask, np.shape(image))  # (the masked-out pixels are not compared)
+    n_clipped = int(np.sum(np.asarray(image)[used] == 1.0)) if integers else 0
     recorded = None
     text = load_metadata(target).get("scene")
     if text is not None:
@@ -407,7 +413,7 @@ def _settings_mismatch(target, image, scene, scene_path, saturation_aware=False,
             recorded = None
     opts = scene.options
     compares_clamp = not saturation_aware and space == "linear"
-    clamp_also = compares_clamp and ext not in INTEGER_EXTENSIONS
+    clamp_also = compares_clamp and not integers
     keys = [] if recorded is None else [
         k for k in RENDER_SWITCHES
         if (k != "clamp" or clamp_also) and getattr(recorded, k) != getattr(opts, k)]

@@ -481,6 +481,48 @@ def test_fit_clamp_warning_follows_the_targets_values(tmp_path, scene_file, caps
     assert "warning:" not in capsys.readouterr().err
 
 
+def test_fit_clamp_warning_reads_the_pixel_format_and_the_mask(tmp_path, capsys):
+    """The clipped-at-1 warning had judged a file by its extension (a float TIFF, which
+    keeps values above 1, was warned about as clipped) and counted the pixels that the
+    fit's mask leaves out."""
+    import OpenImageIO as oiio
+
+    hdr = tmp_path / "hdr.toml"
+    hdr.write_text(SCENE + "\n[render]\nclamp = false\n")
+    unclamped = dp.load_scene(hdr)
+    h, w = unclamped.camera.height, unclamped.camera.width
+    image = np.full((h, w, 3), 0.25, np.float32)
+    image[:2, :3] = 1.0  # 6 pixels, 18 values at exactly 1
+    # Float TIFF, written by OpenImageIO itself (save_image writes integer TIFFs only).
+    tif = tmp_path / "float.tif"
+    out = oiio.ImageOutput.create(str(tif))
+    assert out.open(str(tif), oiio.ImageSpec(w, h, 3, oiio.FLOAT))
+    assert out.write_image(image)
+    out.close()
+    assert dp.load_image(tif).dtype == np.float32
+    assert _settings_mismatch(tif, dp.load_image(tif), unclamped, hdr) is None
+    # The same values in a 16-bit TIFF are integers: 18 clipped values.
+    int_tif = tmp_path / "int.tif"
+    dp.save_image(int_tif, image, bits=16)
+    loaded = dp.load_image(int_tif)
+    assert "holds 18 value(s) clipped at 1" in _settings_mismatch(int_tif, loaded, unclamped,
+                                                                     hdr)
+    # A mask leaving out two of the six pixels: 12 are compared; leaving out all: none.
+    mask = np.ones((h, w), bool)
+    mask[0, :2] = False
+    assert "holds 12 value(s) clipped at 1" in _settings_mismatch(
+        int_tif, loaded, unclamped, hdr, mask=mask)
+    mask[:2, :3] = False
+    mask_file = tmp_path / "mask.png"
+    dp.save_image(mask_file, np.repeat(mask[..., None], 3, axis=-1).astype(np.float32))
+    assert _settings_mismatch(int_tif, loaded, unclamped, hdr, mask=mask_file) is None
+    # Through the command line (stopped before the fit by an unknown name): --mask counts.
+    for extra, warned in (([], True), (["--mask", str(mask_file)], False)):
+        assert main(["fit", str(int_tif), "--scene", str(hdr), "--free", "materials.nope.kd",
+                     "-o", str(tmp_path / "fit.toml"), *extra]) == 2
+        assert ("holds 18 value(s) clipped" in capsys.readouterr().err) == warned
+
+
 def test_fit_takes_every_repeated_free(tmp_path, scene_file, capsys):
     """``--free A --free B`` fits A and B: it had kept only B, without a word."""
     target = tmp_path / "t.exr"

@@ -1,12 +1,15 @@
-"""Scenes of many spheres: objects visited in a loop versus unrolled at trace time.
+"""Scenes of many spheres or lights: objects visited in a loop versus unrolled at trace time.
 
-    python -m benchmarks.objects_bench [--counts 8,16,32] [--size 64] [--shadows] [--repeats 5]
+    python -m benchmarks.objects_bench [--counts 8,16,32] [--lights] [--size 64] [--shadows]
+        [--repeats 5]
 
 For each sphere count ``n`` (a grid of spheres over a floor, four materials, one point
-light), the forward render and the value-and-grad of ``mean(render)`` with respect to
-every value are compiled twice in one process: with every per-object step unrolled (the
-renderer's path up to ``diffphong._geometry.UNROLL_OBJECTS`` objects of a kind) and with
-the objects visited by a loop and the hit object's values gathered (its path above).
+light), or with ``--lights`` each count of point lights (in a ring over four spheres and
+the floor), the forward render and the value-and-grad of ``mean(render)`` with respect to
+every value are compiled twice in one process: with every per-object (per-light) step unrolled (the
+renderer's path up to ``diffphong._geometry.UNROLL_OBJECTS`` objects or lights of a kind)
+and with the objects visited by a loop and the hit object's values gathered, or the
+lights' terms summed in a loop (its path above).
 Printed: the compile times and the warm times (best of ``--repeats`` interleaved rounds)
 of both, and their ratios; the two paths' images and gradients are compared, so a
 wrong loop fails the run instead of timing it.
@@ -26,16 +29,23 @@ import diffphong as dp
 from diffphong import _geometry as G
 
 
-def scene(n: int, size: int = 64, shadows: bool = False) -> dp.Scene:
-    """``n`` spheres of radius 0.3 in rows of 8 over a floor, one point light."""
+def scene(n: int, size: int = 64, shadows: bool = False, lights: bool = False) -> dp.Scene:
+    """``n`` spheres of radius 0.3 in rows of 8 over a floor, one point light; with
+    ``lights``, four such spheres and ``n`` point lights in a ring above them (of total
+    intensity the one light's)."""
     k = 4
+    n_lights, n = (n, 4) if lights else (1, n)
     i = np.arange(n)
     centres = np.stack([(i % 8) * 0.8 - 2.8, np.zeros(n), -(i // 8) * 0.8], axis=1)
     mats = dp.Materials(ka=[[0.1] * 3] * k, kd=np.linspace(0.2, 0.8, 3 * k).reshape(k, 3),
                         ks=[[0.3] * 3] * k, alpha=np.linspace(8, 40, k), ke=0.0,
                         names=tuple(f"m{j}" for j in range(k)))
-    lights = dp.Lights(("point",), position=[[2, 5, 3]], diffuse=[[25] * 3],
-                       specular=[[25] * 3])
+    ring = 2 * np.pi * np.arange(n_lights) / n_lights
+    lights = dp.Lights(("point",) * n_lights,
+                       position=np.stack([2 + 3 * np.cos(ring), np.full(n_lights, 5.0),
+                                          3 * np.sin(ring)], axis=1),
+                       diffuse=np.full((n_lights, 3), 25 / n_lights),
+                       specular=np.full((n_lights, 3), 25 / n_lights))
     cam = dp.Camera([0, 3, 4], [0, 0, -1.5], [0, 1, 0], 55, size, size)
     return dp.Scene(cam, mats, dp.Spheres(centres, np.full(n, 0.3), list(i % k)),
                     dp.Planes([[0, 1, 0, 0.3]], [0]), lights,
@@ -70,11 +80,12 @@ def _best(f, arg, best):
 
 
 def run(counts=(8, 16, 32), size: int = 64, shadows: bool = False,
-        repeats: int = 5) -> list[dict]:
-    """One dict per sphere count: compile and warm times of both paths."""
+        repeats: int = 5, lights: bool = False) -> list[dict]:
+    """One dict per sphere (``lights``: point light) count: compile and warm times of both
+    paths."""
     rows = []
     for n in counts:
-        sc = scene(n, size, shadows)
+        sc = scene(n, size, shadows, lights)
         s = eqx.filter(sc, eqx.is_inexact_array)
         unrolled = _programs(sc, 1 << 30)
         looped = _programs(sc, 0)
@@ -89,8 +100,9 @@ def run(counts=(8, 16, 32), size: int = 64, shadows: bool = False,
             t["fl"] = _best(looped[0], s, t["fl"])
             t["gu"] = _best(unrolled[1], s, t["gu"])
             t["gl"] = _best(looped[1], s, t["gl"])
-        rows.append(dict(n=n, size=size, shadows=shadows, default="looped" if G.looped(n)
-                         else "unrolled", device=str(jax.devices()[0]),
+        rows.append(dict(n=n, counted="point lights" if lights else "spheres", size=size,
+                         shadows=shadows, default="looped" if G.looped(n) else "unrolled",
+                         device=str(jax.devices()[0]),
                          compile_fwd_unrolled_s=unrolled[2], compile_fwd_looped_s=looped[2],
                          compile_vg_unrolled_s=unrolled[3], compile_vg_looped_s=looped[3],
                          fwd_unrolled_ms=t["fu"] * 1e3, fwd_looped_ms=t["fl"] * 1e3,
@@ -101,19 +113,26 @@ def run(counts=(8, 16, 32), size: int = 64, shadows: bool = False,
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.objects_bench")
     parser.add_argument("--counts", default="8,16,32",
-                        help="sphere counts, comma-separated (default 8,16,32)")
+                        help="sphere (--lights: point light) counts, comma-separated "
+                             "(default 8,16,32)")
+    parser.add_argument("--lights", action="store_true",
+                        help="count point lights (over four spheres) instead of spheres")
     parser.add_argument("--size", type=int, default=64, help="square image size (default 64)")
     parser.add_argument("--shadows", action="store_true", help="render with shadows")
     parser.add_argument("--repeats", type=int, default=5,
                         help="interleaved timing rounds, best of (default 5)")
     args = parser.parse_args(argv)
-    counts = [int(c) for c in args.counts.split(",") if c.strip()]
+    try:
+        counts = [int(c) for c in args.counts.split(",") if c.strip()]
+    except ValueError:
+        counts = []
     if not counts or min(counts) < 1:
-        parser.error(f"--counts {args.counts!r}: give positive sphere counts, e.g. 8,16,32")
-    rows = run(counts, args.size, args.shadows, args.repeats)
+        parser.error(f"--counts {args.counts!r}: give positive counts, e.g. 8,16,32")
+    rows = run(counts, args.size, args.shadows, args.repeats, args.lights)
     print(f"device: {rows[0]['device']}, {args.size}x{args.size}, shadows "
           f"{'on' if args.shadows else 'off'}; unrolled / looped (above 1: the loop is faster)")
-    print(f"{'spheres':>7} {'default':>8} | {'compile fwd s':>15} {'ratio':>6} | "
+    counted = "lights" if args.lights else "spheres"
+    print(f"{counted:>7} {'default':>8} | {'compile fwd s':>15} {'ratio':>6} | "
           f"{'compile v&g s':>15} {'ratio':>6} | {'fwd ms':>13} {'ratio':>6} | "
           f"{'v&g ms':>13} {'ratio':>6}")
     for r in rows:

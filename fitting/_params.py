@@ -31,6 +31,13 @@ RGB = ("r", "g", "b")
 XYZ = ("x", "y", "z")
 
 
+def _rounding(edge: float) -> float:
+    """Two float32 spacings at ``edge`` (0 at an infinite one)."""
+    if not math.isfinite(edge):
+        return 0.0
+    return 2.0 * float(np.spacing(np.float32(abs(edge))))
+
+
 @dataclasses.dataclass(frozen=True)
 class Bound:
     """``kind`` is one of ``unit`` ([0, 1]), ``scaled`` ((0, hi]), ``positive`` (> 0),
@@ -41,10 +48,18 @@ class Bound:
     hi: float = math.inf
 
     def contains(self, x: np.ndarray) -> bool:
+        """Whether ``x`` is within the bound, a closed edge's float32 rounding included: a
+        box edge such as 0.7 is not a float32 number, and a scene's (or a fitted) value on
+        it had been refused as outside (0.699999988 < 0.7), so that a start on the edge,
+        and a profile or refit of a fit ended there, failed (a review). Such values start
+        ``NUDGE`` inside, as values on the edge do."""
         if self.kind == "free":
             return bool(np.all(np.isfinite(x)))
-        lo_ok = x >= self.lo if self.kind in ("unit", "nonneg", "box") else x > self.lo
-        return bool(np.all(lo_ok & (x <= self.hi)))
+        x = np.asarray(x, np.float64)
+        closed_lo = self.kind in ("unit", "nonneg", "box")
+        lo, hi = self.lo - _rounding(self.lo), self.hi + _rounding(self.hi)
+        lo_ok = x >= lo if closed_lo else x > self.lo
+        return bool(np.all(lo_ok & (x <= hi)))
 
     def describe(self) -> str:
         return {

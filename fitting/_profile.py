@@ -168,7 +168,10 @@ def _checked(scenes, free, components, level, max_fits, options):
 
 def _held(targets, result: FitResult, options: dict) -> dict:
     """``options`` with option ``variance`` replaced by fixed weights, ``1 / sqrt(variance)``
-    at ``result``'s predictions (times any user ``weights``), and absolute errors."""
+    at ``result``'s predictions (times any user ``weights``): absolute errors, unless the
+    fit's ``scale_covariance=True`` scales them by chi^2 / dof (it had been dropped, and
+    such a profile's interval came out in absolute units, 2x too narrow at chi^2 / dof 4:
+    a review)."""
     from diffphong import render
 
     n, of = len(targets), counted(len(targets), "target")
@@ -183,8 +186,9 @@ def _held(targets, result: FitResult, options: dict) -> dict:
             wu = np.asarray(w, np.float64)
             h = h * (wu[..., None] if wu.ndim == 2 else wu)
         held.append(h)
+    scaled = options.get("scale_covariance")
     return {**options, "variance": None, "weights": held if len(held) > 1 else held[0],
-            "scale_covariance": False}
+            "scale_covariance": False if scaled is None else scaled}
 
 
 def profile(target, scene, free, components=None, *, result: FitResult | None = None,

@@ -344,6 +344,20 @@ def test_variance_weights_come_from_the_model(scene_a, target_a):
                            scale_covariance=False)
     np.testing.assert_allclose([got[kd_g].lower, got[kd_g].upper],
                                [want[kd_g].lower, want[kd_g].upper], rtol=1e-6)
+    # Noise twice the variance's, errors scaled by chi^2 / dof (~4): the profile too (it
+    # had been profiled in absolute units: an interval 2x too narrow, a review).
+    loud = target_a + 2 * (noisy - target_a)
+    res4 = fitting.fit(loud, start, MATERIAL, variance=shot_variance, scale_covariance=True)
+    w4 = 1.0 / np.sqrt(shot_variance(render(res4.scene)))
+    held4 = fitting.fit(loud, start, MATERIAL, weights=w4, scale_covariance=True)
+    assert 3 < held4.residual_variance < 5
+    got = fitting.profile(loud, start, MATERIAL, [kd_g], result=res4, variance=shot_variance,
+                          scale_covariance=True)[kd_g]
+    want = fitting.profile(loud, start, MATERIAL, [kd_g], result=held4, weights=w4,
+                           scale_covariance=True)[kd_g]
+    np.testing.assert_allclose([got.lower, got.upper, got.threshold],
+                               [want.lower, want.upper, want.threshold], rtol=1e-6)
+    assert got.threshold > 3.8414588206941  # F(1, dof)'s 95 % quantile, not chi^2_1's
     # A list gives one function per target (fit_multi, fit_batch), as weights do.
     both = fitting.fit_multi([noisy, noisy], [start, start], MATERIAL,
                              variance=[shot_variance, lambda mu: 4 * shot_variance(mu)])

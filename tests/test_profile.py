@@ -162,6 +162,31 @@ def test_a_boxed_parameter_is_profiled_within_its_box(linear_problem):
     assert p.upper <= 100.0
 
 
+def test_values_on_a_box_edge_in_float32_are_inside_it():
+    """A box edge such as 0.7 or 0.65 is not a float32 number: a start on it (kd 0.7 read
+    from a float32 scene as 0.699999988) had been refused as outside [0.7, 0.9], and a fit
+    that ended on the upper edge (0.65000004) could not be profiled or refitted (a
+    review)."""
+    scene = helpers.example_scene(24, 24).astype(jnp.float32).replace_options(clamp=False)
+    clean = np.asarray(dp.render(with_red(scene, KD, [0.3] * 3)), np.float64)
+    y = clean + SIGMA * np.random.default_rng(3).standard_normal(clean.shape)
+    on_edge = with_red(scene, [0.7, 0.5, 0.5], [0.3] * 3)
+    assert float(on_edge.materials.kd[0, 0]) < 0.7  # float32 rounding: below the edge
+    free = ["materials.red.kd[r]"]
+    got = fitting.fit(y, on_edge, free, sigma=SIGMA, boxes={free[0]: (0.7, 0.9)})
+    assert got.success and 0.7 - 1e-7 <= got.value[free[0]][0] <= 0.9
+    # kd held below its least-squares value (~0.7): ends on the upper edge of (0.1, 0.65)
+    boxes = {"materials.red.kd": (0.1, 0.65)}
+    start = with_red(scene, [0.5, 0.25, 0.25], [0.3] * 3)
+    result = fitting.fit(y, start, FREE, sigma=SIGMA, boxes=boxes)
+    assert abs(result.value["materials.red.kd"][0] - 0.65) < 1e-6
+    again = fitting.fit(y, result.scene, FREE, sigma=SIGMA, boxes=boxes)
+    assert abs(again.value["materials.red.kd"][0] - 0.65) < 1e-6
+    p = fitting.profile(y, start, FREE, ["materials.red.kd[g]"], result=result, sigma=SIGMA,
+                        boxes=boxes, max_fits=6)["materials.red.kd[g]"]
+    assert p.lower < result.value["materials.red.kd"][1] < p.upper
+
+
 def test_profile_of_a_single_free_value_follows_the_loss(linear_problem):
     """With nothing else free, each profile point is the loss itself: checked against the
     weighted sum of squares of the render, in numpy."""

@@ -1031,6 +1031,14 @@ def _load_mask(mask, shape) -> np.ndarray:
     if mask is None:
         return np.ones(shape[:2], bool)
     path = isinstance(mask, str | os.PathLike)  # (a Path had been a TypeError from `>`)
+    if isinstance(mask, list | tuple) and mask and all(
+            hasattr(x, "shape") or isinstance(x, str | os.PathLike) for x in mask):
+        # (a list of masks had been stacked into one array: "mask shape (3, 36) does not
+        # match the target image (36, 48)", a review)
+        raise FitError(f"mask: a list of {counted(len(mask), 'mask')}; one mask is shared "
+                       f"by every target (per-target masks are not an option: give "
+                       f"per-target weights, 0 where masked, which leave those pixels out "
+                       f"of the fit)")
     if path:
         from diffphong._image_io import load_image
 

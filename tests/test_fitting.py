@@ -1232,6 +1232,12 @@ def test_other_bad_options(scene_a, target_a, tmp_path):
         fitting.fit(target_a, scene_a, KD, boxes={"lights.0.position": (0, 1)})
     with pytest.raises(FitError, match=r"mask shape \(4, 4\)"):
         fitting.fit(target_a, scene_a, KD, mask=np.ones((4, 4), bool))
+    # a list of masks (one per target, as weights may be) had been stacked into one array:
+    # "mask shape (2, 32) does not match the target image (32, 32)"
+    with pytest.raises(FitError, match=re.escape("mask: a list of 2 masks; one mask is shared "
+                                                 "by every target")):
+        fitting.fit_multi([target_a, target_a], [scene_a, scene_a], KD,
+                          mask=[np.ones((H, W), bool)] * 2)
     with pytest.raises(FitError, match="every pixel is masked out"):
         fitting.fit(target_a, scene_a, KD, mask=np.zeros((H, W), bool))
     with pytest.raises(FitError, match="sigma = -1"):

@@ -17,12 +17,14 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
-def _check_outputs(outputs, force: bool) -> None:
+def _check_outputs(outputs, force: bool, inputs=()) -> None:
     """Check, before any work, every output given as ``(flag, path, extensions)``
     (``path`` None: not asked for): a supported extension (distinct for the outputs of one
-    command, so no two can be one file) and a place
-    :func:`~diffphong._files.check_output` can write to (an existing directory; not an
-    existing file unless ``--force``)."""
+    command, so no two can be one file), a place :func:`~diffphong._files.check_output`
+    can write to (an existing directory; not an existing file unless ``--force``), and
+    not one of the command's ``inputs``, ``(flag, path)``, even with ``--force`` (``fit
+    t.png --scene s.toml -o s.toml --plot t.png --force`` had replaced its own target and
+    scene: a review)."""
     from ._files import check_output
 
     for flag, path, extensions in outputs:
@@ -32,7 +34,20 @@ def _check_outputs(outputs, force: bool) -> None:
         if ext not in extensions:
             raise CLIError(f"{flag} {path}: unsupported extension {ext or '(none)'!r} "
                            f"(supported: {', '.join(sorted(extensions))})")
+        for in_flag, source in inputs:
+            if source is not None and _same_file(path, source):
+                raise CLIError(f"{flag} {path} is the input {in_flag} {source}: an output "
+                               f"never replaces an input, even with --force; give "
+                               f"another name")
         check_output(path, force)
+
+
+def _same_file(a, b) -> bool:
+    """Whether paths ``a`` and ``b`` are one existing file (links and ``./`` included)."""
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):  # (either missing: not one file)
+        return False
 
 
 def _seed(text):
@@ -261,7 +276,9 @@ def _cmd_fit(args) -> int:
     _check_outputs([("-o", o, (".toml",)) for o in outputs]
                    + [("--report", args.report, (".json",))]
                    + [("--plot", p, _plot_extensions() if p else ()) for p in plots],
-                   args.force)
+                   args.force,
+                   [("target", t) for t in targets] + [("--scene", s) for s in args.scenes]
+                   + [("--mask", args.mask)] + [("--sensor", s) for s in args.sensors])
     images = [load_image(t) for t in targets]
     scenes = [load_scene(s) for s in args.scenes]
     for target, image, scene, path in zip(targets, images, scenes, args.scenes):

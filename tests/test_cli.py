@@ -523,6 +523,34 @@ def test_fit_clamp_warning_reads_the_pixel_format_and_the_mask(tmp_path, capsys)
         assert ("holds 18 value(s) clipped" in capsys.readouterr().err) == warned
 
 
+def test_fit_outputs_never_replace_its_inputs(tmp_path, scene_file, capsys):
+    """``--force`` replaces earlier outputs, not the fit's inputs: ``-o`` the init scene
+    and ``--plot`` the target had both been overwritten (a review)."""
+    target = tmp_path / "t.png"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    mask = tmp_path / "m.png"
+    dp.save_image(mask, np.ones((20, 24, 3), np.float32))
+    before = {p: p.read_bytes() for p in (target, scene_file, mask)}
+    capsys.readouterr()
+    base = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+            "--force"]
+    cases = [(["-o", str(scene_file)], f"-o {scene_file} is the input --scene {scene_file}"),
+             (["-o", str(tmp_path / "f.toml"), "--plot", str(target)],
+              f"--plot {target} is the input target {target}"),
+             (["-o", str(tmp_path / "f.toml"), "--mask", str(mask), "--plot",
+               str(tmp_path / "." / "m.png")], "is the input --mask"),
+             ]
+    for extra, message in cases:
+        assert main(base + extra) == 2
+        assert message in capsys.readouterr().err
+    # through a hard link too
+    linked = tmp_path / "linked.toml"
+    os.link(scene_file, linked)
+    assert main(base + ["-o", str(linked)]) == 2
+    assert "is the input --scene" in capsys.readouterr().err
+    assert all(p.read_bytes() == b for p, b in before.items())
+
+
 def test_fit_takes_every_repeated_free(tmp_path, scene_file, capsys):
     """``--free A --free B`` fits A and B: it had kept only B, without a word."""
     target = tmp_path / "t.exr"

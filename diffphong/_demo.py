@@ -77,7 +77,10 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
 
     t_start = time.perf_counter()
     truth = loads_scene(DEMO_SCENE.format(width=size, height=size), source="<demo scene>")
-    clean = np.asarray(render(truth))
+    clean = render(truth)
+    # (waited for before reading: a failed allocation, --size 100000, had aborted the
+    # process in the conversion to numpy instead of raising the out-of-memory error)
+    clean = np.asarray(clean.block_until_ready())
     rng = np.random.default_rng(seed)
     target = clean + rng.normal(0.0, sigma, clean.shape)
     print(f"target: {size}x{size} render of a sphere over a plane, one point light, "

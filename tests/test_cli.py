@@ -394,6 +394,18 @@ def test_demo_runs_in_float32_subprocess(tmp_path):
     assert again.returncode == 2 and "--force" in again.stderr
 
 
+def test_demo_too_large_for_memory_is_a_one_line_error(tmp_path):
+    """A 300000^2 demo (1 TB of pixels) is the out-of-memory error of ``render``: its
+    failed image had aborted the process (a CHECK failure in XLA, exit 134) when read
+    into numpy before it was waited for (a review)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "diffphong.cli", "demo", "--size", "300000", "--out",
+         str(tmp_path / "demo")], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr.strip().startswith("diffphong demo: error: out of memory")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
 def test_demo_does_not_count_unknown_parameters_as_recovered(tmp_path, capsys):
     """One pixel cannot determine 13 parameters: their standard errors are infinite, and the
     summary had said "13/13 parameters within 2 std. errors"."""

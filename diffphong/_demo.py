@@ -92,7 +92,7 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
     theta0 = theta_true * factors
     init = view.inject(truth, jnp.asarray(theta0, truth.camera.eye.dtype))
     print(f"fitting {view.size} parameters ({', '.join(FREE)}) with {solver} "
-          f"from a start 30 % off (compiling on the first run) ...")
+          f"from a start up to 30 % off (compiling on the first run) ...")
 
     t0 = time.perf_counter()
     result = fitting.fit(target, init, FREE, solver=solver, sigma=sigma)

@@ -256,8 +256,9 @@ class CameraConfig:
                         "camera.target - camera.eye")
 
 
-#: At most this many spheres per scene: the renderer unrolls its loop over objects at trace
-#: time, so compilation grows faster than the count (README, "Scene size").
+#: At most this many spheres per scene: every ray, and every shadow ray, tests every sphere,
+#: so a dataset's render time grows with the count (README, "Scene size"; until 2026-12-24
+#: the renderer unrolled its loop over objects and compilation grew faster than the count).
 MAX_SPHERES = 256
 
 
@@ -288,8 +289,8 @@ class SpheresConfig:
         _set(self, "count", _int(w, "count", self.count, lo=1))
         if self.count > MAX_SPHERES:
             raise _fail(w, "count", self.count,
-                        f"must be <= {MAX_SPHERES}: the renderer unrolls its loop over objects, "
-                        f"so compilation grows faster than the count (128 spheres: ~100 s)")
+                        f"must be <= {MAX_SPHERES}: every ray and shadow ray tests every "
+                        f"sphere, so the render time grows with the count")
         _set(self, "radius", _range(w, "radius", self.radius, lo=0.0, lo_open=True))
         if float(np.float32(self.radius[0])) <= SMALLEST_RADIUS:  # as datasets store it
             raise _fail(w, "radius", list(self.radius),

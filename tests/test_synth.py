@@ -91,7 +91,7 @@ def leaves_equal(a, b) -> bool:
         ("[camera]\nfov_y = 1e30", "camera.fov_y = 1e+30: must be <= 179"),
         # 1e8 had run for minutes and taken 15.7 GB before any check
         ("[spheres]\ncount = 100000000\nradius = [0.001, 0.002]",
-         "spheres.count = 100000000: must be <= 256: the renderer unrolls"),
+         "spheres.count = 100000000: must be <= 256: every ray and shadow ray"),
         ("lights = []", "lights = []: give at least one light"),
         ("[noise]\nbits = 12", "noise.bits = 12: must be 0"),
         ("[noise]\ngain = 2", "noise.gain = 2: unknown key"),

@@ -186,7 +186,12 @@ def _add_fit(sub):
                    "within bounds)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the random starts")
     p.add_argument("--mask", metavar="M.png", help="pixels to fit (white) and ignore (black)")
-    p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"))
+    p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"),
+                   help="gaussian (default): weights 1 / --sigma, or without --sigma "
+                        "unweighted with the errors scaled by the residuals; poisson: "
+                        "weights 1 / sqrt(prediction) (shot noise, unit gain); none: "
+                        "unweighted least squares, the errors scaled by the residuals "
+                        "(gaussian without --sigma)")
     p.add_argument("--sigma", type=_positive_float("--sigma"),
                    help="known Gaussian noise standard deviation")
     p.add_argument("--sensor", dest="sensors", action="append", default=[],
@@ -479,7 +484,10 @@ def _sensor_inputs(args, images):
             raise CLIError(f"--sensor {path}: is a directory") from None
         except OSError as exc:
             raise CLIError(f"--sensor {path}: cannot read: {exc.strerror}") from None
-        except (ValueError, ConfigError) as exc:  # JSONDecodeError is a ValueError
+        except json.JSONDecodeError as exc:  # (had been the parser's words alone)
+            raise CLIError(f"--sensor {path}: not a JSON noise record (a synthetic "
+                           f"dataset's NNNNN_noise.json): {exc}") from None
+        except (ValueError, ConfigError) as exc:
             raise CLIError(f"--sensor {path}: {exc}") from None
         except RecursionError:
             raise CLIError(f"--sensor {path}: JSON nested too deeply to read") from None

@@ -105,10 +105,23 @@ def recover(out: Path, n: int, size: int, seed: int, force: bool = False) -> lis
     return rows
 
 
+def _positive(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            v = 0
+        if v < 1:  # (0 had been a traceback from the dataset's checks)
+            raise argparse.ArgumentTypeError(f"{name} {text!r}: must be an integer >= 1")
+        return v
+    return parse
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=8, help="samples (default 8)")
-    parser.add_argument("--size", type=int, default=48, help="image width = height (default 48)")
+    parser.add_argument("--n", type=_positive("--n"), default=8, help="samples (default 8)")
+    parser.add_argument("--size", type=_positive("--size"), default=48,
+                        help="image width = height (default 48)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     parser.add_argument("--out", type=Path, default=None,
                         help="keep the dataset in DIR (a dataset already there, complete or of "
@@ -116,13 +129,13 @@ def main(argv=None) -> int:
     parser.add_argument("--force", action="store_true",
                         help="replace a diffphong dataset already in --out")
     args = parser.parse_args(argv)
-    if args.out is None:
-        with tempfile.TemporaryDirectory(prefix="diffphong-synth-") as tmp:
-            recover(Path(tmp) / "dataset", args.n, args.size, args.seed)
-        return 0
     try:
-        recover(args.out, args.n, args.size, args.seed, force=args.force)
-    except ds.DatasetExistsError as exc:
+        if args.out is None:
+            with tempfile.TemporaryDirectory(prefix="diffphong-synth-") as tmp:
+                recover(Path(tmp) / "dataset", args.n, args.size, args.seed)
+        else:
+            recover(args.out, args.n, args.size, args.seed, force=args.force)
+    except (ds.DatasetExistsError, ds.ConfigError) as exc:
         print(f"recover_dataset.py: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -250,6 +250,10 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     deep.write_text('{"photons": ' + "[" * 3000 + "]" * 3000 + "}")
     assert main(fit + ["--sensor", str(deep)]) == 2
     assert f"--sensor {deep}: JSON nested too deeply to read" in capsys.readouterr().err
+    # a sensor that is not JSON at all (a scene file): said so, not the parser's words alone
+    assert main(fit + ["--sensor", str(scene_file)]) == 2
+    assert (f"--sensor {scene_file}: not a JSON noise record (a synthetic dataset's "
+            f"NNNNN_noise.json): Expecting value" in capsys.readouterr().err)
     # a problem of one target's pixels names its file (save_image refuses NaN: OIIO)
     import OpenImageIO as oiio
 

@@ -1018,3 +1018,12 @@ def test_recover_dataset_example_keeps_a_dataset_it_did_not_write(tmp_path, caps
     assert err == [f"recover_dataset.py: error: {mine}: already holds a complete dataset; "
                    f"pass --force (force=True) to overwrite it, or choose another directory"]
     assert tree_hashes(mine) == before
+    # bad arguments are one line too (--n 0 and --size 0 had been tracebacks)
+    for argv, message in ((["--n", "0"], "--n '0': must be an integer >= 1"),
+                          (["--size", "0"], "--size '0': must be an integer >= 1")):
+        with pytest.raises(SystemExit) as e:
+            example.main(argv)
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    assert example.main(["--n", "1", "--size", "8", "--seed", "-1"]) == 2
+    assert capsys.readouterr().err.strip() == ("recover_dataset.py: error: seed = -1: must be "
+                                               "an integer in [0, 2**32)")

@@ -256,7 +256,8 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
         os.path.join(out_dir, name) for name in _report.PLOTS.values()]
     existing = [p for p in outputs if os.path.exists(p)]
     if existing and not force:
-        raise FileExistsError(f"{', '.join(existing)} exist(s); pass --force to overwrite")
+        verb = "exists" if len(existing) == 1 else "exist"
+        raise FileExistsError(f"{', '.join(existing)} {verb}; pass --force to overwrite")
     os.makedirs(out_dir, exist_ok=True)
 
     start = time.perf_counter()
@@ -290,6 +291,13 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     results["targets"] = targets(results)
     results = _plain(results)
     plots = _report.write_plots(results, out_dir, log=log)
+    # (--force: an earlier run's plots that this run does not make had stayed beside a
+    # report that does not show them, a review)
+    for name in set(_report.PLOTS.values()) - set(plots.values()):
+        stale = os.path.join(out_dir, name)
+        if os.path.exists(stale):
+            os.remove(stale)
+            log(f"removed {stale} (an earlier run's plot, not made by this run's sections)")
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write(_report.report_markdown(results, plots))
     with open(path, "w") as f:

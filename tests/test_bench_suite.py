@@ -84,10 +84,18 @@ def test_existing_results_are_not_overwritten_without_force(tiny):
 
 def test_outputs_of_an_earlier_run_are_not_overwritten_without_force(tmp_path):
     (tmp_path / "report.md").write_text("my notes")  # no results.json
-    with pytest.raises(FileExistsError, match=r"report\.md exist\(s\); pass --force"):
+    with pytest.raises(FileExistsError, match=r"report\.md exists; pass --force"):
         suite.run_suite(str(tmp_path), level="tiny", sections=["throughput"],
                         log=lambda *a: None)
     assert (tmp_path / "report.md").read_text() == "my notes"
+    # --force replaces an earlier run's outputs: its plots that this run does not make
+    # (the throughput section makes none) had stayed beside the new report
+    stale = tmp_path / _report.PLOTS["throughput"]
+    stale.write_bytes(b"an earlier plot")
+    suite.run_suite(str(tmp_path), level="tiny", sections=["throughput"], force=True,
+                    log=lambda *a: None)
+    assert not stale.exists() and (tmp_path / "results.json").exists()
+    assert _report.PLOTS["throughput"] not in (tmp_path / "report.md").read_text()
 
 
 def test_cli_options(capsys):

@@ -51,7 +51,7 @@ from diffphong._scene_io import dumps_scene
 
 from ._batch import render_stacked, stack_host
 from ._config import SynthConfig
-from ._errors import DatasetError, DatasetExistsError, integer_at_least, show
+from ._errors import ConfigError, DatasetError, DatasetExistsError, integer_at_least, show
 from ._noise import apply_noise
 from ._sampler import _check_seed, sample_host_scene, sample_keys
 
@@ -269,6 +269,12 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
                    if what.startswith("directory is not empty") else hint))
     elif manifest is ours:
         if not force:
+            damage = _damage(out, manifest)
+            if damage:  # (had read "already holds a complete dataset" alone: a review)
+                raise DatasetExistsError(
+                    f"{out}: holds a complete dataset whose files are damaged ({damage}); "
+                    f"pass --force (force=True) to generate it again (its config, seed and "
+                    f"n give the same files), or choose another directory")
             raise DatasetExistsError(f"{out}: already holds a complete dataset; {hint}")
         _clear(out, ours["n"])
     elif old == header and not force:
@@ -286,6 +292,28 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
         (out / PROGRESS_DIR).mkdir(exist_ok=True)
         atomic_write(header_path, _json_bytes(header))
     return resume
+
+
+def _damage(out: Path, manifest: dict) -> str:
+    """What of a complete dataset's files is missing or changed ("" if nothing): a few
+    names of each."""
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return ""
+    missing, changed = [], []
+    for name, digest in files.items():
+        path = out / str(name)
+        if not path.is_file():
+            missing.append(str(name))
+        elif sha256_file(path) != digest:
+            changed.append(str(name))
+
+    def few(names):
+        return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+    parts = ([f"missing: {few(missing)}"] if missing else []) + (
+        [f"changed: {few(changed)}"] if changed else [])
+    return "; ".join(parts)
 
 
 def _finished(out: Path, i: int, n: int) -> dict[str, str] | None:
@@ -351,9 +379,26 @@ def generate_dataset(
     size = min(chunk, n)
     header = _header(config, seed, n)
     start = time.perf_counter()
+    existed = out.exists()
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())
+    try:
+        return _generate(out, config, n, seed, header, resume, size, start, progress,
+                         on_sample)
+    except ConfigError:
+        # A configuration refused while its scenes are drawn (an eye always below the
+        # floor, spheres that cannot be placed) before any sample was written: nothing of
+        # the run is left. Its config and progress record had stayed, and the corrected
+        # command was refused as another dataset's (a review).
+        if not resume and not any(_is_sample_file(e.name, n) for e in out.iterdir()):
+            _clear(out, n)
+            if not existed and not any(out.iterdir()):
+                out.rmdir()
+        raise
 
+
+def _generate(out, config, n, seed, header, resume, size, start, progress, on_sample):
+    """:func:`generate_dataset`'s drawing, rendering and writing, once ``out`` is ready."""
     records: dict[int, dict[str, str]] = {}
     if resume:
         for i in range(n):

@@ -126,7 +126,8 @@ class Dataset:
                 parts.append(f"checksum mismatch: {', '.join(mismatched)}")
             raise DatasetError(
                 f"{self.path}: {len(missing) + len(mismatched)} of {len(self._files)} files "
-                f"failed verification; {'; '.join(parts)}"
+                f"failed verification; {'; '.join(parts)} (diffphong synth with the "
+                f"dataset's config, seed and n and --force generates it again)"
             )
 
     def __len__(self) -> int:

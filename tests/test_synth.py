@@ -258,6 +258,41 @@ def test_no_scene_puts_the_eye_or_a_light_inside_a_sphere_or_under_the_floor():
         ds.sample_scenes(trapped, seed=0, n=1)
 
 
+def test_a_config_refused_while_drawing_leaves_nothing_behind(tmp_path):
+    """Spheres that cannot be placed are found while the first scenes are drawn: the run
+    had left its config.toml and progress record, so that the corrected command was then
+    refused as "a partial dataset with a different config" (a review)."""
+    bad = TINY.replace(spheres=ds.SpheresConfig(count=2, radius=1.0, x=[0, 0.5], z=[0, 0.5]))
+    new, mine = tmp_path / "new", tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    for out, force in ((new, False), (mine, True)):  # (beside a user's files: --force)
+        with pytest.raises(ds.ConfigError, match="could not place 2 spheres"):
+            generate(out, n=2, config=bad, force=force)
+    assert not new.exists()
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    generate(new, n=2)  # the corrected command
+    ds.Dataset(new)
+
+
+def test_a_damaged_complete_dataset_is_named_as_such(tmp_path):
+    """A complete dataset with a sample file deleted had been refused as "already holds a
+    complete dataset" alone (a review): the refusal names what is missing or changed."""
+    out = tmp_path / "d"
+    generate(out, n=4)
+    (out / "00002_observed.png").unlink()
+    (out / "00001_scene.toml").write_text("# edited\n")
+    with pytest.raises(ds.DatasetExistsError) as e:
+        generate(out, n=4)
+    assert str(e.value) == (
+        f"{out}: holds a complete dataset whose files are damaged (missing: "
+        f"00002_observed.png; changed: 00001_scene.toml); pass --force (force=True) to "
+        f"generate it again (its config, seed and n give the same files), or choose "
+        f"another directory")
+    generate(out, n=4, force=True)
+    ds.Dataset(out)
+
+
 def test_sampled_scenes_respect_ranges_and_never_intersect():
     cfg = RANGES
     scenes = ds.sample_scenes(cfg, seed=3, n=200)
@@ -756,6 +791,8 @@ def test_loader_names_corrupted_and_missing_files(tmp_path):
     assert str(out) in msg and "3 of 13 files failed verification" in msg
     assert "missing: 00002_scene.toml" in msg
     assert "checksum mismatch: 00000_observed.png, 00001_noise.json" in msg
+    assert msg.endswith("(diffphong synth with the dataset's config, seed and n and --force "
+                        "generates it again)")
     assert len(ds.Dataset(out, verify=False)) == 3
     with pytest.raises(ds.DatasetError, match="no manifest.json"):
         ds.Dataset(tmp_path)

@@ -118,7 +118,10 @@ def _num(where, key, v, lo=None, hi=None, lo_open=False) -> float:
 
 def _int(where, key, v, lo=None, hi=None) -> int:
     if not isinstance(v, numbers.Integral) or isinstance(v, bool):
-        raise _fail(where, key, v, "must be an integer")
+        # (a float as written, 16.0: shown as TOML's 16 it had read "width = 16: must be
+        # an integer", a review)
+        shown = repr(float(v)) if _is_number(v) else show(v)
+        raise ConfigError(f"{where}.{key} = {shown}: must be an integer")
     if lo is not None and v < lo:
         raise _fail(where, key, v, f"must be >= {lo}")
     if hi is not None and v > hi:

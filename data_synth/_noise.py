@@ -91,9 +91,11 @@ class SensorModel:
                 f"float32's resolution beyond; photons = 0 turns it off)")
         if not isinstance(self.clip, bool):
             raise ConfigError(f"{s}.clip = {show(self.clip)}: must be true or false")
-        if isinstance(self.bits, bool) or self.bits not in (0, 8, 16):
-            raise ConfigError(f"{s}.bits = {show(self.bits)}: must be 0 (float EXR), 8 or 16 "
-                              f"(PNG)")
+        # (an integer, as the other integer keys: 8.0 had been taken as 8, a review)
+        if (isinstance(self.bits, bool) or not isinstance(self.bits, numbers.Integral)
+                or self.bits not in (0, 8, 16)):
+            shown = repr(self.bits) if isinstance(self.bits, float) else show(self.bits)
+            raise ConfigError(f"{s}.bits = {shown}: must be 0 (float EXR), 8 or 16 (PNG)")
         object.__setattr__(self, "bits", int(self.bits))
 
     @property

@@ -94,6 +94,9 @@ def leaves_equal(a, b) -> bool:
          "spheres.count = 100000000: must be <= 256: every ray and shadow ray"),
         ("lights = []", "lights = []: give at least one light"),
         ("[noise]\nbits = 12", "noise.bits = 12: must be 0"),
+        # (8.0 had been taken as 8, and 16.0 shown as 16 beside "must be an integer")
+        ("[noise]\nbits = 8.0", "noise.bits = 8.0: must be 0"),
+        ("[image]\nwidth = 16.0", "image.width = 16.0: must be an integer"),
         ("[noise]\ngain = 2", "noise.gain = 2: unknown key"),
         ("[bogus]\nx = 1", "bogus = {x = 1}: unknown table"),
         ("[materials]\nhue = [0.2, 1.5]", "materials.hue = [0.2, 1.5]: must lie at or below 1"),

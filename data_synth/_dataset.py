@@ -142,12 +142,17 @@ def sample_files(i: int, n: int, config: SynthConfig) -> dict[str, str]:
 
 
 def _header(config: SynthConfig, seed: int, n: int) -> dict:
-    """The dataset's identity: a resumed run must match it."""
+    """The dataset's identity: a resumed run must match it. The JAX version and platform
+    are part of it, since samples are bit-identical only on one platform and version (a
+    run resumed under another jaxlib had mixed the two versions' bits, and its manifest
+    named the last only: a review)."""
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "generator": "diffphong",
         "generator_version": diffphong.__version__,
+        "jax_version": jax.__version__,
+        "platform": jax.default_backend(),
         "config": config.to_dict(),
         "config_sha256": config.sha256,
         "seed": seed,
@@ -280,7 +285,7 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
     elif old == header and not force:
         resume = True
     elif not force:
-        keys = ("generator_version", "config", "seed", "n")
+        keys = ("generator_version", "jax_version", "platform", "config", "seed", "n")
         diff = [k for k in keys if old.get(k) != header.get(k)] or ["format"]
         raise DatasetExistsError(
             f"{out}: holds a partial dataset with a different {', '.join(diff)} (not "
@@ -435,8 +440,6 @@ def _generate(out, config, n, seed, header, resume, size, start, progress, on_sa
         samples.append({"index": i, **sample_files(i, n, config)})
     manifest = {
         **header,
-        "jax_version": jax.__version__,
-        "platform": jax.default_backend(),
         "observed_format": config.noise.observed_extension[1:],
         "samples": samples,
         "files": dict(sorted(files.items())),

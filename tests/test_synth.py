@@ -952,6 +952,14 @@ def test_refuses_to_overwrite_without_force(tmp_path):
         generate(partial, n=4, seed=1)
     with pytest.raises(ds.DatasetExistsError, match="different config"):
         generate(partial, n=4, config=TINY.replace(noise=ds.SensorModel(bits=16)))
+    # begun under another JAX (its bits may differ): not resumed either
+    header = partial / "progress" / "header.json"
+    record = json.loads(header.read_text())
+    assert record["jax_version"] == jax.__version__
+    header.write_text(json.dumps({**record, "jax_version": "0.0.1"}))
+    with pytest.raises(ds.DatasetExistsError, match=r"a partial dataset with a different "
+                                                    r"jax_version \(not resumable\)"):
+        generate(partial, n=4)
 
     other = tmp_path / "o"
     other.mkdir()

@@ -221,12 +221,16 @@ def hsv_to_rgb(hsv) -> np.ndarray:
     """Convert HSV (hue as a fraction of a turn) to RGB; inverse of :func:`rgb_to_hsv`.
 
     Args:
-        hsv: Array ``(..., 3)`` of ``(hue, saturation, value)``.
+        hsv: Array ``(..., 3)`` of ``(hue, saturation, value)``; the hue is periodic
+            (1.5 is 0.5, -0.25 is 0.75).
 
     Returns:
         Array ``(..., 3)`` of RGB.
     """
     arr, out_dtype = _as_channels(hsv, 3, "hsv_to_rgb")
+    # (colour-science's sector index is only right for hues in [0, 1]: 1.5 had given
+    # magenta instead of cyan, a review)
+    arr = np.concatenate([np.mod(arr[..., :1], 1.0), arr[..., 1:]], axis=-1)
     with domain_range_scale("reference"):
         result = colour.HSV_to_RGB(arr)
     return _finish(result, out_dtype)

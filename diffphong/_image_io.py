@@ -158,9 +158,33 @@ def _validate_metadata(path: Path, metadata) -> dict[str, str]:
                 f"ASCII without spaces, at most {_MAX_ATTRIBUTE_NAME} characters "
                 f"including the {METADATA_PREFIX!r} prefix"
             )
+        problem = _text_problem(value, _extension(path))
+        if problem:
+            raise ImageIOError(f"{path}: metadata {key!r}: {problem}")
         if value:  # OpenEXR drops empty strings; skip them everywhere for consistency
             out[name] = value
     return out
+
+
+#: libpng reads text chunks of at most 8,000,000 bytes (a longer one is dropped on reading)
+_PNG_TEXT_BYTES = 8_000_000
+
+
+def _text_problem(value: str, ext: str) -> str | None:
+    """Why ``value`` cannot be stored as header text, or ``None`` (a review: a lone
+    surrogate, as a file name's undecodable byte gives, had been a bare RuntimeError from
+    OIIO; a NUL cut the value short; PNG text above libpng's limit was lost on reading)."""
+    if "\x00" in value:
+        return "holds a NUL character, which header text cannot"
+    try:
+        size = len(value.encode("utf-8"))
+    except UnicodeEncodeError as exc:
+        return (f"is not valid Unicode text (character {exc.start}: a lone surrogate, as "
+                f"from a file name that is not UTF-8)")
+    if ext == ".png" and size > _PNG_TEXT_BYTES:
+        return (f"{size} bytes: PNG readers (libpng) drop text of more than "
+                f"{_PNG_TEXT_BYTES}; use .exr")
+    return None
 
 
 def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
@@ -178,7 +202,9 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
         return None
     if half:
         return f"{half_name} is only valid for .exr files, not {ext}"
-    if bits not in (None, 8, 16):
+    # (16.0 had passed `in (None, 8, 16)` and failed later in a shift: a bare TypeError)
+    if bits is not None and (isinstance(bits, bool) or not isinstance(bits, int | np.integer)
+                             or bits not in (8, 16)):
         return f"{bits_name}{bits!r}: must be 8 or 16 for {ext}"
     if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
         return f"{ext} supports only 8 bits per channel, got {bits_name}16"
@@ -203,9 +229,11 @@ def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
                     f"{path}: {over} value(s) exceed the half-float range "
                     f"(|x| > {_HALF_MAX}); save as float32 (half=False)"
                 )
-            return arr.astype(np.float16), "half", _LINEAR_COLORSPACE
+            # (C order: OIIO refuses channels that are not contiguous, as a transposed
+            # channel-first array's are, a review)
+            return np.ascontiguousarray(arr, np.float16), "half", _LINEAR_COLORSPACE
         with np.errstate(over="ignore"):  # counted just below
-            pixels = arr.astype(np.float32)
+            pixels = np.ascontiguousarray(arr, np.float32)
         n_bad = int((~np.isfinite(pixels).all(axis=-1)).sum())
         if n_bad:
             raise ImageIOError(f"{path}: {n_bad} pixel(s) overflow float32")
@@ -440,8 +468,8 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         full = (spec.full_x, spec.full_y, spec.full_width, spec.full_height)
         if window != full:
             raise ImageIOError(
-                f"{path}: its pixels ({spec.width}x{spec.height} at {spec.x}, {spec.y}) do "
-                f"not cover its display window ({spec.full_width}x{spec.full_height} at "
+                f"{path}: its pixels ({spec.width}x{spec.height} at {spec.x}, {spec.y}) are "
+                f"not its display window ({spec.full_width}x{spec.full_height} at "
                 f"{spec.full_x}, {spec.full_y}): crop or pad it to the display window first")
         colorspace = spec.get_string_attribute("oiio:ColorSpace")
         inp.geterror()  # (clears what opening left; has_error below is the read's own)

@@ -153,7 +153,9 @@ def _cmd_render(args) -> int:
                 f"ambient_attenuation={o.ambient_attenuation}")
     save_image(args.output, image, bits=args.bits, half=args.half, overwrite=args.force,
                metadata={"scene": dumps_scene(scene), "render": settings,
-                         "source": os.path.abspath(args.scene)})
+                         # (a name's undecodable bytes as U+FFFD: header text is UTF-8)
+                         "source": os.fsencode(os.path.abspath(args.scene)).decode(
+                             "utf-8", "replace")})
     h, w = image.shape[:2]
     print(f"wrote {args.output} ({w}x{h}, {settings}; {dt:.2f} s incl. compilation)")
     return 0

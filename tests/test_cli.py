@@ -567,6 +567,17 @@ def test_fit_outputs_never_replace_its_inputs(tmp_path, scene_file, capsys):
     assert all(p.read_bytes() == b for p, b in before.items())
 
 
+def test_render_of_a_scene_whose_name_is_not_utf8(tmp_path, scene_file):
+    """A scene file name with a byte that is not UTF-8 (0xff: '\\udcff' in Python) went into
+    the header's source text and failed after the render with a bare RuntimeError (a
+    review); the header holds it with U+FFFD instead."""
+    odd = tmp_path / "sc\udcff.toml"
+    odd.write_bytes(scene_file.read_bytes())
+    out = tmp_path / "out.png"
+    assert main(["render", str(odd), "-o", str(out)]) == 0
+    assert dp.load_metadata(out)["source"].endswith("sc\ufffd.toml")
+
+
 def test_fit_takes_every_repeated_free(tmp_path, scene_file, capsys):
     """``--free A --free B`` fits A and B: it had kept only B, without a word."""
     target = tmp_path / "t.exr"

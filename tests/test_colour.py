@@ -294,6 +294,18 @@ def test_hsv_hand_values(rgb, hsv):
     np.testing.assert_allclose(hsv_to_rgb(hsv), rgb, atol=1e-12)
 
 
+@pytest.mark.parametrize(("hue", "rgb"), [
+    (1.5, (0, 1, 1)),  # cyan: had been magenta (1, 0, 1)
+    (2.0, (1, 0, 0)),
+    (-0.25, (0.5, 0, 1)),  # 0.75 of a turn: violet
+    (1 + 1 / 3, (0, 1, 0)),
+])
+def test_hsv_hue_is_periodic(hue, rgb):
+    """A hue is a fraction of a turn: hues outside [0, 1) are the same colours as their
+    fractional part (by hand: the hexcone's sectors at 1/6 turns)."""
+    np.testing.assert_allclose(hsv_to_rgb([hue, 1.0, 1.0]), rgb, atol=1e-12)
+
+
 @pytest.mark.parametrize(
     ("rgb", "cmyk"),
     [

@@ -171,6 +171,7 @@ def test_hdr_round_trip_rgbe_precision(tmp_path, rng):
         # (a string had been shown as bits=16: "must be 8 or 16")
         ("a.png", {"bits": "16"}, "bits='16': must be 8 or 16 for .png"),
         ("a.exr", {"half": "no"}, "half='no': must be True or False"),  # (wrote halves)
+        ("a.png", {"bits": 16.0}, "bits=16.0: must be 8 or 16 for .png"),  # (a TypeError)
     ],
 )
 def test_invalid_options(tmp_path, ldr_image, name, kwargs, match):
@@ -387,6 +388,39 @@ def test_bad_metadata(tmp_path, ldr_image, metadata):
         save_image(tmp_path / "m.exr", ldr_image, metadata=metadata)
 
 
+@pytest.mark.parametrize(("ext", "value", "problem"), [
+    # a lone surrogate (os.fsdecode of a file name's byte 0xff) had been a bare RuntimeError
+    (".exr", "scene\udcff.toml", "is not valid Unicode text (character 5: a lone surrogate"),
+    (".png", "scene\udcff.toml", "is not valid Unicode text"),
+    (".exr", "ab\x00cd", "holds a NUL character"),  # (had been read back as 'ab')
+    (".png", "x" * 8_000_001, "8000001 bytes: PNG readers (libpng) drop text of more than "
+                              "8000000; use .exr"),  # (written, then lost on reading)
+])
+def test_metadata_text_that_headers_cannot_hold(tmp_path, ldr_image, ext, value, problem):
+    path = tmp_path / f"m{ext}"
+    with pytest.raises(ImageIOError) as info:
+        save_image(path, ldr_image, metadata={"source": value})
+    assert str(info.value).startswith(f"{path}: metadata 'source': {problem}")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(("name", "kwargs"), [("a.exr", {}), ("a.exr", {"half": True}),
+                                              ("a.pfm", {}), ("a.hdr", {})])
+def test_float_formats_take_arrays_of_any_memory_layout(tmp_path, name, kwargs):
+    """A channel-first array transposed to (H, W, 3) (its channels not contiguous) had
+    been refused by OIIO for the float formats."""
+    chw = np.random.default_rng(1).uniform(0.1, 2.0, (3, 4, 5)).astype(np.float32)
+    image = chw.transpose(1, 2, 0)
+    assert not image.flags.c_contiguous
+    save_image(tmp_path / name, image, **kwargs)
+    back = load_image(tmp_path / name)
+    if name.endswith(".hdr"):  # RGBE: 8-bit mantissas sharing the largest channel's exponent
+        assert np.all(np.abs(back - image) <= image.max(axis=-1, keepdims=True) / 128)
+    else:
+        exact = np.float16 if kwargs else np.float32
+        np.testing.assert_array_equal(back, image.astype(exact).astype(np.float32))
+
+
 # --------------------------------------------------------------------------------------
 # Loading
 # --------------------------------------------------------------------------------------
@@ -507,8 +541,15 @@ def test_load_refuses_a_data_window_other_than_the_display_window(tmp_path):
     path = tmp_path / "crop.exr"
     _write_named(path, np.ones((2, 2, 3), np.float32), "RGB", x=1, y=1, full_x=0, full_y=0,
                  full_width=4, full_height=4)
-    with pytest.raises(ImageIOError, match=r"pixels \(2x2 at 1, 1\) do not cover its display "
+    with pytest.raises(ImageIOError, match=r"pixels \(2x2 at 1, 1\) are not its display "
                                            r"window \(4x4 at 0, 0\)"):
+        load_image(path)
+    # overscan, pixels beyond the display window: the same (it had said "do not cover")
+    path = tmp_path / "overscan.exr"
+    _write_named(path, np.ones((4, 4, 3), np.float32), "RGB", x=-1, y=-1, full_x=0,
+                 full_y=0, full_width=2, full_height=2)
+    with pytest.raises(ImageIOError, match=r"pixels \(4x4 at -1, -1\) are not its display "
+                                           r"window \(2x2 at 0, 0\): crop"):
         load_image(path)
 
 

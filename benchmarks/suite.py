@@ -295,7 +295,7 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     # report that does not show them, a review)
     for name in set(_report.PLOTS.values()) - set(plots.values()):
         stale = os.path.join(out_dir, name)
-        if os.path.exists(stale):
+        if os.path.isfile(stale):
             os.remove(stale)
             log(f"removed {stale} (an earlier run's plot, not made by this run's sections)")
     with open(os.path.join(out_dir, "report.md"), "w") as f:

@@ -486,7 +486,7 @@ def _sensor_inputs(args, images):
             raise CLIError(f"--sensor {path}: is a directory") from None
         except OSError as exc:
             raise CLIError(f"--sensor {path}: cannot read: {exc.strerror}") from None
-        except json.JSONDecodeError as exc:  # (had been the parser's words alone)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # (the parser's words)
             raise CLIError(f"--sensor {path}: not a JSON noise record (a synthetic "
                            f"dataset's NNNNN_noise.json): {exc}") from None
         except (ValueError, ConfigError) as exc:

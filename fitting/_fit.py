@@ -1032,7 +1032,8 @@ def _load_mask(mask, shape) -> np.ndarray:
         return np.ones(shape[:2], bool)
     path = isinstance(mask, str | os.PathLike)  # (a Path had been a TypeError from `>`)
     if isinstance(mask, list | tuple) and mask and all(
-            hasattr(x, "shape") or isinstance(x, str | os.PathLike) for x in mask):
+            np.ndim(x) >= 2 or isinstance(x, str | os.PathLike) for x in mask):
+        # (images or paths, one per target; a list of rows is one mask)
         # (a list of masks had been stacked into one array: "mask shape (3, 36) does not
         # match the target image (36, 48)", a review)
         raise FitError(f"mask: a list of {counted(len(mask), 'mask')}; one mask is shared "

@@ -32,8 +32,9 @@ XYZ = ("x", "y", "z")
 
 
 def _rounding(edge: float) -> float:
-    """Two float32 spacings at ``edge`` (0 at an infinite one)."""
-    if not math.isfinite(edge):
+    """Two float32 spacings at ``edge`` (0 at an infinite one, or one beyond float32's
+    range, whose spacing is NaN: such a box had refused every start, a review)."""
+    if not (math.isfinite(edge) and abs(edge) <= float(np.finfo(np.float32).max)):
         return 0.0
     return 2.0 * float(np.spacing(np.float32(abs(edge))))
 

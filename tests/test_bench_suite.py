@@ -92,9 +92,11 @@ def test_outputs_of_an_earlier_run_are_not_overwritten_without_force(tmp_path):
     # (the throughput section makes none) had stayed beside the new report
     stale = tmp_path / _report.PLOTS["throughput"]
     stale.write_bytes(b"an earlier plot")
+    (tmp_path / _report.PLOTS["noise"]).mkdir()  # not a plot: stays (it had been a crash)
     suite.run_suite(str(tmp_path), level="tiny", sections=["throughput"], force=True,
                     log=lambda *a: None)
     assert not stale.exists() and (tmp_path / "results.json").exists()
+    assert (tmp_path / _report.PLOTS["noise"]).is_dir()
     assert _report.PLOTS["throughput"] not in (tmp_path / "report.md").read_text()
 
 

@@ -254,6 +254,11 @@ def test_fit_errors(tmp_path, scene_file, capsys):
     assert main(fit + ["--sensor", str(scene_file)]) == 2
     assert (f"--sensor {scene_file}: not a JSON noise record (a synthetic dataset's "
             f"NNNNN_noise.json): Expecting value" in capsys.readouterr().err)
+    png = tmp_path / "not_a_record.png"  # binary: not even UTF-8
+    dp.save_image(png, np.zeros((4, 4, 3), np.float32))
+    assert main(fit + ["--sensor", str(png)]) == 2
+    assert (f"--sensor {png}: not a JSON noise record (a synthetic dataset's "
+            f"NNNNN_noise.json): 'utf-8' codec can't decode" in capsys.readouterr().err)
     # a problem of one target's pixels names its file (save_image refuses NaN: OIIO)
     import OpenImageIO as oiio
 

@@ -1238,6 +1238,10 @@ def test_other_bad_options(scene_a, target_a, tmp_path):
                                                  "by every target")):
         fitting.fit_multi([target_a, target_a], [scene_a, scene_a], KD,
                           mask=[np.ones((H, W), bool)] * 2)
+    # a list of rows is one mask, as before
+    rows = np.ones((H, W), bool)
+    rows[:, :3] = False
+    assert fitting.fit(target_a, scene_a, KD, mask=list(rows)).n_residuals == H * (W - 3) * 3
     with pytest.raises(FitError, match="every pixel is masked out"):
         fitting.fit(target_a, scene_a, KD, mask=np.zeros((H, W), bool))
     with pytest.raises(FitError, match="sigma = -1"):

@@ -185,6 +185,13 @@ def test_values_on_a_box_edge_in_float32_are_inside_it():
     p = fitting.profile(y, start, FREE, ["materials.red.kd[g]"], result=result, sigma=SIGMA,
                         boxes=boxes, max_fits=6)["materials.red.kd[g]"]
     assert p.lower < result.value["materials.red.kd"][1] < p.upper
+    # an edge beyond float32's range has no float32 spacing (NaN): no tolerance there (a
+    # box (-100, 1e39) had refused every start)
+    from fitting._params import Bound
+
+    assert Bound("box", -100.0, 1e39).contains(np.array([3.0, 4.0]))
+    assert not Bound("box", -100.0, 1e39).contains(np.array([-100.001]))
+    assert not Bound("box", 0.7, 0.9).contains(np.array([0.6999998]))  # beyond the rounding
 
 
 def test_profile_of_a_single_free_value_follows_the_loss(linear_problem):

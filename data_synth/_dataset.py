@@ -274,7 +274,8 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
                    if what.startswith("directory is not empty") else hint))
     elif manifest is ours:
         if not force:
-            damage = _damage(out, manifest)
+            same = all(manifest.get(k) == header.get(k) for k in ("config", "seed", "n"))
+            damage = _damage(out, manifest) if same else ""
             if damage:  # (had read "already holds a complete dataset" alone: a review)
                 raise DatasetExistsError(
                     f"{out}: holds a complete dataset whose files are damaged ({damage}); "
@@ -384,7 +385,7 @@ def generate_dataset(
     size = min(chunk, n)
     header = _header(config, seed, n)
     start = time.perf_counter()
-    existed = out.exists()
+    created = _new_directories(out)
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())
     try:
@@ -397,9 +398,21 @@ def generate_dataset(
         # command was refused as another dataset's (a review).
         if not resume and not any(_is_sample_file(e.name, n) for e in out.iterdir()):
             _clear(out, n)
-            if not existed and not any(out.iterdir()):
-                out.rmdir()
+            for d in created:  # (deepest first; only those this run made, still empty)
+                if d.is_dir() and not any(d.iterdir()):
+                    d.rmdir()
         raise
+
+
+def _new_directories(out: Path) -> list[Path]:
+    """The directories that making ``out`` creates (``out`` and its missing parents),
+    deepest first."""
+    made = []
+    d = out.absolute()
+    while not d.exists() and d != d.parent:
+        made.append(d)
+        d = d.parent
+    return made
 
 
 def _generate(out, config, n, seed, header, resume, size, start, progress, on_sample):

@@ -266,13 +266,13 @@ def test_a_config_refused_while_drawing_leaves_nothing_behind(tmp_path):
     had left its config.toml and progress record, so that the corrected command was then
     refused as "a partial dataset with a different config" (a review)."""
     bad = TINY.replace(spheres=ds.SpheresConfig(count=2, radius=1.0, x=[0, 0.5], z=[0, 0.5]))
-    new, mine = tmp_path / "new", tmp_path / "mine"
+    new, mine = tmp_path / "new" / "deeper", tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("mine")
     for out, force in ((new, False), (mine, True)):  # (beside a user's files: --force)
         with pytest.raises(ds.ConfigError, match="could not place 2 spheres"):
             generate(out, n=2, config=bad, force=force)
-    assert not new.exists()
+    assert not new.parent.exists()  # (the parent it made too)
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
     generate(new, n=2)  # the corrected command
     ds.Dataset(new)
@@ -292,6 +292,10 @@ def test_a_damaged_complete_dataset_is_named_as_such(tmp_path):
         f"00002_observed.png; changed: 00001_scene.toml); pass --force (force=True) to "
         f"generate it again (its config, seed and n give the same files), or choose "
         f"another directory")
+    # another dataset's command is not told that --force gives the same files
+    with pytest.raises(ds.DatasetExistsError, match=r"already holds a complete dataset; pass "
+                                                    r"--force \(force=True\) to overwrite"):
+        generate(out, n=4, seed=7)
     generate(out, n=4, force=True)
     ds.Dataset(out)
 

@@ -6,10 +6,11 @@
 For each sphere count ``n`` (a grid of spheres over a floor, four materials, one point
 light), or with ``--lights`` each count of point lights (in a ring over four spheres and
 the floor), the forward render and the value-and-grad of ``mean(render)`` with respect to
-every value are compiled twice in one process: with every per-object (per-light) step unrolled (the
-renderer's path up to ``diffphong._geometry.UNROLL_OBJECTS`` objects or lights of a kind)
-and with the objects visited by a loop and the hit object's values gathered, or the
-lights' terms summed in a loop (its path above).
+every value are compiled twice in one process: with every per-object and per-light step
+unrolled (the renderer's path up to ``diffphong._geometry.UNROLL_OBJECTS`` objects or
+lights of a kind) and with the objects visited by a loop and the hit object's values
+gathered (its path above), or with ``--lights`` the lights' terms summed in a loop while
+the four spheres stay unrolled (as the renderer does above 8 lights of a kind).
 Printed: the compile times and the warm times (best of ``--repeats`` interleaved rounds)
 of both, and their ratios; the two paths' images and gradients are compared, so a
 wrong loop fails the run instead of timing it.
@@ -27,6 +28,7 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import _geometry as G
+from diffphong import _shading as S
 
 
 def scene(n: int, size: int = 64, shadows: bool = False, lights: bool = False) -> dp.Scene:
@@ -52,16 +54,17 @@ def scene(n: int, size: int = 64, shadows: bool = False, lights: bool = False) -
                     dp.RenderOptions(shadows=shadows))
 
 
-def _programs(s: dp.Scene, unroll: int):
+def _programs(s: dp.Scene, unroll: int, lights_unroll: int | None = None):
     """The forward render and the value-and-grad (functions of the scene's float
-    values), compiled with ``UNROLL_OBJECTS = unroll``, and their compile times."""
+    values), compiled with ``UNROLL_OBJECTS = unroll`` and ``UNROLL_LIGHTS =
+    lights_unroll``, and their compile times."""
     params, static = eqx.partition(s, eqx.is_inexact_array)
 
     def image(p):
         return dp.render_nojit(eqx.combine(p, static))
 
-    saved = G.UNROLL_OBJECTS
-    G.UNROLL_OBJECTS = unroll
+    saved = G.UNROLL_OBJECTS, S.UNROLL_LIGHTS
+    G.UNROLL_OBJECTS, S.UNROLL_LIGHTS = unroll, lights_unroll
     try:
         t0 = time.perf_counter()
         fwd = jax.jit(image).lower(params).compile()
@@ -69,7 +72,7 @@ def _programs(s: dp.Scene, unroll: int):
         vg = jax.jit(jax.value_and_grad(lambda p: jnp.mean(image(p)))).lower(params).compile()
         t2 = time.perf_counter()
     finally:
-        G.UNROLL_OBJECTS = saved
+        G.UNROLL_OBJECTS, S.UNROLL_LIGHTS = saved
     return fwd, vg, t1 - t0, t2 - t1
 
 
@@ -88,7 +91,7 @@ def run(counts=(8, 16, 32), size: int = 64, shadows: bool = False,
         sc = scene(n, size, shadows, lights)
         s = eqx.filter(sc, eqx.is_inexact_array)
         unrolled = _programs(sc, 1 << 30)
-        looped = _programs(sc, 0)
+        looped = _programs(sc, G.UNROLL_OBJECTS, 0) if lights else _programs(sc, 0)
         img_u, img_l = unrolled[0](s), looped[0](s)
         grad_u, grad_l = unrolled[1](s)[1], looped[1](s)[1]
         np.testing.assert_allclose(img_l, img_u, rtol=1e-4, atol=1e-5)

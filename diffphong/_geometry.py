@@ -48,10 +48,11 @@ def looped(n: int) -> bool:
     return n > UNROLL_OBJECTS
 
 
-def each_object(n: int, carry, body):
+def each_object(n: int, carry, body, loop: bool | None = None):
     """``carry = body(carry, i)`` for ``i = 0 .. n-1`` in order: unrolled (``i`` a Python
-    int) up to :data:`UNROLL_OBJECTS`, a ``lax.fori_loop`` (``i`` traced) above."""
-    if not looped(n):
+    int) up to :data:`UNROLL_OBJECTS`, a ``lax.fori_loop`` (``i`` traced) above (``loop``:
+    that choice made by the caller)."""
+    if not (looped(n) if loop is None else loop):
         for i in range(n):
             carry = body(carry, i)
         return carry

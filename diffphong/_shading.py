@@ -180,7 +180,7 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
         return (out + ambient_term + kd * V3.of(L.diffuse[i]) * diffuse
                 + ks * V3.of(L.specular[i]) * spec)
 
-    if not any(looped(L.kind.count(k)) for k in L.kind):  # unrolled, in file order
+    if not any(_lights_looped(L.kind.count(k)) for k in L.kind):  # unrolled, file order
         for i, kind in enumerate(L.kind):
             out = add(out, i, kind)
         return out
@@ -196,8 +196,18 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
     for kind in dict.fromkeys(L.kind):
         which = jnp.asarray([i for i, k in enumerate(L.kind) if k == kind], jnp.int32)
         out = each_object(len(which), out, lambda o, j, kind=kind, which=which: settled(
-            add(o, which[j], kind)))
+            add(o, which[j], kind)), loop=_lights_looped(len(which)))
     return out
+
+
+#: The lights of a kind are visited by a loop above this many of them (``None``: above
+#: :data:`~diffphong._geometry.UNROLL_OBJECTS`, as objects are); ``python -m
+#: benchmarks.objects_bench --lights`` lowers it to time the lights' loop alone.
+UNROLL_LIGHTS: int | None = None
+
+
+def _lights_looped(n: int) -> bool:
+    return looped(n) if UNROLL_LIGHTS is None else n > UNROLL_LIGHTS
 
 
 def shade(scene: Scene, hit: Hit, ray_dir, material_index):

@@ -385,6 +385,10 @@ def generate_dataset(
     size = min(chunk, n)
     header = _header(config, seed, n)
     start = time.perf_counter()
+    # The first scene drawn before the directory is touched: a configuration that cannot
+    # be sampled (spheres that cannot be placed) is refused before --force clears an
+    # earlier dataset (it had been removed, then the run refused; a review).
+    sample_host_scene(config, sample_keys(seed, range(1))[0, 0])
     created = _new_directories(out)
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())

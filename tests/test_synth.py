@@ -276,6 +276,11 @@ def test_a_config_refused_while_drawing_leaves_nothing_behind(tmp_path):
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
     generate(new, n=2)  # the corrected command
     ds.Dataset(new)
+    # --force over that dataset with the bad configuration: refused before it is cleared
+    before = tree_hashes(new)
+    with pytest.raises(ds.ConfigError, match="could not place 2 spheres"):
+        generate(new, n=2, config=bad, force=True)
+    assert tree_hashes(new) == before
 
 
 def test_a_damaged_complete_dataset_is_named_as_such(tmp_path):

@@ -214,7 +214,15 @@ def rgb_to_hsv(rgb) -> np.ndarray:
     arr, out_dtype = _as_channels(rgb, 3, "rgb_to_hsv")
     with domain_range_scale("reference"):
         result = colour.RGB_to_HSV(arr)
-    return _finish(result, out_dtype)
+    return _finish(_nan_where_given(result, arr), out_dtype)
+
+
+def _nan_where_given(result, arr):
+    """``result`` with every channel NaN where a channel of ``arr`` is (colour-science's
+    HSV conversions had passed a NaN on to some channels only: (nan, 0.5, 0.2) gave hue
+    and saturation 0, a review)."""
+    bad = np.isnan(arr).any(axis=-1, keepdims=True)
+    return np.where(bad, np.nan, result) if bad.any() else result
 
 
 def hsv_to_rgb(hsv) -> np.ndarray:
@@ -233,7 +241,7 @@ def hsv_to_rgb(hsv) -> np.ndarray:
     arr = np.concatenate([np.mod(arr[..., :1], 1.0), arr[..., 1:]], axis=-1)
     with domain_range_scale("reference"):
         result = colour.HSV_to_RGB(arr)
-    return _finish(result, out_dtype)
+    return _finish(_nan_where_given(result, arr), out_dtype)
 
 
 def rgb_to_cmy(rgb) -> np.ndarray:

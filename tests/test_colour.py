@@ -294,6 +294,15 @@ def test_hsv_hand_values(rgb, hsv):
     np.testing.assert_allclose(hsv_to_rgb(hsv), rgb, atol=1e-12)
 
 
+def test_hsv_conversions_give_nan_for_a_nan_channel():
+    """A NaN in any channel makes the whole converted colour NaN (it had reached some
+    channels only), and leaves the other pixels alone."""
+    for f in (rgb_to_hsv, hsv_to_rgb):
+        for x in ([np.nan, 0.5, 0.2], [0.1, np.nan, 0.2], [0.1, 0.5, np.nan]):
+            out = f(np.array([x, [0.25, 0.5, 0.75]]))
+            assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
+
+
 @pytest.mark.parametrize(("hue", "rgb"), [
     (1.5, (0, 1, 1)),  # cyan: had been magenta (1, 0, 1)
     (2.0, (1, 0, 0)),

@@ -239,7 +239,7 @@ def hsv_to_rgb(hsv) -> np.ndarray:
     # (colour-science's sector index is only right for hues in [0, 1]: 1.5 had given
     # magenta instead of cyan, a review)
     arr = np.concatenate([np.mod(arr[..., :1], 1.0), arr[..., 1:]], axis=-1)
-    with domain_range_scale("reference"):
+    with domain_range_scale("reference"), np.errstate(invalid="ignore"):  # (NaN's cast)
         result = colour.HSV_to_RGB(arr)
     return _finish(_nan_where_given(result, arr), out_dtype)
 

@@ -43,7 +43,9 @@ def _table(headers, rows) -> str:
     return "\n".join(lines)
 
 
-def _mark(passed: bool) -> str:
+def _mark(passed: bool | None) -> str:
+    if passed is None:  # (measured at other conditions than the target's)
+        return "n/a"
     return "✅ pass" if passed else "❌ fail"
 
 
@@ -195,8 +197,8 @@ def _render_md(rs: dict, plots: dict) -> list[str]:
         head = ["lights", "spheres", "shadows", "forward ms", "forward Mpix/s"]
         out += [_table(head + (["v&g / fwd"] if "vg_over_fwd" in ls[0] else []), rows), ""]
     if rs["exponents"]:
-        out += ["Scaling exponents (slope of log time against log size, least squares; 1 = "
-                "linear):", "",
+        out += ["Scaling exponents (slope of log time against log pixels, or log lights x "
+                "objects; least squares; 1 = linear):", "",
                 _table(["fit", "exponent"], [[k.replace("_", " "), v]
                                              for k, v in rs["exponents"].items()]), ""]
     peer = rs["mitsuba"]
@@ -299,8 +301,8 @@ def _throughput_md(tp: dict, plots: dict) -> list[str]:
             f"`fitting.fit_batch` ({tp['solver']}, {len(tp['free'])} free parameter groups, "
             f"{tp['size']}^2, at most {tp['max_steps']} steps): the median of warm calls per "
             "batch size (*compile s*: the first call, compiling, on targets the start already "
-            "fits). A "
-            "vmapped batch runs until its slowest fit has converged.", "",
+            "fits). A batch (vmapped on an accelerator, `lax.map` on a CPU) returns when "
+            "its slowest fit has converged.", "",
             _table(["batch", "fits / s", "wall s", "compile s", "mean its", "max its"], rows),
             ""]
 
@@ -385,8 +387,9 @@ def readme_sections(results: dict) -> str:
         out += [f"Statistical efficiency ({ef['draws']} noise draws of one problem, LM): "
                 f"RMSE / Cramér-Rao bound median {ef['rmse_over_crb_median']:.2f}, worst "
                 f"{ef['rmse_over_crb_max']:.2f}; the reported 95 % intervals cover the truth "
-                f"in {ef['coverage_mean']:.1%} of the fits (per parameter "
-                f"{ef['coverage_min']:.0%} - {ef['coverage_max']:.0%}).", ""]
+                f"in {ef['coverage_mean']:.1%} of the fits on average over the "
+                f"parameters (per parameter {ef['coverage_min']:.0%} - "
+                f"{ef['coverage_max']:.0%}).", ""]
     return "\n".join(out)
 
 
@@ -395,7 +398,8 @@ def summary(results: dict) -> str:
     meta = results["meta"]
     lines = [f"summary ({meta['level']}, {meta['device']}, {meta['elapsed_s']:.0f} s):"]
     for t in results["targets"]:
-        lines.append(f"  {'PASS' if t['passed'] else 'FAIL'}  {t['name']}: {t['value']:.3g} "
+        mark = "n/a " if t["passed"] is None else "PASS" if t["passed"] else "FAIL"
+        lines.append(f"  {mark}  {t['name']}: {t['value']:.3g} "
                      f"(goal {t['goal']})")
     if _ok(results, "recovery"):
         rec = results["recovery"]

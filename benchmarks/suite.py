@@ -199,37 +199,47 @@ def _plain(x, json_ready: bool = False):
 
 
 def targets(results: dict) -> list[dict]:
-    """The suite's targets with their measured values and pass/fail."""
+    """The suite's targets with their measured values and pass/fail; ``passed`` is
+    ``None`` (n/a) where the level does not measure at the target's conditions (the
+    quick and tiny levels' small images; a review: a 12^2 batch had been marked as
+    passing the 64^2 target, and a 32^2 render as failing the 512^2 one)."""
     out = []
 
     def add(name, value, goal, passed):
-        out.append(dict(name=name, value=float(value), goal=goal, passed=bool(passed)))
+        out.append(dict(name=name, value=float(value), goal=goal,
+                        passed=None if passed is None else bool(passed)))
 
     rs = results.get("render_speed")
     if isinstance(rs, dict) and "resolution" in rs:
         rows = rs["resolution"]
         at = 512 if any(r["size"] == 512 for r in rows) else max(r["size"] for r in rows)
         fwd = min(r["fwd_over_numpy"] for r in rows if r["size"] == at)
-        add(f"render forward speed-up over numpy at {at}^2", fwd, ">= 50x", fwd >= 50)
+        add(f"render forward speed-up over numpy at {at}^2", fwd, ">= 50x at 512^2",
+            fwd >= 50 if at == 512 else None)
         vg = [r["vg_over_fwd"] for r in rows if "vg_over_fwd" in r]
         if vg:
             add("render value_and_grad / forward (worst size)", max(vg), "<= 3", max(vg) <= 3)
     gc = results.get("gradient_cost")
     if isinstance(gc, dict) and "rows" in gc:  # fit_bench's target
         last = gc["rows"][-1]
-        add(f"Jacobian / forward with {last['p']} free parameters at {gc['size']}^2",
-            last["jacobian_over_forward"], "<= 6", last["jacobian_over_forward"] <= 6)
+        ratio = last["jacobian_over_forward"]
+        add(f"Jacobian / forward with {last['p']} free parameters at {gc['size']}^2", ratio,
+            "<= 6 (13 parameters, 128^2)",
+            ratio <= 6 if (gc["size"], last["p"]) == (128, 13) else None)
     ef = results.get("efficiency")
     if isinstance(ef, dict) and "params" in ef:
         add("RMSE / Cramér-Rao bound (worst parameter)", ef["rmse_over_crb_max"], "<= 1.2",
             ef["rmse_over_crb_max"] <= 1.2)
         c = ef["coverage_mean"]
-        add("95 % interval coverage (mean over parameters)", c, "93-97 %", 0.93 <= c <= 0.97)
+        add("95 % interval coverage (mean over parameters)", c, "0.93-0.97",
+            0.93 <= c <= 0.97)
     tp = results.get("throughput")
-    if isinstance(tp, dict) and "rows" in tp:  # fit_bench's target (it measures at 64^2)
+    if isinstance(tp, dict) and "rows" in tp:
+        # (fit_bench's target is at 64^2 on noise-free targets; the suite's are noisy)
         best = max(tp["rows"], key=lambda r: r["batch"])
-        add(f"batch fits / s (batch {best['batch']}, {tp['size']}^2)", best["fits_per_s"],
-            ">= 50", best["fits_per_s"] >= 50)
+        add(f"batch fits / s (batch {best['batch']}, {tp['size']}^2, noisy targets)",
+            best["fits_per_s"], ">= 50 at 64^2 (fit_bench)",
+            best["fits_per_s"] >= 50 if tp["size"] == 64 else None)
     meta = results["meta"]
     goal = TARGET_RUNTIME_S[meta["level"]]
     add(f"suite runtime ({meta['level']})", meta["elapsed_s"], f"< {goal:g} s",

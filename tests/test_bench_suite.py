@@ -60,7 +60,14 @@ def test_tiny_level_writes_every_section_with_finite_numbers(tiny):
         assert set(s["levels"][0]["groups"]) == set(_problem.GROUPS)
         assert len(s["time_to_accuracy"]) >= 2
     assert len(results["efficiency"]["params"]) == 13
-    assert all(t["name"] and isinstance(t["passed"], bool) for t in results["targets"])
+    assert all(t["name"] and (t["passed"] is None or isinstance(t["passed"], bool))
+               for t in results["targets"])
+    # targets measured at other sizes than theirs are n/a, not pass or fail (a 12^2 batch
+    # had passed the 64^2 target, a 32^2 render failed the 512^2 one: a review)
+    marks = {t["name"].split(" (")[0].split(" at ")[0]: t["passed"]
+             for t in results["targets"]}
+    assert marks["render forward speed-up over numpy"] is None
+    assert marks["batch fits / s"] is None
 
 
 def test_tiny_level_writes_report_and_plots(tiny):

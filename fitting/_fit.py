@@ -970,12 +970,16 @@ RESUME_NUDGE = 1e-2
 
 
 def stalled(view, theta, gram, grad, rss: float, n_used: int, absolute: bool,
-            floor: float = 0.0):
+            floor: float = 0.0, exact: float = 0.0):
     """``(decrease in residual variances, [component indices it moves most])`` if the
     solution is not a minimum (see :data:`STALL_SIGMAS`), else ``None``; ``gram``, ``grad``:
     ``J^T J`` and ``J^T r`` in natural units; ``absolute``: the residuals are in noise
     sigmas (variance 1) rather than scaled by ``rss / (n - p)``; ``floor``: the rounding
-    level of ``|r|^2``, ``sum (eps w y)^2`` (see :func:`loss_floor`).
+    level of ``|r|^2``, ``sum (eps w y)^2`` (see :func:`loss_floor`); ``exact``: an
+    ``|r|^2`` at or below which the target is reproduced within the solver's tolerance,
+    ``rtol^2 sum (w y)^2``, so that nothing is stalled (a noise-free target fitted by
+    BFGS or Adam to 1e-12 had been reported stalled: its residual variance, the test's
+    unit, is as small as the residuals, a review).
 
     The steps tried: Gauss-Newton over the components that their gradient does not hold at
     a bound, projected into the bounds, and the same along each component alone. A step's
@@ -987,6 +991,8 @@ def stalled(view, theta, gram, grad, rss: float, n_used: int, absolute: bool,
     theta = np.asarray(theta, np.float64)
     p = theta.size
     if not (np.all(np.isfinite(h)) and np.all(np.isfinite(g)) and np.isfinite(rss)):
+        return None
+    if rss <= exact:
         return None
     var = 1.0 if absolute else rss / max(n_used - p, 1)
     width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
@@ -1483,13 +1489,14 @@ POISSON_PASSES = 3
 POISSON_TOLERANCE = 1e-3
 
 
-def _assess(residual, setups, host, numbers, dtype, absolute: bool, fitted):
+def _assess(residual, setups, host, numbers, dtype, absolute: bool, fitted, rtol=0.0):
     """Per batch item of a solve: ``(J^T J, r^T r or None, stall, counted)`` at its best
     start (``None``: the solver's own r^T r, its loss; the stall test: :func:`stalled`;
     ``counted``: :func:`_residuals_counted`, where the stall test needed it), and the
     residuals and Jacobian blocks if they had to be fetched (else ``None``); ``fitted``:
     per item, the solve's scenes at its best start. ``host``: the
-    first six of ``numbers`` (see :func:`_solve`) on the host."""
+    first six of ``numbers`` (see :func:`_solve`) on the host; ``rtol``: the solver's
+    relative tolerance (the stall test's ``exact``)."""
     thetas, codes, _, losses, grams, grads = host
     rows = max(y.size // 3 for y in setups[0].args[1])  # residuals per channel plane
     fetched, found = None, []
@@ -1508,10 +1515,12 @@ def _assess(residual, setups, host, numbers, dtype, absolute: bool, fitted):
         # (the variance estimate's count, as in _finish, which reuses it; only where it is
         # used)
         counted = None if absolute or not converged else _residuals_counted(st, fitted[k])
+        floor = 2.0 * float(loss_floor(st.args))  # sum (eps w y)^2
+        eps = float(np.finfo(st.args[1][0].dtype).eps)
         stall = stalled(st.view, thetas[k][best], gram, grads[k],
                         float(loss[best]) if rss is None else rss,
-                        st.n_used if counted is None else counted, absolute,
-                        2.0 * float(loss_floor(st.args))) if converged else None
+                        st.n_used if counted is None else counted, absolute, floor,
+                        float(rtol) ** 2 * floor / eps**2) if converged else None
         found.append((gram, rss, stall, counted))
     return found, fetched
 
@@ -1739,7 +1748,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
             host = jax.device_get(numbers[:6])
             total_steps = total_steps + np.asarray(host[2])
             found, fetched = _assess(s0.residual, setups, host, numbers, dtype, absolute,
-                                     fitted_all)
+                                     fitted_all, rtol)
             if all(stall is None for _, _, stall, _ in found) or attempt == RESUMES:
                 break
             # Resume every start from where it ended (inside the bounds, where the

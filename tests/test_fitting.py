@@ -1000,9 +1000,9 @@ def test_stall_test_counts_the_residuals_of_the_result(scene_a, monkeypatch):
     target = np.minimum(render(bright), 1.0)
     seen = []
 
-    def recording(view, theta, gram, grad, rss, n_used, absolute, floor=0.0):
+    def recording(view, theta, gram, grad, rss, n_used, absolute, floor=0.0, exact=0.0):
         seen.append(n_used)
-        return stalled(view, theta, gram, grad, rss, n_used, absolute, floor)
+        return stalled(view, theta, gram, grad, rss, n_used, absolute, floor, exact)
 
     stalled = fitting._fit.stalled
     monkeypatch.setattr(fitting._fit, "stalled", recording)
@@ -1465,6 +1465,22 @@ def test_stall_test_by_hand():
     # pooled variance rss / (n - p) = 1, but 117 is below 1 % of rss = 200
     assert stalled(view, theta, h, np.full(3, -20.0), 2e4, 2 * 10**4 + 3,
                    absolute=False) is None
+    # a target reproduced within the solver's tolerance (rss at or below ``exact``) is
+    # not stalled, however large the step's drop in units of its (tiny) variance
+    assert stalled(view, theta, h, np.full(3, -20.0), 1e3, 10**6, absolute=True,
+                   exact=1e3) is None
+
+
+def test_noise_free_fits_of_first_order_solvers_are_not_stalled(scene_a, target_a):
+    """BFGS on a noise-free target ends within its tolerance of the truth (loss ~1e-24 in
+    float64), where the stall test's unit, the residual variance, is as small: it had
+    reported 'stalled' (success False) with the right values (a review)."""
+    free = KD + POSITION
+    for solver in ("bfgs", "adam"):
+        res = fitting.fit(target_a, perturbed(scene_a, free, lo=0.1, hi=0.2), free,
+                          solver=solver)
+        assert res.status == "successful" and res.success, (solver, res.warnings)
+        assert rel_err(res, scene_a, free) < 1e-5, solver
 
 
 def test_a_fit_driven_into_saturation_resumes_and_recovers(noise_study, scene_a,

@@ -300,19 +300,26 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
     return resume
 
 
+def bad_files(root: Path, files: dict) -> tuple[list[str], list[str]]:
+    """``(missing, changed)``: the names of ``files`` (``{name: sha256}``) under ``root``
+    that are not there, and those whose checksum differs."""
+    missing, changed = [], []
+    for name, digest in files.items():
+        path = root / str(name)
+        if not path.is_file():
+            missing.append(str(name))
+        elif sha256_file(path) != digest:
+            changed.append(str(name))
+    return missing, changed
+
+
 def _damage(out: Path, manifest: dict) -> str:
     """What of a complete dataset's files is missing or changed ("" if nothing): a few
     names of each."""
     files = manifest.get("files")
     if not isinstance(files, dict):
         return ""
-    missing, changed = [], []
-    for name, digest in files.items():
-        path = out / str(name)
-        if not path.is_file():
-            missing.append(str(name))
-        elif sha256_file(path) != digest:
-            changed.append(str(name))
+    missing, changed = bad_files(out, files)
 
     def few(names):
         return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")

@@ -18,7 +18,15 @@ from diffphong._scene_io import load_scene
 
 from ._batch import stack_scenes
 from ._config import SynthConfig
-from ._dataset import FORMAT, FORMAT_VERSION, HEADER, MANIFEST, PROGRESS_DIR, ROLES, sha256_file
+from ._dataset import (
+    FORMAT,
+    FORMAT_VERSION,
+    HEADER,
+    MANIFEST,
+    PROGRESS_DIR,
+    ROLES,
+    bad_files,
+)
 from ._errors import ConfigError, DatasetError
 from ._noise import SensorModel
 
@@ -111,13 +119,7 @@ class Dataset:
 
     def verify(self) -> None:
         """Check every file of the manifest; raise :class:`DatasetError` naming the bad ones."""
-        missing, mismatched = [], []
-        for name, digest in self._files.items():
-            path = self.path / name
-            if not path.is_file():
-                missing.append(name)
-            elif sha256_file(path) != digest:
-                mismatched.append(name)
+        missing, mismatched = bad_files(self.path, self._files)
         if missing or mismatched:
             parts = []
             if missing:

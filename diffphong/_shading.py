@@ -194,9 +194,11 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
 
     out = settled(out)
     for kind in dict.fromkeys(L.kind):
-        which = jnp.asarray([i for i, k in enumerate(L.kind) if k == kind], jnp.int32)
-        out = each_object(len(which), out, lambda o, j, kind=kind, which=which: settled(
-            add(o, which[j], kind)), loop=_lights_looped(len(which)))
+        which = [i for i, k in enumerate(L.kind) if k == kind]
+        loop = _lights_looped(len(which))
+        table = jnp.asarray(which, jnp.int32) if loop else which  # (unrolled: static i)
+        out = each_object(len(which), out, lambda o, j, kind=kind, table=table: settled(
+            add(o, table[j], kind)), loop=loop)
     return out
 
 

@@ -396,7 +396,9 @@ def _search(name, est, se, bounds, closed, probe, q, level, max_fits) -> Profile
                 break
             v_in, d_in, start = v, d, fitted
             if last:
-                end, reached = bound, True
+                # (a float32 estimate on the edge, such as 0.65000004 on a box's 0.65, may
+                # lie a rounding beyond it: the interval still holds the estimate)
+                end, reached = (min(bound, est) if side < 0 else max(bound, est)), True
                 break
             grow = math.sqrt(q / d) if d > 0 else 4.0
             h = abs(v - est) * min(max(1.1 * grow, 1.5), 4.0)

@@ -185,6 +185,12 @@ def test_values_on_a_box_edge_in_float32_are_inside_it():
     p = fitting.profile(y, start, FREE, ["materials.red.kd[g]"], result=result, sigma=SIGMA,
                         boxes=boxes, max_fits=6)["materials.red.kd[g]"]
     assert p.lower < result.value["materials.red.kd"][1] < p.upper
+    # the component on the edge: its interval reaches the edge and holds the estimate,
+    # which lies a float32 rounding beyond it (upper had been 0.65, 3.6e-8 below it)
+    p = fitting.profile(y, start, FREE, ["materials.red.kd[r]"], result=result, sigma=SIGMA,
+                        boxes=boxes, max_fits=6)["materials.red.kd[r]"]
+    assert p.upper_at_bound and p.lower < p.estimate <= p.upper
+    assert p.estimate == result.value["materials.red.kd"][0] > 0.65
     # an edge beyond float32's range has no float32 spacing (NaN): no tolerance there (a
     # box (-100, 1e39) had refused every start)
     from fitting._params import Bound

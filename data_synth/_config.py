@@ -142,34 +142,35 @@ def _choice(where, key, v, options) -> str:
 
 
 def _vec3(where, key, v, lo=None, scalar_ok=False) -> Vec3:
-    if scalar_ok and _is_number(v):
-        v = [v, v, v]
-    if not isinstance(v, list | tuple) or len(v) != 3 or not all(map(_is_number, v)):
+    # (messages show the value as written: a scalar, not its expansion to three)
+    xs = [v, v, v] if scalar_ok and _is_number(v) else v
+    if not isinstance(xs, list | tuple) or len(xs) != 3 or not all(map(_is_number, xs)):
         what = "a number or a list of three numbers" if scalar_ok else "a list of three numbers"
         raise _fail(where, key, v, f"must be {what}")
-    out = tuple(_float(where, key, v, x) for x in v)
+    out = tuple(_float(where, key, v, x) for x in xs)
     if not all(map(math.isfinite, out)):
         raise _fail(where, key, v, "must be finite")
     _magnitude(where, key, v, out)
     if lo is not None and min(out) < lo:
-        raise _fail(where, key, v, f"every component must be >= {show(float(lo))}")
+        what = "must be" if _is_number(v) else "every component must be"
+        raise _fail(where, key, v, f"{what} >= {show(float(lo))}")
     return out  # type: ignore[return-value]
 
 
 def _rgb(where, key, v, lo=0.0, hi=None) -> Vec3:
     out = _vec3(where, key, v, lo=lo, scalar_ok=True)
     if hi is not None and max(out) > hi:
-        raise _fail(where, key, v, f"every component must be <= {show(float(hi))}")
+        what = "must be" if _is_number(v) else "every component must be"
+        raise _fail(where, key, v, f"{what} <= {show(float(hi))}")
     return out
 
 
 def _range(where, key, v, lo=None, hi=None, lo_open=False) -> Range:
     """A ``[lo, hi]`` pair, or a number meaning ``[x, x]``."""
-    if _is_number(v):
-        v = [v, v]
-    if not isinstance(v, list | tuple) or len(v) != 2 or not all(map(_is_number, v)):
+    xs = [v, v] if _is_number(v) else v
+    if not isinstance(xs, list | tuple) or len(xs) != 2 or not all(map(_is_number, xs)):
         raise _fail(where, key, v, "must be a range [lo, hi] or a number")
-    a, b = _float(where, key, v, v[0]), _float(where, key, v, v[1])
+    a, b = _float(where, key, v, xs[0]), _float(where, key, v, xs[1])
     if not (math.isfinite(a) and math.isfinite(b)):
         raise _fail(where, key, v, "must be finite")
     _magnitude(where, key, v, (a, b))

@@ -83,9 +83,16 @@ def leaves_equal(a, b) -> bool:
         ("[camera]\neye = [0, 1e30, 1e30]", "camera.eye = [0, 1e+30, 1e+30]: must lie within "
                                            "+-4.61e+18"),
         ("[plane]\nheight = 1e30", "plane.height = 1e+30: must lie within +-4.61e+18"),
-        ("[spheres]\nradius = 1e30", "spheres.radius = [1e+30, 1e+30]: must lie within"),
+        # (a number for a range or a colour is shown as written, not as [x, x] or
+        # [x, x, x], a review)
+        ("[spheres]\nradius = 1e30", "spheres.radius = 1e+30: must lie within"),
         ('[[lights]]\nkind = "point"\nintensity = 1e300', "lights[0].intensity = "
-                                                          "[1e+300, 1e+300]: must lie within"),
+                                                          "1e+300: must lie within"),
+        ("[image]\nbackground = -0.1", "image.background = -0.1: must be >= 0"),
+        ("[image]\nbackground = [0, -0.1, 0]",
+         "image.background = [0, -0.1, 0]: every component must be >= 0"),
+        ("[plane]\nkd = 1.5", "plane.kd = 1.5: must be <= 1"),
+        ("[camera]\neye_jitter = -1", "camera.eye_jitter = -1: must be >= 0"),
         ("[image]\nwidth = 40000000", "image.width = 40000000: must be <= 16777216"),
         # (had cited the +-4.61e+18 limit on positions)
         ("[camera]\nfov_y = 1e30", "camera.fov_y = 1e+30: must be <= 179"),

@@ -4,6 +4,7 @@ summary and :func:`readme_sections` (the README's "Performance" and "Recovery ac
 
 from __future__ import annotations
 
+import math
 import os
 
 PLOTS = {
@@ -79,12 +80,34 @@ def write_plots(results: dict, out_dir: str, log=print) -> dict:
     return written
 
 
+def _log_ticks(ax, axes="xy") -> None:
+    """Log axes that span less than two decades labelled at 1, 2 and 5 times powers of
+    ten, plainly (0.002), without the minor ticks' labels, which matplotlib adds over
+    such spans and which overlapped there (wider spans keep matplotlib's decades)."""
+    from matplotlib import ticker
+
+    for name in axes:
+        axis = ax.xaxis if name == "x" else ax.yaxis
+        lo, hi = sorted(ax.get_xlim() if name == "x" else ax.get_ylim())
+        if not (0 < lo and hi < 100 * lo):
+            continue
+        e = range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
+        at = [m * 10.0**k for k in e for m in (1, 2, 5) if lo <= m * 10.0**k <= hi]
+        # (a span too short for two of them: a few plain steps)
+        axis.set_major_locator(ticker.FixedLocator(at) if len(at) >= 2
+                               else ticker.MaxNLocator(nbins=4))
+        axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        axis.set_minor_formatter(ticker.NullFormatter())
+
+
 def _plot_render(plt, results, save):
     device = results["meta"]["device"]
     rows = results["render_speed"]["resolution"]
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for shadows, style in ((False, "-"), (True, "--")):
         r = [x for x in rows if x["shadows"] == shadows]
+        if not r:  # (a level without shadowed renders: no legend entries for them)
+            continue
         tag = "shadows" if shadows else "no shadows"
         px = [x["pixels"] for x in r]
         ax.loglog(px, [x["fwd_mpix_s"] for x in r], "o" + style, c="C0",
@@ -99,6 +122,7 @@ def _plot_render(plt, results, save):
     ax.set_ylabel("megapixels / s")
     ax.set_title(f"Render throughput ({device})", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
+    _log_ticks(ax)
     ax.legend(fontsize=7)
     save(fig, "throughput")
 
@@ -133,6 +157,7 @@ def _plot_recovery(plt, results, save):
     ax.set_title(f"Time to accuracy at {rec['tta_noise']:.0%} noise ({device})",
                  fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
+    _log_ticks(ax)
     ax.legend(fontsize=8)
     save(fig, "tta")
 

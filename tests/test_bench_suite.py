@@ -83,6 +83,40 @@ def test_tiny_level_writes_report_and_plots(tiny):
     assert readme.startswith("## Performance") and "## Recovery accuracy" in readme
 
 
+def _tick_labels(fig, axis):
+    """The drawn tick labels of ``axis`` (major and minor, within the view) as boxes."""
+    fig.canvas.draw()
+    lo, hi = sorted(axis.get_view_interval())
+    return [t.label1.get_window_extent() for t in axis.get_major_ticks() + axis.get_minor_ticks()
+            if lo <= t.get_loc() <= hi and t.label1.get_visible() and t.label1.get_text()]
+
+
+def test_plots_label_only_what_they_show_and_their_ticks_do_not_overlap(tiny):
+    """The throughput plot's legend had listed shadowed series for a level that renders
+    none, and the log axes' minor tick labels, over spans under a decade, had overlapped
+    (a review)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    _, results, _ = tiny
+    figs = {}
+    _report._plot_render(plt, results, lambda fig, kind: figs.setdefault(kind, fig))
+    _report._plot_recovery(plt, results, lambda fig, kind: figs.setdefault(kind, fig))
+    rows = results["render_speed"]["resolution"]
+    legend = [t.get_text() for t in figs["throughput"].axes[0].get_legend().get_texts()]
+    assert {label.rsplit(", ", 1)[1] for label in legend} == {
+        "shadows" if r["shadows"] else "no shadows" for r in rows}
+    for kind in ("throughput", "tta"):
+        for axis in (figs[kind].axes[0].xaxis, figs[kind].axes[0].yaxis):
+            boxes = _tick_labels(figs[kind], axis)
+            assert len(boxes) >= 2, (kind, axis)
+            for i, a in enumerate(boxes):
+                assert not any(a.overlaps(b) for b in boxes[i + 1:]), (kind, axis)
+    plt.close("all")
+
+
 def test_existing_results_are_not_overwritten_without_force(tiny):
     out, _, _ = tiny
     with pytest.raises(FileExistsError, match="--force"):

@@ -381,7 +381,9 @@ def generate_dataset(
     """
     config = SynthConfig() if config is None else config
     if not isinstance(config, SynthConfig):
-        raise TypeError(f"config must be a SynthConfig, got {type(config).__name__}")
+        hint = (" (data_synth.load_config reads a configuration file)"
+                if isinstance(config, str | os.PathLike) else "")
+        raise TypeError(f"config must be a SynthConfig, got {type(config).__name__}{hint}")
     # (numpy integers are integers: np.int64(2) had been "n = 2: must be an integer")
     if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_SAMPLES:
         raise ValueError(f"n = {n!r}: must be an integer in [1, 2**32] (sample indices are "

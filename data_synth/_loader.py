@@ -165,10 +165,12 @@ class Dataset:
         :meth:`SensorModel.weights` in a fit)."""
         return SensorModel.from_record(self.noise(i))
 
-    def load_batch(self, indices: Sequence[int] | None = None) -> Batch:
-        """Samples ``indices`` (default: all) stacked: images ``(n, H, W, 3)`` float32 and
-        one scene whose leaves have a leading ``n`` axis (for ``eqx.filter_vmap``, and as
-        the initial scenes of ``fitting.fit_batch``)."""
+    def load_batch(self, indices: Sequence[int] | slice | None = None) -> Batch:
+        """Samples ``indices`` (default: all; a slice selects from ``range(n)``) stacked:
+        images ``(n, H, W, 3)`` float32 and one scene whose leaves have a leading ``n`` axis
+        (for ``eqx.filter_vmap``, and as the initial scenes of ``fitting.fit_batch``)."""
+        if isinstance(indices, slice):  # (had been "'slice' object is not iterable")
+            indices = range(len(self))[indices]
         indices = range(len(self)) if indices is None else list(indices)
         samples = [self[i] for i in indices]
         if not samples:

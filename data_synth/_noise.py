@@ -244,6 +244,11 @@ def apply_noise(image, sensor: SensorModel, key) -> tuple[np.ndarray, dict]:
         channel values clipped low and high.
     """
     rng = host_rng(key)
+    kind = np.asarray(image).dtype.kind
+    if kind not in "f":  # (8-bit codes of 200 had been taken as linear values and clipped)
+        raise ValueError(f"image of dtype {np.asarray(image).dtype}: must be linear float "
+                         f"values (a render; codes of an 8- or 16-bit file decode with "
+                         f"diffphong.load_image)")
     x = np.asarray(image, dtype=np.float64)
     if x.ndim != 3 or x.shape[-1] != 3:  # (other shapes had been noised as given)
         raise ValueError(f"image of shape {x.shape}: must be (H, W, 3) linear RGB")

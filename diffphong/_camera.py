@@ -21,10 +21,19 @@ def camera_frame(camera: Camera) -> tuple[Array, Array, Array]:
     """``(f, r, u)``: the camera's forward, right and up unit vectors, arrays ``(3,)``
     (SPEC section 1: ``f = normalize(target - eye)``, ``r = normalize(cross(f, up))``,
     ``u = cross(r, f)``). ``r`` and ``u`` are zero where ``up`` is parallel to ``f``."""
+    _one_camera(camera)
+    return tuple(jnp.stack(list(v)) for v in _frame(camera))
+
+
+def _one_camera(camera) -> None:
+    """Errors for what is not one :class:`Camera` (a scene, a stacked batch)."""
+    if not isinstance(camera, Camera):
+        hint = " (scene.camera)" if hasattr(camera, "camera") else ""
+        raise TypeError(f"camera must be a diffphong.Camera{hint}, not "
+                        f"{type(camera).__name__}")
     if jnp.ndim(camera.eye) != 1:  # (a stacked camera's rows had been taken for x, y, z)
         raise ValueError(f"camera.eye has shape {jnp.shape(camera.eye)}, not (3,): one "
                          f"camera, not a stacked batch of them (eqx.filter_vmap maps over one)")
-    return tuple(jnp.stack(list(v)) for v in _frame(camera))
 
 
 def sample_offsets(samples: int, dtype) -> Float[Array, "k 2"]:
@@ -73,5 +82,6 @@ def generate_rays(camera: Camera, samples: int = 1) -> tuple[Array, Float[Array,
     Pixel (i, j), offset (sx, sy): ``x = (2 (j + sx) / W - 1) tan(fov/2) W/H``,
     ``y = (1 - 2 (i + sy) / H) tan(fov/2)``, direction ``normalize(x r + y u + f)``.
     """
+    _one_camera(camera)
     d = primary_rays(camera, samples).stack()  # (k, H, W, 3)
     return camera.eye, jnp.moveaxis(d, 0, 2)

@@ -93,14 +93,15 @@ def _as_channels(x, n: int, name: str) -> tuple[np.ndarray, np.dtype]:
     return arr, out_dtype
 
 
-def _refuse_codes(x, name: str) -> None:
+def _refuse_codes(x, name: str, what: str = "encoded") -> None:
     """A ValueError for integer input above 1 to an sRGB decoding, which takes encoded
-    fractions (0 and 1 are fractions; a traced integer is not looked at)."""
+    fractions, or an encoding (``what = "linear"``), which takes linear ones (0 and 1 are
+    fractions; a traced integer is not looked at)."""
     dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
     dtype = np.asarray(x).dtype if dtype is None else dtype
     if (np.dtype(dtype).kind in "iu" and not isinstance(x, jax.core.Tracer)
             and np.any(np.asarray(x) > 1)):
-        raise ValueError(f"{name}: integer input (dtype {np.dtype(dtype)}): the encoded "
+        raise ValueError(f"{name}: integer input (dtype {np.dtype(dtype)}): the {what} "
                          f"values are fractions in [0, 1]; divide 8-bit codes by 255 and "
                          f"16-bit codes by 65535 first")
 
@@ -125,8 +126,14 @@ def srgb_encode(linear) -> np.ndarray:
         linear: Linear values, any shape.
 
     Returns:
-        Encoded values, same shape, input's floating dtype (float64 for integers).
+        Encoded values, same shape, input's floating dtype (float64 for the integers 0
+        and 1).
+
+    Raises:
+        ValueError: integer input above 1 (codes are not linear values).
     """
+    # (codes of 128 had been encoded as linear values: 7.9)
+    _refuse_codes(linear, "srgb_encode", "linear")
     arr, out_dtype = _as_float64(linear, "srgb_encode")
     with domain_range_scale("reference"):
         # (at least 1-d: colour-science's scalar path turns NaN into a number)

@@ -110,9 +110,31 @@ def object_distances(o: V3, d: V3, spheres: Spheres, planes: Planes) -> list:
     return ts
 
 
+def vectors(x, name: str):
+    """``x`` as an array of 3-vectors ``(..., 3)``; other shapes and non-numbers are errors
+    naming ``name`` (JAX's indexing had clamped a 2-vector to ``(x, y, y)`` and dropped a
+    fourth component, silently)."""
+    try:
+        a = jnp.asarray(x)
+    except TypeError:
+        raise TypeError(f"{name} = {str(x)[:60]!s}: must be an array of numbers (..., 3)")
+    if not (jnp.issubdtype(a.dtype, jnp.number) or jnp.issubdtype(a.dtype, jnp.bool_)) \
+            or jnp.ndim(a) < 1 or jnp.shape(a)[-1] != 3:
+        raise ValueError(f"{name} has shape {jnp.shape(a)} and dtype {a.dtype}: must be an "
+                         f"array of numbers whose last axis holds x, y, z (..., 3)")
+    return a
+
+
+def require_part(value, cls, name: str) -> None:
+    """A ``TypeError`` naming ``name`` unless ``value`` is a ``cls`` (``scene.spheres``)."""
+    if not isinstance(value, cls):
+        raise TypeError(f"{name} must be a diffphong.{cls.__name__} (scene.{name}), not "
+                        f"{type(value).__name__}")
+
+
 def _split(origin, direction):
-    d = V3.from_last(jnp.asarray(direction))
-    o = V3.from_last(jnp.asarray(origin))
+    d = V3.from_last(vectors(direction, "direction"))
+    o = V3.from_last(vectors(origin, "origin"))
     return o, d
 
 
@@ -293,6 +315,8 @@ def intersect(origin, direction, spheres: Spheres, planes: Planes) -> Hit:
     The directions need not be unit vectors: they are normalised, as in
     :func:`~diffphong.radiance`, so that ``t`` is the distance along the ray (it had been
     in units of ``|direction|``, and the hit epsilon with it)."""
+    require_part(spheres, Spheres, "spheres")
+    require_part(planes, Planes, "planes")
     o, d = _split(origin, direction)
     d, planes = unit_direction(d), planes.rescaled()
     return _public(nearest_hit(o, d, spheres, planes,

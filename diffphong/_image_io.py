@@ -329,6 +329,9 @@ def save_image(
         ImageIOError: Unsupported extension or options, bad image shape/dtype,
             non-finite values, missing directory, or an OpenImageIO failure.
     """
+    if not isinstance(path, str | os.PathLike) and isinstance(image, str | os.PathLike):
+        raise TypeError("save_image(path, image): the arguments are the other way round "
+                        "(the path first)")
     path = Path(path)
     ext = _extension(path)
     if ext not in SUPPORTED_EXTENSIONS:

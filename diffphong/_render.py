@@ -21,7 +21,7 @@ from ._geometry import (
     nearest_hit,
 )
 from ._safe import V3, materialise, unit_direction, where3
-from ._scene import Scene, require_scene
+from ._scene import Scene, checked_scene
 from ._shading import shade_v3
 
 
@@ -82,6 +82,7 @@ def radiance(scene: Scene, origin, direction):
     The directions need not be unit vectors: they are normalised (so the hits' ``t`` is
     the distance along the ray), as the shading's view vector ``v = -d`` must be one.
     """
+    scene = checked_scene(scene)
     o, d = _split(origin, direction)
     d, sc = unit_direction(d), _rescaled(scene)
     colour, h = radiance_v3(scene, o, d, given=live_distance(o, d, sc.spheres, sc.planes))
@@ -217,7 +218,7 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
     fitting residual passes them (``diffphong._render.primary_hits``, an internal helper)
     when no free parameter moves the camera or the geometry. Leave it ``None``.
     """
-    require_scene(scene)
+    scene = checked_scene(scene)
     image = _image(scene, stored=False)
     if image is not None:
         return image[..., 0], image[..., 1], image[..., 2]
@@ -263,17 +264,15 @@ def render(scene: Scene) -> Float[Array, "h w 3"]:
 
     Differentiable with respect to every float leaf of the scene.
     """
-    require_scene(scene)  # (not a JAX error about an "abstract array" from inside the jit)
-    return _render_jit(scene)
+    # (not a JAX error about an "abstract array" from inside the jit)
+    return _render_jit(checked_scene(scene))
 
 
 def render_aux(scene: Scene) -> RenderOutput:
     """Like :func:`render`, plus depth, normal, object id and hit-mask buffers."""
-    require_scene(scene)
-    return _render_aux_jit(scene)
+    return _render_aux_jit(checked_scene(scene))
 
 
 def render_nojit(scene: Scene, aux: bool = False):
     """The same computation as :func:`render` without ``jit`` (for checks and debugging)."""
-    require_scene(scene)
-    return _render(scene, aux=aux)
+    return _render(checked_scene(scene), aux=aux)

@@ -10,7 +10,10 @@ array of plane equations, so that one scene structure always traces to one progr
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
+import re
+import weakref
 from typing import Literal
 
 import equinox as eqx
@@ -363,9 +366,12 @@ class Scene(eqx.Module):
         return eqx.tree_at(lambda s: s.options, self, new)
 
     def astype(self, dtype) -> Scene:
-        """The same scene with every float leaf cast to ``dtype``."""
-        import jax
-
+        """The same scene with every float leaf cast to ``dtype`` (float32 or float64)."""
+        if _dtype_or_none(dtype) not in FLOAT_TYPES:
+            # (float16 had rendered NaN pixels and an integer type a black image, silently)
+            raise TypeError(f"Scene.astype({getattr(dtype, '__name__', dtype)!s}): scenes are "
+                            f"float32 or float64 (float16's range does not hold squared "
+                            f"distances, and integers are no colours)")
         return jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self
         )
@@ -416,3 +422,94 @@ def require_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
 def _short_repr(value) -> str:
     r = repr(value)
     return r if len(r) <= 60 else r[:57] + "..."
+
+
+#: Every (part, field) of a scene that holds values, in the order of its leaves.
+_FIELDS = tuple((part.name, f.name) for part in dataclasses.fields(Scene)
+                for f in dataclasses.fields(part.type if isinstance(part.type, type)
+                                            else globals()[part.type])
+                if not f.metadata.get("static"))
+
+
+#: The float types a scene's values may have.
+FLOAT_TYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _dtype_or_none(dtype):
+    try:
+        return np.dtype(dtype)
+    except TypeError:
+        return None
+
+
+@functools.cache
+def _dims(cls, name: str) -> tuple[str, ...] | None:
+    """Field ``name``'s dimensions from its annotation (``Float[Array, "m 3"]``), or None."""
+    f = next((f for f in dataclasses.fields(cls) if f.name == name), None)
+    match = re.fullmatch(r"""Float\[Array, ["']([^"']*)["']\]""", str(getattr(f, "type", "")))
+    return None if match is None else tuple(match.group(1).split())
+
+
+#: The scenes :func:`checked_scene` passed last, by id (a weak reference tells a scene from
+#: a later object at the same address), so that rendering one scene again costs no check.
+_CHECKED: dict[int, weakref.ref] = {}
+
+
+@functools.lru_cache(maxsize=64)
+def _shapes(materials: int, spheres: int, planes: int, lights: int) -> tuple:
+    """The shapes of a scene's leaves, in order, for these counts."""
+    count = {"materials": materials, "spheres": spheres, "planes": planes, "lights": lights}
+    cls = {f.name: f.type for f in dataclasses.fields(Scene)}
+    return tuple(tuple(int(d) if d.isdigit() else count.get(p, 0)
+                       for d in _dims(globals()[cls[p]] if isinstance(cls[p], str) else cls[p],
+                                      n) or ())
+                 for p, n in _FIELDS)
+
+
+def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> Scene:
+    """``value`` after :func:`require_scene`, its values checked: each an array of float32
+    or float64 of the shape its field has (``materials.kd``: one row of three per
+    material). A value set as a Python number or list (``eqx.tree_at(..., 45.0)``) or an
+    integer array is converted to the scene's float type; float16 and other types, and
+    wrong shapes, are errors naming the field (they had failed deep inside the render, or
+    rendered NaN or black)."""
+    seen = _CHECKED.get(id(value))
+    if seen is not None and seen() is value:  # (checked before: scenes are immutable)
+        return value
+    require_scene(value, what, stacked)
+    leaves = jax.tree_util.tree_leaves(value)
+    shapes = _shapes(len(value.materials.names), len(value.spheres.material),
+                     len(value.planes.material), len(value.lights.kind))
+    if len(leaves) == len(shapes) and all(
+            isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES and x.shape == want
+            for x, want in zip(leaves, shapes)):
+        if not any(isinstance(x, jax.core.Tracer) for x in leaves):
+            while len(_CHECKED) >= 16:
+                _CHECKED.pop(next(iter(_CHECKED)))
+            _CHECKED[id(value)] = weakref.ref(value)
+        return value
+    types = [x.dtype for x in leaves
+             if isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES]
+    dtype = np.result_type(*types) if types else np.dtype(jnp.zeros(()).dtype)
+    changes = {}
+    for (p, n), want in zip(_FIELDS, shapes):
+        v = getattr(getattr(value, p), n)
+        field = f"{what}'s {p}.{n}" if " " in what else f"{what}.{p}.{n}"
+        if isinstance(v, jax.Array | np.ndarray) and v.dtype in FLOAT_TYPES:
+            x = v
+        elif isinstance(v, jax.Array | np.ndarray) and (
+                np.issubdtype(v.dtype, np.inexact) or not np.issubdtype(v.dtype, np.number)):
+            raise TypeError(f"{field} has dtype {v.dtype}: a scene's values are float32 or "
+                            f"float64 (Scene.astype(jnp.float32))")
+        else:
+            try:
+                x = np.asarray(v, dtype)
+            except (TypeError, ValueError):
+                raise TypeError(f"{field} = {_short_repr(v)}: must be an array of numbers")
+            changes[(p, n)] = x
+        if np.shape(x) != want:
+            raise ValueError(f"{field} has shape {np.shape(x)}, not {want}")
+    for (p, n), x in changes.items():
+        value = eqx.tree_at(lambda s, p=p, n=n: getattr(getattr(s, p), n), value,
+                            jnp.asarray(x))
+    return value

@@ -96,7 +96,7 @@ from ._scene import (
     RenderOptions,
     Scene,
     Spheres,
-    require_scene,
+    checked_scene,
     valid_material_name,
 )
 
@@ -1001,7 +1001,7 @@ def scene_to_dict(scene: Scene, short_floats: bool = False) -> dict:
     channels become a scalar; each light gets only the keys its type uses; ``[render]`` is
     complete; ``ke`` is omitted where it is zero; empty object lists are omitted.
     """
-    require_scene(scene)
+    scene = checked_scene(scene)
     if short_floats:
         scene = jax.tree_util.tree_map(
             lambda x: shortest_floats(x) if eqx.is_inexact_array(x) else x, scene)
@@ -1112,6 +1112,18 @@ def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False,
     are a directory and a missing parent directory (see
     :func:`diffphong._files.check_output`). The file is written atomically: to a temporary
     file in the same directory, then renamed over ``path``, so a reader never sees a
-    partial file and a failure leaves none behind.
+    partial file and a failure leaves none behind. A scene that :func:`load_scene` would
+    refuse (a radius <= 0, alpha <= 0, a NaN: values the constructors do not check) is a
+    :class:`SceneError` naming the table, the key and the value, and nothing is written
+    (such files had been written, and could not be read back).
     """
-    write_atomic(path, dumps_scene(scene, short_floats).encode("utf-8"), overwrite)
+    if isinstance(scene, str | os.PathLike) and isinstance(path, Scene):
+        raise TypeError("save_scene(scene, path): the arguments are the other way round "
+                        "(the scene first)")
+    text = dumps_scene(scene, short_floats)
+    try:
+        loads_scene(text, source="the scene")
+    except SceneError as e:
+        raise SceneError(f"{path}: not written: {e} (load_scene would refuse the file)",
+                         source=os.fspath(path), table=e.table, key=e.key) from None
+    write_atomic(path, text.encode("utf-8"), overwrite)

@@ -14,7 +14,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import T_EPSILON, Hit, each_object, gathered, looped, occluded_v3
+from ._geometry import (
+    T_EPSILON,
+    Hit,
+    each_object,
+    gathered,
+    looped,
+    occluded_v3,
+    require_part,
+    vectors,
+)
 from ._safe import (
     V3,
     dot,
@@ -26,7 +35,7 @@ from ._safe import (
     unit_direction,
     where3,
 )
-from ._scene import Scene
+from ._scene import Scene, checked_scene
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
 SHADOW_OFFSET = 1e-3
@@ -223,7 +232,16 @@ def shade(scene: Scene, hit: Hit, ray_dir, material_index):
     and where ``hit`` is False it is not the background (:func:`diffphong.radiance`
     does both).
     """
-    idx = jnp.asarray(material_index)
+    scene = checked_scene(scene)
+    require_part(hit, Hit, "hit")
+    ray_dir = vectors(ray_dir, "ray_dir")
+    try:
+        idx = jnp.asarray(material_index)
+    except TypeError:
+        idx = None
+    if idx is None or not jnp.issubdtype(idx.dtype, jnp.integer):
+        raise TypeError(f"material_index = {str(material_index)[:60]}: must be integer "
+                        f"indices into scene.materials (one per point)")
     if not any(isinstance(x, jax.core.Tracer) for x in (material_index, hit.hit)):
         n = len(scene.materials.names)
         i = np.broadcast_to(np.asarray(idx), np.shape(hit.hit))

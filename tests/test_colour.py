@@ -207,6 +207,15 @@ def test_srgb_jax_integer_input_promoted():
     assert jnp.issubdtype(srgb_encode_jax(jnp.arange(3)).dtype, jnp.floating)
 
 
+def test_srgb_encoding_refuses_integer_codes():
+    # (codes of 128 had been encoded as linear values: 1.055 * 128^(1/2.4) - 0.055 = 7.9)
+    with pytest.raises(ValueError, match=r"srgb_encode: integer input \(dtype uint8\): the "
+                                         r"linear values are fractions in \[0, 1\]"):
+        srgb_encode(np.array([0, 128, 255], np.uint8))
+    # the integers 0 and 1 are linear fractions: black and white
+    np.testing.assert_allclose(srgb_encode(np.array([0, 1])), [0.0, 1.0], atol=1e-15)
+
+
 def test_srgb_decoding_refuses_integer_codes():
     # (an 8-bit code of 128 had decoded as the encoded value 128: ((128.055) / 1.055)^2.4)
     for decode in (srgb_decode, srgb_decode_jax):

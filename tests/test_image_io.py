@@ -8,6 +8,7 @@ file contents are read back with OpenImageIO directly, independently of
 from __future__ import annotations
 
 import os
+import re
 import types
 
 import jax.numpy as jnp
@@ -360,6 +361,14 @@ def test_non_finite_rejected(tmp_path, ldr_image):
     with pytest.raises(ImageIOError, match="2 non-finite pixel") as info:
         save_image(path, img)
     assert str(path) in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_arguments_the_other_way_round(tmp_path, ldr_image):
+    # (had been a TypeError from pathlib about an ndarray)
+    with pytest.raises(TypeError, match=re.escape("save_image(path, image): the arguments "
+                                                  "are the other way round")):
+        save_image(ldr_image, tmp_path / "img.png")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -1082,3 +1082,76 @@ def test_stack3_derivative_is_a_concatenate_and_its_transpose_slices():
     backward = helpers.primitive_counts(jax.make_jaxpr(vjp)(jnp.ones((4, 5, 3))).jaxpr)
     assert backward["reduce_sum"] == 0 and backward["cond"] == 1
     assert backward["unstack"] == 1 or backward["slice"] == 3  # (JAX's transpose of stack)
+
+
+# --------------------------------------------------------------------------------------
+# Scene values set by hand, and the lower-level functions' arguments (a review of the
+# Python API: these had failed deep inside JAX, or rendered wrong images silently)
+# --------------------------------------------------------------------------------------
+
+
+def test_scene_values_set_by_hand_are_arrays_of_the_right_type_and_shape():
+    scene = helpers.example_scene(16, 16)
+    kd = np.asarray(scene.materials.kd).tolist()
+    kd[0] = [0.6, 0.25, 0.2]
+    want = np.asarray(dp.render(eqx.tree_at(lambda s: s.materials.kd, scene,
+                                            jnp.asarray(kd, scene.materials.kd.dtype))))
+    # a list (eqx.tree_at's usual edit) and a Python float are converted, in the scene's
+    # float type: the same image as arrays give
+    by_list = eqx.tree_at(lambda s: s.materials.kd, scene, kd)
+    np.testing.assert_array_equal(np.asarray(dp.render(by_list)), want)
+    fov = float(scene.camera.fov_y)
+    by_float = eqx.tree_at(lambda s: s.camera.fov_y, scene, fov)
+    np.testing.assert_array_equal(np.asarray(dp.render(by_float)),
+                                  np.asarray(dp.render(scene)))
+    assert dp.render(by_list).dtype == scene.camera.eye.dtype
+    with pytest.raises(ValueError, match=r"scene\.materials\.kd has shape \(1, 3\), not "
+                                         r"\(2, 3\)"):
+        dp.render(eqx.tree_at(lambda s: s.materials.kd, scene, [[0.6, 0.25, 0.2]]))
+    with pytest.raises(TypeError, match=r"scene\.materials\.kd has dtype float16: a "
+                                        r"scene's values are float32 or float64"):
+        dp.render(eqx.tree_at(lambda s: s.materials.kd, scene,
+                              jnp.ones((2, 3), jnp.float16)))
+    with pytest.raises(TypeError, match=r"scene\.camera\.eye = 'up': must be an array"):
+        dp.render_aux(eqx.tree_at(lambda s: s.camera.eye, scene, "up"))
+    for dtype in (jnp.float16, jnp.int32, jnp.bfloat16):
+        with pytest.raises(TypeError, match=r"Scene\.astype\(.*\): scenes are float32 or "
+                                            r"float64"):
+            scene.astype(dtype)
+    assert scene.astype(jnp.float32).camera.eye.dtype == jnp.float32
+
+
+def test_lower_level_functions_check_their_arguments():
+    scene = helpers.example_scene(16, 16)
+    eye, d = scene.camera.eye, jnp.asarray([[0.0, -0.2, -1.0]], scene.camera.eye.dtype)
+    hit = dp.intersect(eye, d, scene.spheres, scene.planes)
+    # (JAX's indexing had clamped a 2-vector to (x, y, y) and dropped a fourth value)
+    for call, name in ((lambda: dp.radiance(scene, eye, d[0, :2]), "direction"),
+                       (lambda: dp.radiance(scene, eye, jnp.ones(4)), "direction"),
+                       (lambda: dp.intersect(eye[:2], d, scene.spheres, scene.planes),
+                        "origin"),
+                       (lambda: dp.shade(scene, hit, jnp.ones((1, 2)), jnp.zeros(1, int)),
+                        "ray_dir")):
+        with pytest.raises(ValueError, match=rf"^{name} has shape \([\d, ]+\) and dtype "
+                                             rf"\w+: must be an array of numbers whose last "
+                                             rf"axis holds x, y, z"):
+            call()
+    with pytest.raises(TypeError, match="scene must be a diffphong.Scene, not str"):
+        dp.radiance("examples/scene.toml", eye, d)
+    with pytest.raises(TypeError, match=r"spheres must be a diffphong\.Spheres "
+                                        r"\(scene\.spheres\), not Scene"):
+        dp.intersect(eye, d, scene, scene.planes)
+    with pytest.raises(TypeError, match=r"planes must be a diffphong\.Planes"):
+        dp.intersect(eye, d, scene.spheres, scene.spheres)
+    with pytest.raises(TypeError, match=r"camera must be a diffphong\.Camera "
+                                        r"\(scene\.camera\), not Scene"):
+        dp.camera_frame(scene)
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), scene.camera)
+    with pytest.raises(ValueError, match=r"camera\.eye has shape \(2, 3\), not \(3,\)"):
+        dp.generate_rays(stacked)
+    with pytest.raises(TypeError, match="material_index = red: must be integer indices"):
+        dp.shade(scene, hit, d, "red")
+    # the checked arguments still give what they gave: the primary ray of the centre
+    # pixel's radiance equals the render's
+    np.testing.assert_allclose(dp.shade(scene, hit, d, jnp.zeros(1, int)),
+                               dp.radiance(scene, eye, d)[0])

@@ -538,6 +538,29 @@ def test_save_refuses_to_overwrite(tmp_path):
     assert os.listdir(tmp_path) == ["scene.toml"]
 
 
+def test_save_refuses_a_scene_that_would_not_load(tmp_path):
+    """A review: values the constructors do not check (a negative radius, alpha 0, NaN) had
+    been written into files that load_scene refuses."""
+    import equinox as eqx
+
+    good = loads_scene(EXAMPLE)
+    path = tmp_path / "scene.toml"
+    for edit, message in (
+            (lambda s: eqx.tree_at(lambda q: q.spheres.radius, s, -s.spheres.radius),
+             r"\[\[spheres\]\] #0 radius = -1(\.0)?: must be > 0"),
+            (lambda s: eqx.tree_at(lambda q: q.materials.alpha, s, 0 * s.materials.alpha),
+             r"alpha = 0(\.0)?: must be > 0"),
+            (lambda s: eqx.tree_at(lambda q: q.camera.fov_y, s, s.camera.fov_y * np.nan),
+             r"fov_y = nan")):
+        with pytest.raises(SceneError, match=rf"^{re.escape(str(path))}: not written: .*"
+                                             rf"{message}.*\(load_scene would refuse"):
+            save_scene(edit(good), path)
+        assert not path.exists()
+    with pytest.raises(TypeError, match=re.escape("save_scene(scene, path): the arguments "
+                                                  "are the other way round")):
+        save_scene(path, good)
+
+
 def test_save_into_a_directory_or_a_missing_one_is_a_clear_error(tmp_path):
     (tmp_path / "d.toml").mkdir()
     for overwrite in (False, True):  # not "pass --force", which could not help

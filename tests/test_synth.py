@@ -435,6 +435,10 @@ def test_hdr_values_beyond_the_sensor(tmp_path):
     plain = np.random.default_rng(0).poisson(np.full((2, 2, 3), 5e5)) / 1e6
     observed, _ = ds.apply_noise(np.full((2, 2, 3), 0.5), sensor, np.random.default_rng(0))
     np.testing.assert_array_equal(observed, plain.astype(np.float32))
+    # integer codes are no linear values (200 had been taken as linear, then clipped to 1)
+    with pytest.raises(ValueError, match=re.escape("image of dtype uint8: must be linear "
+                                                   "float values")):
+        ds.apply_noise(np.full((2, 2, 3), 200, np.uint8), sensor, np.random.default_rng(0))
     img[0, 0, 0] = 1e30
     with pytest.raises(ValueError, match=re.escape(
             "the observed image holds values up to 1e+40, beyond float32")):
@@ -794,6 +798,12 @@ def test_manifest_and_loader(tmp_path):
     assert batch.scene.spheres.center.shape == (4, 2, 3)
     assert leaves_equal(ds.index_scene(batch.scene, 2), data[2].scene)
     np.testing.assert_array_equal(data.load_batch([3, 0]).observed[1], batch.observed[0])
+    with pytest.raises(TypeError, match=re.escape("config must be a SynthConfig, got str "
+                                                  "(data_synth.load_config reads")):
+        ds.generate_dataset(tmp_path / "other", "examples/synth.toml")
+    # a slice selects from range(n) (had been "'slice' object is not iterable")
+    np.testing.assert_array_equal(data.load_batch(slice(1, None, 2)).observed,
+                                  batch.observed[1::2])
 
 
 def test_loader_names_corrupted_and_missing_files(tmp_path):

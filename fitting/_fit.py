@@ -28,7 +28,7 @@ from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
-from diffphong._scene import require_scene, stacked_size, structure_difference
+from diffphong._scene import checked_scene, stacked_size, structure_difference
 
 from ._bounds import (
     NUDGE,
@@ -91,8 +91,10 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05
     """
     # The Gauss-Newton family solves its steps through the normal equations (p x p, with
     # p the handful of free parameters) instead of a QR of the tall (n + p) x p Jacobian:
-    # an order of magnitude faster per step at image sizes. GN, undamped, uses an SVD so
-    # that rank-deficient (unidentifiable) free sets still give a least-norm step.
+    # an order of magnitude faster per step at image sizes. GN and dogleg, undamped, use
+    # an SVD so that rank-deficient (unidentifiable) free sets still give a least-norm
+    # step (dogleg's Cholesky had given NaN for a free direction, whose length is a
+    # gauge, and stopped at its start as "singular": a review).
     if name == "lm":
         return Patient(LevenbergMarquardt(rtol=rtol, atol=atol, keep_jacobian=True),
                        patience)
@@ -101,7 +103,7 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 0.05
                                         linear_solver=lx.Normal(lx.SVD())), patience)
     if name == "dogleg":
         return Patient(optx.Dogleg(rtol=rtol, atol=atol,
-                                   linear_solver=lx.Normal(lx.Cholesky())), patience)
+                                   linear_solver=lx.Normal(lx.SVD())), patience)
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     if name == "adam":
@@ -1122,8 +1124,10 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
         except ValueError:
             raise FitError(f"weights of shape {given} do not match the target "
                            f"{y.shape}") from None
-        if not np.all(np.isfinite(wu) & (wu >= 0)):
-            raise FitError("weights must be finite and >= 0")
+        bad = ~(np.isfinite(wu) & (wu >= 0))
+        if np.any(bad):
+            raise FitError(f"weights must be finite and >= 0: {int(np.sum(bad))} of "
+                           f"{wu.size} are not (the first: {float(wu.flat[np.argmax(bad)])!r})")
     if variance is not None:  # (its options are checked by _check_options)
         w = w / _variance_sigma(variance, y, m[..., None] & (w > 0))
     everywhere = bool(m.all())
@@ -1304,12 +1308,21 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                        f"per target")
     if not targets:
         raise FitError("no target image given")
+    checked = []
     for k, sc in enumerate(scenes):
         try:
-            require_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]",
-                          stacked="fitting.fit_batch fits one target per scene of it")
+            sc = checked_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]",
+                               stacked="fitting.fit_batch fits one target per scene of it")
         except (TypeError, ValueError) as e:
             raise FitError(str(e)) from None
+        # one float type: a float64 value set into a float32 scene (under x64) had made
+        # the solver's state change type in its loop, an error from inside optimistix
+        types = {x.dtype for x in jax.tree_util.tree_leaves(sc)}
+        if len(types) > 1:
+            sc = sc.astype(np.result_type(*types))
+        checked.append(sc)
+    scenes = checked
+    for sc in scenes:
         for path, leaf in jax.tree_util.tree_leaves_with_path(sc):
             if not np.all(np.isfinite(np.asarray(leaf))):
                 raise FitError(f"the initial scene's {jax.tree_util.keystr(path)[1:]} = "
@@ -1588,7 +1601,9 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
                    variance=None, space="linear") -> None:
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
-        raise FitError(f"{name} = {value!r}: must be {what}")
+        shown = (f"an array of shape {np.shape(value)}" if np.ndim(value) > 0 else
+                 repr(value))  # (an image's worth of sigmas had been printed whole)
+        raise FitError(f"{name} = {shown}: must be {what}")
 
     if not (_number(starts) and float(starts).is_integer() and 1 <= starts <= MAX_STARTS):
         bad("starts", starts, f"an integer in [1, {MAX_STARTS}]")
@@ -1674,6 +1689,9 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
     prep = preparation(**given)
+    if np.ndim(prep["sigma"]) == 0 and hasattr(prep["sigma"], "dtype") \
+            and np.asarray(prep["sigma"]).dtype.kind in "iuf":
+        prep["sigma"] = float(prep["sigma"])  # (jnp.std(...) had been refused as no number)
     weights = prep.pop("weights")
     noise, sigma, poisson_floor = prep["noise"], prep["sigma"], prep["poisson_floor"]
     _check_options(starts=starts, seed=seed, rtol=rtol, atol=atol, rcond=rcond,
@@ -1690,6 +1708,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                       else [variance])
     setups = [_setup(t, s, free, boxes=boxes, weights=w, variance=v, **prep)
               for t, s, w, v in zip(targets_b, scenes_b, item_weights, item_variances)]
+    scenes_b = [list(st.args[0]) for st in setups]  # (checked: arrays of one float type)
     s0 = setups[0]
     for k, item in enumerate(scenes_b[1:], 1):  # (had been a pytree error from stacking)
         for sa, sb in zip(scenes_b[0], item):
@@ -1708,9 +1727,11 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     bound = default_max_steps(solver)
     if max_steps is None:
         max_steps = bound
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) \
-            or not 1 <= max_steps <= MAX_STEPS:
+    # (an integral float, 2.0, is an integer, as for starts: it had been refused)
+    if not (_number(max_steps) and float(max_steps).is_integer()
+            and 1 <= max_steps <= MAX_STEPS):
         raise FitError(f"max_steps = {max_steps!r}: must be an integer in [1, {MAX_STEPS}]")
+    max_steps = int(max_steps)
     # The solve's loop bound is static (a new bound compiles a new program); the limit
     # itself is traced, so that any max_steps up to the default reuses one program.
     bound = max(bound, int(max_steps))
@@ -1825,8 +1846,12 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     arrays, one per item, and ``variance`` one function or a list of them (for example
     each sample's ``data_synth`` ``sensor.target_variance``).
     """
-    if isinstance(targets, np.ndarray | jax.Array) and np.ndim(targets) != 4:
-        raise FitError(f"targets of shape {np.shape(targets)}: fit_batch needs a batch "
+    try:  # (a nested list of one image had been taken as a batch of its rows)
+        shape = np.shape(targets)
+    except ValueError:  # images of different sizes: each is checked by its fit
+        shape = None
+    if shape is not None and shape != (0,) and len(shape) != 4:
+        raise FitError(f"targets of shape {shape}: fit_batch needs a batch "
                        f"(B, H, W, 3) or a list of (H, W, 3) images (one image: fit)")
     targets = list(targets)
     if not targets:

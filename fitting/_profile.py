@@ -203,7 +203,10 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     other free values from the neighbouring point's, with the same options (one compiled
     program per profiled component).
     """
-    many = isinstance(target, list | tuple)
+    # several targets: lists of scenes or of images (a nested list of one image's rows,
+    # which fit takes, had been taken as many targets: "'Scene' object is not iterable")
+    many = isinstance(scene, list | tuple) or (
+        isinstance(target, list | tuple) and len(target) > 0 and np.ndim(target[0]) >= 3)
     targets = list(target) if many else [target]
     scenes = list(scene) if many else [scene]
     if options.get("variance") is not None:
@@ -245,6 +248,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
             raise FitError(f"result was fitted with other options than these: {key} = "
                            f"{_short(theirs)} in the fit, {_short(given.get(key))} here; "
                            f"pass profile the fit's options")
+    _check_data(targets, result, free, options, prep)
     lo, hi = component_bounds(view)
     dof = result.dof
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
@@ -301,6 +305,26 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
                                     f"the interval is around it, relative to its loss")
         out[name] = prof
     return out
+
+
+def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> None:
+    """A ``FitError`` unless ``result``'s loss is that of its scenes on these targets (a
+    fit of other data, given as ``result``, had been profiled without a word: an interval
+    7e-8 wide about the other data's estimate, a review). Up to the renders' rounding:
+    the fit's program and this one differ by ~1e-5 relative per value in float32."""
+    st = _setup(targets, list(result.scenes), free, boxes=options.get("boxes"), **prep)
+    # (without its free set: one compiled loss for every profile with these options)
+    residual = dataclasses.replace(st.residual, specs=(), maps=((),) * len(targets))
+    rss = float(_rss(residual, list(result.scenes), st.args))
+    eps = 64 * float(np.finfo(result.scene.camera.eye.dtype).eps)
+    # the loss's change from predictions off by eps (|y| + 1) each, at most
+    e2 = sum(float(np.sum(np.square(np.asarray(w) * eps * (np.abs(np.asarray(y)) + 1.0))))
+             for y, w in zip(st.args[1], st.args[2]))
+    tol = 1e-3 * result.loss + 2.0 * math.sqrt(result.loss * e2) + e2
+    if not abs(rss - result.loss) <= tol:
+        raise FitError(f"result is not a fit of these data: its loss is {result.loss:.6g}, "
+                       f"its scenes' loss on this target is {rss:.6g} (with these options); "
+                       f"pass the FitResult of a fit of this target, or leave result out")
 
 
 def _same(a, b) -> bool:

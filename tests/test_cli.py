@@ -647,3 +647,246 @@ def test_output_directories_that_are_files_and_render_overflow(tmp_path, capsys)
     assert f"{hot}: the render has" in err and "overflow float64; nothing written" in err
     assert "non-finite pixel(s) (NaN or inf)" in err
     assert not (tmp_path / "hot.exr").exists()
+
+
+# ------------------------------------------------ fit flags, render formats, --x64, synth flags
+#: The scene of the flag tests: 16 x 16, lit brightly enough that the highlight clips at 1.
+BRIGHT = (SCENE.replace("width = 24", "width = 16").replace("height = 20", "height = 16")
+          .replace("diffuse = 20", "diffuse = 40").replace("specular = 20", "specular = 40"))
+
+
+@pytest.fixture(scope="module")
+def fit_inputs(tmp_path_factory):
+    """The inputs of the fit-flag tests, written once: a noisy target of BRIGHT (clipped to
+    [0, 1], so values at 1 for --saturation-aware and none below 0 for --noise poisson),
+    the same target with NaN pixels, a mask PNG and an initial scene with kd off."""
+    import OpenImageIO as oiio
+
+    d = tmp_path_factory.mktemp("fit_flags")
+    truth = dp.loads_scene(BRIGHT)
+    clean = np.asarray(dp.render(truth), np.float64)
+    noisy = np.clip(clean + 0.02 * np.random.default_rng(3).standard_normal(clean.shape), 0, 1)
+    target = d / "target.exr"
+    dp.save_image(target, noisy.astype(np.float32))
+    nan = noisy.astype(np.float32)
+    nan[0, :5] = np.nan  # 5 pixels, one value each
+    nan[9, 2, 1] = np.inf  # a 6th pixel (save_image refuses NaN: written by OIIO)
+    out = oiio.ImageOutput.create(str(d / "nan.exr"))
+    out.open(str(d / "nan.exr"), oiio.ImageSpec(16, 16, 3, oiio.FLOAT))
+    out.write_image(nan)
+    out.close()
+    mask = np.ones((16, 16), bool)
+    mask[:, :6] = False
+    mask[12:, 10:] = False
+    dp.save_image(d / "mask.png", np.repeat(mask[..., None], 3, axis=-1).astype(np.float32))
+    init = d / "init.toml"
+    init.write_text(BRIGHT.replace("kd = [0.7, 0.2, 0.2]", "kd = [0.5, 0.3, 0.1]"))
+    return dict(dir=d, target=target, nan=d / "nan.exr", mask=d / "mask.png",
+                n_mask=int(mask.sum()), n_nan=6, init=init, y=dp.load_image(target))
+
+
+def _cli_fit(inputs, name, flags, target=None):
+    """``diffphong fit`` of kd with ``flags``: its exit status, JSON report (without the
+    time) and fitted scene."""
+    out, report = inputs["dir"] / f"{name}.toml", inputs["dir"] / f"{name}.json"
+    rc = main(["fit", str(target or inputs["target"]), "--scene", str(inputs["init"]),
+               "--free", "materials.red.kd", "-o", str(out), "--report", str(report),
+               "--force", *flags])
+    assert rc in (0, 1), f"diffphong fit {' '.join(flags)}: exit status {rc}"
+    rep = json.loads(report.read_text())
+    rep.pop("time_s")
+    return rc, rep, dp.load_scene(out)
+
+
+def _library_fit(inputs, target=None, **options):
+    """The report of the library's fit with ``options``, as the CLI writes it."""
+    import fitting
+
+    y = dp.load_image(target or inputs["target"])
+    result = fitting.fit(y, dp.load_scene(inputs["init"]), "materials.red.kd", **options)
+    rep = json.loads(result.to_json())
+    rep.pop("time_s")
+    return rep
+
+
+def _srgb(x):
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+@pytest.fixture(scope="module")
+def default_report(fit_inputs):
+    """The report of the fit without any of the flags under test (the library's
+    defaults), which each flag's report must differ from."""
+    rc, rep, _ = _cli_fit(fit_inputs, "default", [])
+    assert rc == 0 and rep == _library_fit(fit_inputs)
+    assert rep["solver"] == "lm" and rep["starts"] is None and rep["n_residuals"] == 768
+    return rep
+
+
+def _check_solver(rep, inputs, fitted):
+    assert rep["solver"] == "gn"
+
+
+def _check_starts(rep, inputs, fitted):
+    # three starts, the random ones drawn from --seed 7, not the default seed 0
+    assert len(rep["starts"]["losses"]) == 3
+    assert rep["starts"] != _library_fit(inputs, starts=3, seed=0)["starts"]
+
+
+def _check_mask(rep, inputs, fitted):
+    assert rep["n_residuals"] == 3 * inputs["n_mask"]  # the white pixels' values
+
+
+def _check_space(rep, inputs, fitted):
+    # the loss of the sRGB-encoded values (no sigma: unweighted), from the fitted scene
+    pred = np.asarray(dp.render(fitted), np.float64)
+    loss = np.sum((_srgb(pred) - _srgb(np.asarray(inputs["y"], np.float64))) ** 2)
+    assert rep["final_loss"] == pytest.approx(loss, rel=1e-6)
+
+
+def _check_nan(rep, inputs, fitted):
+    assert rep["n_residuals"] == 3 * (256 - inputs["n_nan"])  # the non-finite pixels left out
+
+
+def _check_max_steps(rep, inputs, fitted):
+    assert rep["iterations"] <= 1 and rep["status"] == "nonlinear_max_steps_reached"
+    assert not rep["success"]
+
+
+def _check_poisson(rep, inputs, fitted):
+    # residuals over sqrt(prediction): the loss, from the fitted scene (the weights are
+    # refitted from the model's predictions, so they are close to, not at, the final ones)
+    pred = np.asarray(dp.render(fitted), np.float64)
+    y = np.asarray(inputs["y"], np.float64)
+    loss = np.sum((pred - y) ** 2 / np.maximum(pred, 1e-3))
+    assert rep["final_loss"] == pytest.approx(loss, rel=1e-2)
+
+
+def _check_saturation(rep, inputs, fitted):
+    # the values at 1 that the (unclamped) fitted render predicts at or above 1 are no
+    # residuals: their residual min(pred - 1, 0) is 0
+    pred = np.asarray(dp.render(fitted.replace_options(clamp=False)), np.float64)
+    y = np.asarray(inputs["y"])
+    censored = int(np.sum((y >= 1 - 1e-6) & (pred >= 1)))
+    assert censored > 0 and rep["n_residuals"] == 768 - censored
+
+
+FIT_FLAGS = {
+    "solver": (["--solver", "gn"], dict(solver="gn"), _check_solver),
+    "starts_seed": (["--starts", "3", "--seed", "7"], dict(starts=3, seed=7), _check_starts),
+    "mask": (["--mask", "{mask}"], dict(mask="{mask}"), _check_mask),
+    "space": (["--space", "srgb"], dict(space="srgb"), _check_space),
+    "nan": (["--nan", "mask"], dict(nan_policy="mask"), _check_nan),
+    "max_steps": (["--max-steps", "1"], dict(max_steps=1), _check_max_steps),
+    "poisson": (["--noise", "poisson"], dict(noise="poisson"), _check_poisson),
+    "saturation": (["--saturation-aware"], dict(saturation_aware=True), _check_saturation),
+}
+
+
+@pytest.mark.parametrize("case", list(FIT_FLAGS))
+def test_fit_flags_reach_the_fit(fit_inputs, default_report, case):
+    """Each fit flag reaches ``fitting.fit`` as its option: the report of ``diffphong fit``
+    with the flag is the library's fit given the option (every entry: values, errors,
+    iterations, residual count, solver, status, starts ...), differs from the default fit's
+    and shows the flag's effect, derived independently where it can be (an audit: the
+    options dict reduced to sigma and noise had passed every test)."""
+    flags, options, check = FIT_FLAGS[case]
+    flags = [f.format(mask=fit_inputs["mask"]) for f in flags]
+    options = {k: v.format(mask=fit_inputs["mask"]) if isinstance(v, str) else v
+               for k, v in options.items()}
+    target = fit_inputs["nan"] if case == "nan" else None
+    rc, rep, fitted = _cli_fit(fit_inputs, case, flags, target)
+    assert rep == _library_fit(fit_inputs, target, **options)
+    assert rc == (0 if rep["success"] else 1)
+    assert rep != default_report
+    check(rep, fit_inputs, fitted)
+
+
+def test_render_bits_and_half_set_the_stored_pixel_type(tmp_path, scene_file):
+    """``render --bits 16`` writes a 16-bit PNG and ``--half`` a half-float EXR, read back
+    with OpenImageIO in their stored types (load_image decodes every file to float32, so a
+    dropped flag had passed every test); the defaults are 8 bits and float32. The pixels
+    are those of the library's save_image with the same option."""
+    import OpenImageIO as oiio
+
+    def stored(path):
+        inp = oiio.ImageInput.open(str(path))
+        assert inp is not None, oiio.geterror()
+        pixels = inp.read_image(oiio.UNKNOWN)  # (the file's own pixel type)
+        inp.close()
+        return pixels
+
+    image = dp.render(dp.load_scene(scene_file))
+    for name, flags, option, dtype in (("a.png", [], {}, np.uint8),
+                                       ("b.png", ["--bits", "16"], dict(bits=16), np.uint16),
+                                       ("c.exr", [], {}, np.float32),
+                                       ("d.exr", ["--half"], dict(half=True), np.float16)):
+        out = tmp_path / name
+        assert main(["render", str(scene_file), "-o", str(out), *flags]) == 0
+        pixels = stored(out)
+        assert pixels.dtype == dtype and pixels.shape == (20, 24, 3), (name, pixels.dtype)
+        dp.save_image(tmp_path / f"lib_{name}", image, **option)
+        np.testing.assert_array_equal(pixels, stored(tmp_path / f"lib_{name}"))
+
+
+def test_x64_flag_computes_in_float64(tmp_path):
+    """``diffphong --x64 fit`` computes in float64, and without the flag in float32 (the
+    library's default; a subprocess has no test conftest): float32 gives a final loss that
+    is a float32 number and fitted values written in their shortest float32 forms (as the
+    scene file is); float64 neither (its values are no float32 numbers). The two runs go
+    side by side (each compiles its fit)."""
+    small = SCENE.replace("width = 24", "width = 8").replace("height = 20", "height = 8")
+    clean = np.asarray(dp.render(dp.loads_scene(small)), np.float64)
+    noisy = clean + 0.01 * np.random.default_rng(0).standard_normal(clean.shape)
+    dp.save_image(tmp_path / "t.exr", noisy.astype(np.float32))
+    (tmp_path / "init.toml").write_text(small.replace("kd = [0.7, 0.2, 0.2]",
+                                                      "kd = [0.5, 0.3, 0.1]"))
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    runs = {}
+    for x64 in (False, True):
+        argv = [sys.executable, "-m", "diffphong.cli", *(["--x64"] if x64 else []), "fit",
+                str(tmp_path / "t.exr"), "--scene", str(tmp_path / "init.toml"), "--free",
+                "materials.red.kd", "-o", str(tmp_path / f"fit{x64}.toml"), "--report",
+                str(tmp_path / f"r{x64}.json")]
+        runs[x64] = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env=env)
+    for x64, proc in runs.items():
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+        rep = json.loads((tmp_path / f"r{x64}.json").read_text())
+        loss, values = rep["final_loss"], rep["parameters"]["materials.red.kd"]["value"]
+        assert len(values) == 3 and loss > 0
+        is_f32 = [float(np.float32(loss)) == loss] + [
+            float(np.format_float_scientific(np.float32(v))) == v for v in values]
+        assert is_f32 == [not x64] * 4, (x64, loss, values)
+        if x64:
+            assert all(float(np.float32(v)) != v for v in values)
+
+
+def test_synth_parses_chunk_and_quiet(tmp_path, monkeypatch):
+    """``diffphong synth --chunk N --quiet`` reaches the dataset writer as chunk N without a
+    progress bar (test_synth's test_cli_run sets both after parsing, so their parsing had
+    gone untested); the defaults are 64 and a progress bar."""
+    import data_synth._cli
+    from diffphong.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["synth", "--out", "d", "--chunk", "5", "--quiet"])
+    assert (args.chunk, args.quiet) == (5, True)
+    args = parser.parse_args(["synth", "--out", "d"])
+    assert (args.chunk, args.quiet) == (64, False)
+    calls = []
+
+    class Written:
+        def summary(self):
+            return "written"
+
+    def generate(out, config, **kwargs):
+        calls.append(kwargs)
+        return Written()
+
+    monkeypatch.setattr(data_synth._cli, "generate_dataset", generate)
+    for extra, want in ((["--chunk", "5", "--quiet"], (5, False)), ([], (64, True))):
+        assert main(["synth", "--n", "3", "--out", str(tmp_path / "d"), *extra]) == 0
+        assert (calls[-1]["chunk"], calls[-1]["progress"]) == want

@@ -137,9 +137,14 @@ def material_fit(scene_a, target_a):
 # ----------------------------------------------------------------------------- recovery
 
 
-@pytest.mark.parametrize("solver", ["lm", "gn"])
+@pytest.mark.parametrize("solver", ["lm", "gn", "dogleg"])
 @pytest.mark.parametrize("group", list(GROUPS))
 def test_noise_free_recovery(group, solver, scene_a, target_a, spot_scene, material_fit):
+    """Every Gauss-Newton-family solver (SOLVERS, --solver) recovers a noise-free truth to
+    the solver tolerance, with a loss at rounding level and no warnings. (The spot
+    direction's length is a gauge, so J^T J is singular: dogleg's Cholesky solve of the
+    normal equations had given NaN and stopped the fit at its start, "singular"; it
+    solves them by SVD now, as GN does.)"""
     names = GROUPS[group]
     truth = spot_scene if group == "spot_direction" else scene_a
     target = render(truth) if group == "spot_direction" else target_a
@@ -848,7 +853,7 @@ def test_max_steps_caps_the_solve_and_reuses_the_compiled_program(scene_a, targe
     jax.monitoring.register_event_duration_secs_listener(
         lambda name, *a, **k: compiles.append(name)
         if name == "/jax/core/compile/backend_compile_duration" else None)
-    for cap in (3, 2):
+    for cap in (3, 2.0):  # (an integral float is an integer, as for starts)
         res = fitting.fit(target_a, start, MATERIAL, max_steps=cap)
         assert res.iterations == cap and res.status == "nonlinear_max_steps_reached"
         assert not res.success and res.loss > full.loss
@@ -1031,6 +1036,114 @@ def test_srgb_saturation_aware_fit_holds_censored_values_at_the_clip(scene_a):
                           saturation_aware=True, clip=0.8, space=space)
         fitted = render(res.scenes[0].replace_options(clamp=False))
         assert fitted[sphere].min() >= 0.8 - 1e-4, (space, fitted[sphere].min())
+
+
+def srgb_by_hand(linear):
+    """The sRGB encoding of IEC 61966-2-1 (its inverse EOTF), written out here in numpy,
+    of values clipped to [0, 1] as the sRGB comparison clips them (README)."""
+    x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def scan_minimum(loss, lo=0.3, hi=0.95):
+    """The minimiser of a 1-D ``loss`` on ``[lo, hi]`` (scipy's bounded Brent search)."""
+    from scipy.optimize import minimize_scalar
+
+    return float(minimize_scalar(loss, bounds=(lo, hi), method="bounded",
+                                 options={"xatol": 1e-12}).x)
+
+
+SRGB_SIGMA = 0.02
+KD_R = ["materials.red.kd[r]"]
+
+
+@pytest.fixture(scope="module")
+def srgb_problem(scene_a):
+    """A noisy target (sigma 0.02, seed 0) of ``scene_a`` with the red sphere's kd[r]
+    the one free value, and the prediction as a function of it, by hand: with the clamp
+    off the image is linear in kd, so ``r0 + v rd`` from two basis renders (then clipped
+    to [0, 1], as both the render's clamp and the sRGB comparison do)."""
+    assert round(255 * float(srgb_by_hand(0.5))) == 188  # the 8-bit code of mid-grey
+    assert abs(float(srgb_by_hand(0.0031308)) - 0.04045) < 1e-5  # the segments meet
+
+    def kd_r(scene, v):
+        return eqx.tree_at(lambda s: s.materials.kd, scene,
+                           scene.materials.kd.at[0, 0].set(v))
+
+    hdr = scene_a.replace_options(clamp=False)
+    r0 = render(kd_r(hdr, 0.0))
+    rd = render(kd_r(hdr, 1.0)) - r0
+    y = r0 + 0.7 * rd + SRGB_SIGMA * np.random.default_rng(0).standard_normal(r0.shape)
+
+    def predict(v):
+        return np.clip(r0 + v * rd, 0.0, 1.0)
+
+    return y, kd_r(scene_a, 0.4), predict
+
+
+def test_srgb_fit_minimises_the_encoded_residuals(srgb_problem):
+    """``space = "srgb"`` compares the encoded render with the encoded target, in units of
+    ``sigma`` (README): the loss is ``sum((enc(pred) - enc(y))^2) / sigma^2``, the estimate
+    that loss's minimiser, and the standard error ``(J^T J)^-1/2`` of the encoded
+    residuals, all computed here in numpy (hand-written encoding, a 1-D Brent search,
+    central differences). A fit that compared linear values (its sRGB branches off) passed
+    every earlier test; its estimate is the linear loss's minimiser, 0.9e-3 away here."""
+    y, start, predict = srgb_problem
+
+    def srgb_loss(v):
+        return float(np.sum((srgb_by_hand(predict(v)) - srgb_by_hand(y)) ** 2)) / SRGB_SIGMA**2
+
+    def linear_loss(v):
+        return float(np.sum((predict(v) - y) ** 2)) / SRGB_SIGMA**2
+
+    want, linear_want = scan_minimum(srgb_loss), scan_minimum(linear_loss)
+    assert abs(want - linear_want) > 5e-4  # (the setting the test needs: they differ)
+    res = fitting.fit(y, start, KD_R, sigma=SRGB_SIGMA, space="srgb")
+    assert res.success, res.status
+    got = float(res.value[KD_R[0]][0])
+    assert abs(got - want) < 1e-6, (got, want, linear_want)
+    assert res.loss == pytest.approx(srgb_loss(got), rel=1e-9)
+    assert res.loss > 2 * linear_loss(got)  # (encoding stretches the dark residuals)
+    assert res.n_residuals == y.size
+    h = 1e-6
+    jac = (srgb_by_hand(predict(got + h)) - srgb_by_hand(predict(got - h))) / (2 * h)
+    se = 1.0 / np.sqrt(np.sum(jac**2)) * SRGB_SIGMA
+    assert res.stderr[KD_R[0]][0] == pytest.approx(se, rel=1e-5)
+
+
+def test_srgb_saturation_aware_fit_censors_at_the_encoded_clip(srgb_problem):
+    """The saturation-aware sRGB comparison (README): a target value at the clip (0.5
+    linear here) costs ``min(enc(pred) - enc(clip), 0)``, the others ``enc(pred) -
+    enc(y)``, and a censored value whose encoded prediction is at or above the encoded
+    clip (0.7354) is no residual. Loss, estimate (1-D Brent search) and residual count
+    are computed here in numpy; the setting has censored values predicted between the
+    clip and its encoding (linear), which a count comparing the linear prediction with
+    the encoded clip would take for residuals."""
+    y, start, predict = srgb_problem
+    clip = 0.5
+    target = np.minimum(y, clip)
+    sat = target >= clip - 1e-6
+    assert sat[..., 0].sum() > 40
+
+    def residuals(v):
+        p = srgb_by_hand(predict(v))
+        return np.where(sat, np.minimum(p - srgb_by_hand(clip), 0.0),
+                        p - srgb_by_hand(target)) / SRGB_SIGMA
+
+    def loss(v):
+        return float(np.sum(residuals(v) ** 2))
+
+    want = scan_minimum(loss)
+    res = fitting.fit(target, start.replace_options(clamp=False), KD_R, sigma=SRGB_SIGMA,
+                      space="srgb", saturation_aware=True, clip=clip)
+    assert res.success, res.status
+    got = float(res.value[KD_R[0]][0])
+    assert abs(got - want) < 1e-6, (got, want)
+    assert res.loss == pytest.approx(loss(got), rel=1e-9)
+    pred = predict(got)
+    held = sat & (srgb_by_hand(pred) >= srgb_by_hand(clip))
+    assert np.sum(sat & (pred >= clip) & (pred < srgb_by_hand(clip))) > 20  # (see above)
+    assert res.n_residuals == y.size - int(held.sum())
 
 
 # ----------------------------------------------------------------------------- multi-start
@@ -1248,6 +1361,45 @@ def test_other_bad_options(scene_a, target_a, tmp_path):
         fitting.fit(target_a, scene_a, KD, sigma=-1.0)
     with pytest.raises(FitError, match="2 targets but 1 scenes"):
         fitting.fit_multi([target_a, target_a], [scene_a], KD)
+
+
+def test_scenes_and_options_set_by_hand_are_taken_as_meant(scene_a, target_a):
+    """A review of the Python API: values set into a scene by hand, and options given as
+    JAX scalars or nested lists, had failed deep inside the fit."""
+    truth = np.asarray(scene_a.materials.kd[0], np.float64)
+    f32 = scene_a.astype(jnp.float32)
+    target = np.asarray(render(f32), np.float64)
+    # a float64 value in a float32 scene (under x64): the state of the solve had changed
+    # type in its loop, an error from inside optimistix; the scene is fitted in float64
+    mixed = eqx.tree_at(lambda s: s.materials.kd, f32,
+                        jnp.asarray([[0.6, 0.2, 0.2], [0.3, 0.6, 0.3]], jnp.float64))
+    res = fitting.fit(target, mixed, KD)
+    assert res.success and res.scene.camera.eye.dtype == jnp.float64
+    np.testing.assert_allclose(res.value[KD[0]], truth, atol=1e-5)
+    # a list (eqx.tree_at's edit) and a Python float had been "'float' object is not
+    # subscriptable"
+    listed = eqx.tree_at(lambda s: s.materials.kd, scene_a, [[0.6, 0.2, 0.2], [0.3, 0.6, 0.3]])
+    np.testing.assert_allclose(fitting.fit(target_a, listed, KD).value[KD[0]], truth,
+                               atol=1e-6)
+    fov = eqx.tree_at(lambda s: s.camera.fov_y, scene_a, 44.0)
+    res = fitting.fit(target_a, fov, ["camera.fov_y"])
+    assert res.value["camera.fov_y"] == pytest.approx(float(scene_a.camera.fov_y), abs=1e-6)
+    with pytest.raises(FitError, match=r"the initial scene's materials\.kd has dtype float16"):
+        fitting.fit(target_a, eqx.tree_at(lambda s: s.materials.kd, scene_a,
+                                          jnp.ones((2, 3), jnp.float16)), KD)
+    # a JAX scalar sigma (jnp.std(...)) is a number, as numpy's is
+    a = fitting.fit(target_a, scene_a, KD, sigma=jnp.float64(0.01))
+    b = fitting.fit(target_a, scene_a, KD, sigma=0.01)
+    np.testing.assert_array_equal(a.stderr[KD[0]], b.stderr[KD[0]])
+    # one image given as a nested list is not a batch of its rows
+    with pytest.raises(FitError, match=re.escape(f"targets of shape ({H}, {W}, 3): fit_batch "
+                                                 f"needs a batch")):
+        fitting.fit_batch(np.asarray(target_a).tolist(), scene_a, KD)
+    w = np.ones((H, W))
+    w[1, 2], w[3, 4] = np.inf, -1.0
+    with pytest.raises(FitError, match=re.escape(f"weights must be finite and >= 0: 2 of "
+                                                 f"{H * W} are not (the first: inf)")):
+        fitting.fit(target_a, scene_a, KD, weights=w)
 
 
 def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
@@ -1520,6 +1672,9 @@ def test_result_report(material_fit, scene_a, tmp_path):
     assert np.allclose(render(res.scene), render(scene_a), atol=1e-7)
     table = res.table()
     assert "materials.red.kd[g]" in table and "materials.red.alpha" in table
+    check_table(res, table)
+    truth = {n: theta_of(scene_a, [n]) for n in MATERIAL}
+    check_table(res, res.table(truth=truth), truth)
     with pytest.raises(TypeError, match="truth must be a dict"):
         res.table(truth="x")  # (was a KeyError)
     with pytest.raises(ValueError, match=re.escape("truth['materials.red.ka'] has 1 value(s); "
@@ -1534,6 +1689,35 @@ def test_result_report(material_fit, scene_a, tmp_path):
     assert rep["parameters"]["materials.red.alpha"]["value"] == pytest.approx(32.0, rel=1e-6)
     assert rep["parameters"]["materials.red.kd"]["initial"] == pytest.approx(
         res.initial["materials.red.kd"].tolist())
+
+
+def check_table(res, table, truth=None):
+    """``res.table()`` read back: a header, a rule, then one row per component, in the
+    order of the free names and their components (r, g, b), whose numbers are the result's
+    initial value and estimate (``.5g``), standard error (``.3g``) and, when given, the
+    truth (``.5g``), each equal to them within half a unit in its last printed digit."""
+
+    def near(printed, want, digits):
+        tol = 0.5 * 10.0 ** (np.floor(np.log10(abs(printed))) - digits + 1) if printed else 0
+        return abs(printed - want) <= tol * (1 + 1e-9) + 1e-300
+
+    lines = table.splitlines()
+    head = ["parameter"] + (["true"] if truth is not None else []) + [
+        "initial", "fitted", "std.", "error"]
+    assert lines[0].split() == head and set(lines[1]) == {"-"}
+    labels = [n + c for n in res.names
+              for c in (["[r]", "[g]", "[b]"] if res.value[n].size == 3 else [""])]
+    rows = lines[2:]
+    assert [r.split()[0] for r in rows] == labels
+    columns = [(res.initial, 5), (res.value, 5)]
+    if truth is not None:
+        columns.insert(0, (truth, 5))
+    for row, k in zip(rows, range(len(labels))):
+        *numbers, pm, se = row.split()[1:]
+        assert pm == "+-", row
+        for printed, (source, digits) in zip(numbers, columns, strict=True):
+            assert near(float(printed), flat(source, res.names)[k], digits), (row, source)
+        assert near(float(se), flat(res.stderr, res.names)[k], 3), row
 
 
 # ------------------------------------------------------ identifiability from Gram matrices

@@ -32,6 +32,12 @@ def with_red(scene, kd, ks):
                         m.ks.at[0].set(np.asarray(ks, m.ks.dtype))))
 
 
+def half_last_digit(printed: float, digits: int) -> float:
+    """Half a unit in the last place of ``printed``, a number written with ``digits``
+    significant digits (``.4g``: 0.00769 is 0.007690, so 5e-7)."""
+    return 0.5 * 10.0 ** (np.floor(np.log10(abs(printed))) - digits + 1)
+
+
 @pytest.fixture(scope="module")
 def linear_problem():
     """A noisy target of a sphere with ks = 0 (seed 0: the least-squares ks of the red
@@ -59,9 +65,18 @@ def test_the_least_squares_ks_of_red_is_outside_its_bound(linear_problem):
     assert ols[0][0][1] < -0.5 * ols[0][1][1]  # the setting the next test needs
     assert result.value["materials.red.ks"][0] < 1e-3
     assert any("ended at a bound" in w for w in result.warnings)
-    # blue's ks: 0.0077 +- 0.0080 by least squares, so 0 is within 2 standard errors
+    # blue's ks by least squares (the fixture's ols): within 2 standard errors of 0, so
+    # the warning names it with the value and error it prints (.4g and .3g), which are
+    # those of least squares to their printed digits (the fit converges to them)
+    (_, ks_b), (_, se_b) = ols[2]
+    assert 0 < ks_b < 2 * se_b  # the setting of this warning
     near = [w for w in result.warnings if "a bound lies within 2 standard errors" in w]
-    assert len(near) == 1 and near[0].startswith("materials.red.ks[b] = 0.00769")
+    assert len(near) == 1, result.warnings
+    m = re.match(r"materials\.red\.ks\[b\] = (\S+) \+- (\S+): ", near[0])
+    assert m, near[0]
+    value, stderr = float(m[1]), float(m[2])
+    assert abs(value - ks_b) <= half_last_digit(value, 4) + 1e-9, (near[0], ks_b)
+    assert abs(stderr - se_b) <= half_last_digit(stderr, 3) + 1e-9, (near[0], se_b)
 
 
 def test_a_value_whose_least_squares_estimate_is_below_its_bound_converges_to_it(
@@ -337,3 +352,23 @@ def test_a_direction_free_as_a_whole_is_not_profiled_by_component():
     assert fitting._profile.check([scene], free) == [f"materials.red.kd[{c}]" for c in "rgb"]
     assert fitting._profile.check([scene], ["lights.1.direction[y]"]) == [
         "lights.1.direction[y]"]
+
+
+def test_a_result_of_other_data_is_refused_and_a_nested_list_is_one_target(linear_problem):
+    """A review: a fit of one target, given as ``result`` with another, had been profiled
+    without a word (an interval 7e-8 wide about the first target's estimate); a nested
+    list, which fit takes as one image, had been taken as many targets."""
+    y, start, result, ols = linear_problem
+    other = y.copy()
+    other[..., 0] += 0.05  # another target: its red channel 5 sigma brighter
+    with pytest.raises(fitting.FitError, match=r"result is not a fit of these data: its "
+                                               r"loss is [\d.]+, its scenes' loss on this "
+                                               r"target is [\d.]+"):
+        fitting.profile(other, start, FREE, ["materials.red.kd[b]"], result=result,
+                        sigma=SIGMA)
+    by_list = fitting.profile(y.tolist(), start, FREE, ["materials.red.kd[b]"],
+                              result=result, sigma=SIGMA)["materials.red.kd[b]"]
+    # a linear model's interval: the least-squares estimate +- z se (module docstring)
+    (theta, se) = ols[2]  # (blue: its ks stays inside its bound, as above)
+    assert by_list.lower == pytest.approx(theta[0] - Z95 * se[0], abs=0.02 * se[0])
+    assert by_list.upper == pytest.approx(theta[0] + Z95 * se[0], abs=0.02 * se[0])

@@ -365,6 +365,25 @@ class Scene(eqx.Module):
                            new.global_ambient.astype(o.global_ambient.dtype)))
         return eqx.tree_at(lambda s: s.options, self, new)
 
+    def replace_camera(self, **changes) -> Scene:
+        """A copy of the scene with some camera values changed (``width=32, height=32``,
+        ``eye=[0, 2, 5]``: another view or size of the same scene; the width and height are
+        static, so ``eqx.tree_at`` cannot set them). New values take the scene's float
+        type."""
+        c = self.camera
+        kw = dict(eye=c.eye, target=c.target, up=c.up, fov_y=c.fov_y, width=c.width,
+                  height=c.height)
+        unknown = sorted(set(changes) - set(kw))
+        if unknown:
+            raise TypeError(f"replace_camera: unknown camera value(s) {', '.join(unknown)} "
+                            f"(valid: {', '.join(kw)})")
+        kw.update(changes)
+        new = Camera(**kw)
+        new = eqx.tree_at(lambda q: (q.eye, q.target, q.up, q.fov_y), new,
+                          tuple(getattr(new, k).astype(getattr(c, k).dtype)
+                                for k in ("eye", "target", "up", "fov_y")))
+        return eqx.tree_at(lambda s: s.camera, self, new)
+
     def astype(self, dtype) -> Scene:
         """The same scene with every float leaf cast to ``dtype`` (float32 or float64)."""
         if _dtype_or_none(dtype) not in FLOAT_TYPES:

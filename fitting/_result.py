@@ -105,7 +105,8 @@ class FitResult:
         return self.scenes[0]
 
     def table(self, truth: dict[str, np.ndarray] | None = None) -> str:
-        """A plain-text table: parameter, (true), initial, fitted +- standard error."""
+        """A plain-text table: parameter, (true), initial, fitted +- standard error.
+        ``truth``: {parameter name: value}, a number standing for every component."""
         if truth is not None and not isinstance(truth, dict):
             raise TypeError(f"truth must be a dict {{parameter name: value}}, not "
                             f"{type(truth).__name__}")
@@ -115,6 +116,9 @@ class FitResult:
                            f"{', '.join(self.names)})")
         flat = lambda d: np.concatenate([np.ravel(d[n]) for n in self.names])  # noqa: E731
         ini, val, se = flat(self.initial), flat(self.value), flat(self.stderr)
+        if truth is not None:  # one number for every component, as scene files write ks = 0.5
+            truth = {**truth, **{n: np.broadcast_to(truth[n], np.shape(self.value[n]))
+                                 for n in self.names if np.size(truth[n]) == 1}}
         for n in self.names if truth is not None else ():
             if np.size(truth[n]) != np.size(self.value[n]):
                 raise ValueError(f"truth[{n!r}] has {np.size(truth[n])} value(s); the "

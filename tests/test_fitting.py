@@ -1677,9 +1677,14 @@ def test_result_report(material_fit, scene_a, tmp_path):
     check_table(res, res.table(truth=truth), truth)
     with pytest.raises(TypeError, match="truth must be a dict"):
         res.table(truth="x")  # (was a KeyError)
-    with pytest.raises(ValueError, match=re.escape("truth['materials.red.ka'] has 1 value(s); "
+    with pytest.raises(ValueError, match=re.escape("truth['materials.red.ka'] has 2 value(s); "
                                                    "the parameter has 3")):
-        res.table(truth={n: [1.0] for n in MATERIAL})  # (was an IndexError)
+        res.table(truth={n: [1.0, 2.0] for n in MATERIAL})  # (was an IndexError)
+    # one number stands for every component, as a scene file's ks = 0.5 does (had been
+    # refused: "has 1 value(s)")
+    ones = {n: 0.25 for n in MATERIAL}
+    check_table(res, res.table(truth=ones),
+                {n: np.full(res.value[n].shape, 0.25) for n in MATERIAL})
     import json
 
     path = tmp_path / "report.json"

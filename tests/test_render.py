@@ -1155,3 +1155,25 @@ def test_lower_level_functions_check_their_arguments():
     # pixel's radiance equals the render's
     np.testing.assert_allclose(dp.shade(scene, hit, d, jnp.zeros(1, int)),
                                dp.radiance(scene, eye, d)[0])
+
+
+def test_replace_camera_gives_the_scene_a_file_with_that_camera_gives():
+    """Another view or size of a loaded scene (a review: width and height are static, so
+    eqx.tree_at cannot set them, and replace_options does not take them)."""
+    import pathlib
+
+    src = (pathlib.Path(__file__).parents[1] / "examples" / "scene.toml").read_text()
+    scene = dp.loads_scene(src)
+    moved = scene.replace_camera(width=20, height=16, eye=[0.5, 2, 5], fov_y=40)
+    edited = (src.replace("width = 160", "width = 20").replace("height = 120", "height = 16")
+              .replace("eye = [0, 1.5, 5]", "eye = [0.5, 2, 5]")
+              .replace("fov_y = 45", "fov_y = 40"))
+    assert edited != src
+    want = dp.loads_scene(edited)
+    assert (moved.camera.width, moved.camera.height) == (20, 16)
+    assert jax.tree_util.tree_structure(moved) == jax.tree_util.tree_structure(want)
+    assert helpers.tree_allclose(moved, want, rtol=0, atol=0)
+    assert moved.camera.eye.dtype == scene.camera.eye.dtype
+    np.testing.assert_array_equal(np.asarray(dp.render(moved)), np.asarray(dp.render(want)))
+    with pytest.raises(TypeError, match=r"replace_camera: unknown camera value\(s\) look_at"):
+        scene.replace_camera(look_at=[0, 0, 0])

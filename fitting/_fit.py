@@ -1485,9 +1485,14 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         scenes=list(fitted_scenes),
         n_residuals=n_used,
         dof=unc.dof,
-        scale_free={s.name: scale_free_summary(theta[sl], unc.estimable[sl, sl],
-                                               [r[sl] for r in unc.free_directions])
-                    for s, sl in scale_free},
+        # (a free direction with no share on the value, by the rule that marks its
+        # components' errors infinite, leaves it alone: a direction and an unused
+        # material's kd free had leaked 1e-19 onto it and made its angle error infinite)
+        scale_free={s.name: scale_free_summary(
+            theta[sl], unc.estimable[sl, sl],
+            [r[sl] for r, w in zip(unc.free_directions, unc.null_directions)
+             if np.any(np.abs(w[sl]) > 1e-3)])
+            for s, sl in scale_free},
     )
 
 
@@ -1706,8 +1711,15 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     variance = prep.pop("variance")
     item_variances = (_each(variance, b, f"a batch of {b}", "item", variance=True) if b > 1
                       else [variance])
-    setups = [_setup(t, s, free, boxes=boxes, weights=w, variance=v, **prep)
-              for t, s, w, v in zip(targets_b, scenes_b, item_weights, item_variances)]
+    setups = []
+    for k, args in enumerate(zip(targets_b, scenes_b, item_weights, item_variances)):
+        try:
+            setups.append(_setup(args[0], args[1], free, boxes=boxes, weights=args[2],
+                                 variance=args[3], **prep))
+        except FitError as e:  # (a batch's item had not been named: "every pixel is
+            if b == 1:  # masked out" of which?)
+                raise
+            raise FitError(f"item {k} of the batch: {e}") from None
     scenes_b = [list(st.args[0]) for st in setups]  # (checked: arrays of one float type)
     s0 = setups[0]
     for k, item in enumerate(scenes_b[1:], 1):  # (had been a pytree error from stacking)

@@ -251,6 +251,10 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     _check_data(targets, result, free, options, prep)
     lo, hi = component_bounds(view)
     dof = result.dof
+    if dof == 0 and not absolute:  # (F(1, 0) has no quantile: a zero-width interval)
+        raise FitError(f"the fit has no degree of freedom left ({result.n_residuals} "
+                       f"residuals for as many free values): intervals scaled by its "
+                       f"residual variance are undefined; give sigma")
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
     # (a noise-free fit's variance may be 0: every step then leaves the interval)
     scale = 1.0 if absolute else max(result.loss / dof, np.finfo(np.float64).tiny)

@@ -187,8 +187,11 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             kept.append((g / np.linalg.norm(g), block))
             gauged |= block
     dead, weak = dead & ~gauged, weak & ~gauged
-    dof = max(n_used - p + len(kept), 1)  # the gauges are not values the data fit
-    variance = float(rss) / dof  # chi^2 / dof when the residuals are in noise sigmas
+    dof = max(n_used - p + len(kept), 0)  # the gauges are not values the data fit
+    # chi^2 / dof when the residuals are in noise sigmas; undefined without a degree of
+    # freedom (as many residuals as free values are fitted exactly: the variance had been
+    # RSS / 1, ~0, and every scaled error ~0, without a word: a review)
+    variance = float(rss) / dof if dof > 0 else float("nan")
     s2 = variance if scale_by_residuals else 1.0
 
     # Coordinates: the other components as they are, and for each gauged value an
@@ -277,7 +280,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
         described.append(n * (n_len / w_len))  # (T v / colr) / |w|: linear in v, as w is
         unconstrained |= np.abs(w) > 1e-3
     var = np.diag(cov).copy()
-    var[unconstrained] = np.inf
+    var[unconstrained | np.isnan(var)] = np.inf
     stderr = np.sqrt(np.maximum(var, 0.0))
     # (a covariance of unconstrained values is not one: NaN there, as their correlations)
     cov[unconstrained, :] = np.nan
@@ -291,8 +294,15 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     corr[:, undefined] = np.nan
 
     warnings = []
+    if dof == 0 and scale_by_residuals:
+        warnings.append(f"{n_used} residual(s) for {p - len(kept)} free value(s): no degree "
+                        f"of freedom is left to estimate the noise from (the fit reproduces "
+                        f"the target exactly), so the standard errors, scaled by the "
+                        f"residual variance, are undefined (infinite); give sigma, or "
+                        f"weights in noise units with scale_covariance=False")
     # With absolute weights chi^2 / dof is ~1 +- sqrt(2 / dof) when the noise model holds.
-    if check_chi2 and not scale_by_residuals and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
+    if check_chi2 and not scale_by_residuals and dof > 0 \
+            and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
         off = (f"by ~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x" if variance > 0
                else "without bound (the residuals are all 0: a noise-free target?)")
         warnings.append(

@@ -287,6 +287,9 @@ def test_batch_fit_takes_one_weight_array_per_item(noise_study):
                            flat(batch[k].stderr, MATERIAL), rtol=1e-4)
     with pytest.raises(FitError, match="3 weight arrays for a batch of 2"):
         fitting.fit_batch(noisy[:2], start, MATERIAL, weights=w + w[:1])
+    # an item that cannot be fitted is named (a review)
+    with pytest.raises(FitError, match="^item 1 of the batch: every pixel is masked out"):
+        fitting.fit_batch(noisy[:2], start, MATERIAL, weights=[w[0], 0 * w[1]])
 
 
 def test_batch_fit_takes_a_stacked_scene(noise_study, scene_a):
@@ -865,6 +868,51 @@ def test_max_steps_caps_the_solve_and_reuses_the_compiled_program(scene_a, targe
 
 
 # ----------------------------------------------------------------------------- identifiability
+
+
+def test_a_fit_without_a_degree_of_freedom_has_no_scaled_errors():
+    """As many residuals as free values (a 1 x 1 image, kd free) are fitted exactly: the
+    residual variance is undefined, so errors scaled by it are infinite, with a warning
+    (they had been ~1e-7, dof 1, no warning: a review); with sigma they are absolute:
+    sigma / (dI/dkd) per channel, the image being linear in kd without the clamp."""
+    scene = helpers.example_scene(1, 1).replace_options(clamp=False)
+    at = lambda kd: np.asarray(render(eqx.tree_at(  # noqa: E731
+        lambda s: s.materials.kd, scene, scene.materials.kd.at[0].set(kd))), np.float64)
+    slope = (at(1.0) - at(0.0))[0, 0]
+    assert np.all(slope > 0)  # the pixel sees the sphere
+    y = np.asarray(render(scene), np.float64) + 0.01 * np.random.default_rng(0).standard_normal(
+        (1, 1, 3))
+    res = fitting.fit(y, scene, KD)
+    assert res.dof == 0 and np.all(np.isinf(res.stderr[KD[0]]))
+    assert any("no degree of freedom is left" in w for w in res.warnings)
+    with pytest.raises(FitError, match="no degree of freedom left"):
+        fitting.profile(y, scene, KD, ["materials.red.kd[r]"], result=res)
+    known = fitting.fit(y, scene, KD, sigma=0.01)
+    np.testing.assert_allclose(known.stderr[KD[0]], 0.01 / slope, rtol=1e-6)
+    assert not known.warnings
+
+
+def test_a_directions_angle_error_ignores_a_parameter_the_images_do_not_see(scene_a):
+    """A light direction free beside a material no object uses (and another value): the
+    material's free directions had leaked ~1e-19 onto the direction through rounding, and
+    its angle error became infinite (a review). It is the one without that material."""
+    m = scene_a.materials
+    mats = dp.Materials(ka=np.vstack([m.ka, [[0.1] * 3]]), kd=np.vstack([m.kd, [[0.5] * 3]]),
+                        ks=np.vstack([m.ks, [[0.2] * 3]]), alpha=np.append(m.alpha, 4.0),
+                        ke=0.0, names=(*m.names, "unused"))
+    scene = dp.Scene(scene_a.camera, mats, scene_a.spheres, scene_a.planes, scene_a.lights,
+                     scene_a.options)
+    y = np.asarray(render(scene), np.float64) + 0.01 * np.random.default_rng(0).standard_normal(
+        (H, W, 3))
+    both = fitting.fit(y, scene, ["lights.1.direction", "materials.unused.kd",
+                                  "materials.red.ks"], sigma=0.01)
+    alone = fitting.fit(y, scene, ["lights.1.direction", "materials.red.ks"], sigma=0.01)
+    assert np.all(np.isinf(both.stderr["materials.unused.kd"]))
+    got = both.scale_free["lights.1.direction"]
+    want = alone.scale_free["lights.1.direction"]
+    assert np.isfinite(got["angle_stderr_deg"])
+    assert got["angle_stderr_deg"] == pytest.approx(want["angle_stderr_deg"], rel=1e-4)
+    np.testing.assert_allclose(got["unit_stderr"], want["unit_stderr"], rtol=1e-4)
 
 
 def test_ambient_reflectance_and_light_ambient_are_degenerate(scene_a):

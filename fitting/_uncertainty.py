@@ -222,7 +222,15 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # fraction of the cost of an SVD of the tall n x p Jacobian.
     colr = np.sqrt(np.maximum(np.diag(Gr), 0.0))
     colr_safe = np.where(colr <= 1e-150, 1.0, colr)
-    ev, vecs = np.linalg.eigh(Gr / np.outer(colr_safe, colr_safe))
+    scaled = Gr / np.outer(colr_safe, colr_safe)
+    # A component too weak to measure is taken as one the images do not depend on: its
+    # column out of the decomposition, so that a well-measured value collinear with it
+    # keeps its error (column scaling had made the two equal, and the well-measured one
+    # "identifiable only up to a change" it does not make: ke beside a light's ambient
+    # acting through ka = 1e-8, a review); it is free by itself below.
+    for k in np.flatnonzero(weak):
+        scaled[where[int(k)], :] = scaled[:, where[int(k)]] = 0.0
+    ev, vecs = np.linalg.eigh(scaled)
     order = np.argsort(ev)[::-1]
     sv = np.sqrt(np.maximum(ev[order], 0.0))
     vt = vecs[:, order].T  # rows: right singular vectors, in scaled reduced coordinates

@@ -2231,3 +2231,24 @@ def test_name_prefixes_end_at_a_dot_and_open_bounds_exclude_their_end():
         with pytest.raises(FitError, match=rf"{re.escape(name)} = \[0\.0\] is outside its "
                                            rf"bounds {message}"):
             check_initial(view, np.zeros(1))
+
+
+def test_a_value_collinear_with_one_too_weak_to_measure_keeps_its_error():
+    """k and a with a's image column 1e-8 times k's (a light's ambient acting through ka =
+    1e-8, beside ke; a review): a is below rcond, so it is taken as a value the images do
+    not depend on, and k's standard error is that of k alone, 1 / |column| (by hand: the
+    column (1, 2), |column| = sqrt(5)); column scaling had made the two columns equal and
+    k's error infinite, "identifiable only up to a change" along a direction that in
+    natural units moves k by 1e-8 of a's range."""
+    jac = np.array([[1.0, 1e-8], [2.0, 2e-8], [0.0, 0.0]])
+    u = fitting.analyse_gram(jac.T @ jac, 1.0, ["k", "a"], ["k", "a"], 40,
+                             scale_by_residuals=False, check_chi2=False)
+    np.testing.assert_allclose(u.stderr, [1.0 / np.sqrt(5.0), np.inf], rtol=1e-12)
+    assert len(u.warnings) == 1 and u.warnings[0].startswith(
+        "a is not identifiable from these data: across its range it changes the images by "
+        "at most 1e-08")
+    # well-measured and exactly collinear (a's column 0.5 k's): both free, as before
+    u = fitting.analyse_gram((jac * [1.0, 5e7]).T @ (jac * [1.0, 5e7]), 1.0, ["k", "a"],
+                             ["k", "a"], 40, scale_by_residuals=False, check_chi2=False)
+    assert np.all(np.isinf(u.stderr)) and "k and a are identifiable only in combination" \
+        in u.warnings[0]

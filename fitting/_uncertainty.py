@@ -313,9 +313,13 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
             and abs(variance - 1.0) > 5.0 * np.sqrt(2.0 / dof):
         off = (f"by ~{max(np.sqrt(variance), 1 / np.sqrt(variance)):.3g}x" if variance > 0
                else "without bound (the residuals are all 0: a noise-free target?)")
+        # (a fit in a local minimum is one cause of a large chi^2: a start on ks = 0 had
+        # ended at ks = 1, alpha 75 against 0.5, 32, chi^2 / dof 1.87; a review)
+        basin = (", or the fit ended in a local minimum (several starts: starts=8)"
+                 if variance > 1 else "")
         warnings.append(
             f"chi^2 / dof = {variance:.3g} with the given noise sigmas, far from 1: the noise "
-            f"level or the model is wrong, and the standard errors are "
+            f"level or the model is wrong{basin}, and the standard errors are "
             f"{'too small' if variance > 1 else 'too large'} {off} "
             f"(leave sigma out to scale them by the residuals)")
     # one warning per set of parameters involved, listing every direction (per-channel

@@ -1627,6 +1627,28 @@ def test_a_known_sigma_gives_absolute_errors_and_checks_chi2(noise_study, scene_
                for w in wrong.warnings), wrong.warnings
 
 
+def test_a_fit_in_a_local_minimum_is_pointed_to_several_starts():
+    """A start on ks = 0 of the red sphere (ks, alpha, kd and the light free, 24 x 18, the
+    review's case): the solve ends in the other corner (ks at 1, alpha ~2x the truth), a
+    local minimum that no local test can see; its chi^2 / dof with the true sigma says so
+    and names several starts, which find the fit from the truth."""
+    scene = helpers.example_scene(24, 18)
+    free = ["materials.red.kd", "materials.red.ks", "materials.red.alpha",
+            "lights.0.position"]
+    y = np.asarray(render(scene), np.float64) + SIGMA * np.random.default_rng(0) \
+        .standard_normal((18, 24, 3))
+    ks = jnp.asarray(scene.materials.ks)
+    on_bound = with_leaves(scene, **{"materials.ks": ks.at[0].set(0.0)})
+    corner = fitting.fit(y, on_bound, free, sigma=SIGMA)
+    best = fitting.fit(y, scene, free, sigma=SIGMA)
+    assert corner.loss > 1.5 * best.loss and np.all(corner.value["materials.red.ks"] > 0.9)
+    assert any(w.startswith("chi^2 / dof") and "or the fit ended in a local minimum "
+               "(several starts: starts=8)" in w for w in corner.warnings), corner.warnings
+    assert not any(w.startswith("chi^2") for w in best.warnings)
+    again = fitting.fit(y, on_bound, free, sigma=SIGMA, starts=8)
+    assert again.loss == pytest.approx(best.loss, rel=1e-4)
+
+
 def test_a_value_at_its_bound_is_named(scene_a):
     """A truth of ks = 0 (a matte sphere): the fit ends at the bound, where a symmetric
     standard error says nothing about the one-sided uncertainty."""

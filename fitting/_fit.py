@@ -1429,7 +1429,8 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
             f"{', '.join(f'{comp[i]} = {theta[i]:.4g}' for i in at)} ended at a bound: "
             f"the uncertainty there is one-sided, which a standard error (symmetric, from "
             f"the curvature) does not describe (fitting.profile, --profile: an interval "
-            f"that stops at the bound)")
+            f"that stops at the bound); values at bounds can also be a local minimum's "
+            f"corner, which several starts (starts=8) tell from the best fit")
     if near:
         warnings.append(
             f"{', '.join(f'{comp[i]} = {theta[i]:.4g} +- {unc.stderr[i]:.3g}' for i in near)}"

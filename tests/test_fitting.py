@@ -1644,6 +1644,9 @@ def test_a_fit_in_a_local_minimum_is_pointed_to_several_starts():
     assert corner.loss > 1.5 * best.loss and np.all(corner.value["materials.red.ks"] > 0.9)
     assert any(w.startswith("chi^2 / dof") and "or the fit ended in a local minimum "
                "(several starts: starts=8)" in w for w in corner.warnings), corner.warnings
+    # (without sigma there is no chi^2 to tell: the bounds' warning names several starts)
+    assert any("ended at a bound" in w and "local minimum's corner, which several starts "
+               "(starts=8) tell" in w for w in corner.warnings), corner.warnings
     assert not any(w.startswith("chi^2") for w in best.warnings)
     again = fitting.fit(y, on_bound, free, sigma=SIGMA, starts=8)
     assert again.loss == pytest.approx(best.loss, rel=1e-4)

@@ -1417,6 +1417,15 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
                        check_chi2=name == "successful", gauges=gauges)
     warnings = list(setup.notes) + list(unc.warnings)
+    if setup.residual.saturation_aware and all(
+            np.all(np.asarray(sat)[np.asarray(w) > 0])
+            for w, sat in zip(setup.args[2], setup.args[3])):
+        # (a target all at the clip had been fitted without a word: a light position
+        # "measured" +- 7e-5, an edge-case review)
+        warnings.insert(0, f"every one of the {setup.n_used} target values fitted is at "
+                           f"the clip (censored): the fit knows only that each prediction "
+                           f"is at least the clip, so its values and errors rest on no "
+                           f"measured value")
     width = np.where(bounded, hi - lo, 1.0)
     finite = np.isfinite(unc.stderr)
     at = [i for i in range(theta.size)

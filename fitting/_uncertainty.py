@@ -118,12 +118,14 @@ def _single(names: list[str], dead: bool, effect: float) -> str:
     one = len(names) == 1
     who = f"{', '.join(names)} {'is' if one else 'are'}"
     if dead:
+        # (at the weighted values: zero weights had read as the images not changing)
         return (f"{who} not identifiable from these data: the images do not change with "
-                f"{'it' if one else 'them'} at any pixel (also the case for a value that acts "
+                f"{'it' if one else 'them'} at any pixel the fit weighs (also the case for a "
+                f"value that acts "
                 f"only through a hard edge, such as a spot's cutoff with smooth = 0)")
     return (f"{who} not identifiable from these data: across {'its' if one else 'their'} "
-            f"range {'it' if one else 'each'} changes the images by at most {effect:.2g} of "
-            f"what the most influential value does (below rcond)")
+            f"range (bounds, or a box) {'it' if one else 'each'} changes the images by at "
+            f"most {effect:.2g} of what the most influential value does (below rcond)")
 
 
 def analyse(jac: np.ndarray, residuals: np.ndarray, names: list[str], bases: list[str],

@@ -1042,6 +1042,13 @@ def test_saturation_aware_fit_does_not_count_censored_values(scene_a):
     # the censored values the fitted render predicts at or above 1 are not counted
     fitted = np.asarray(render(res.scenes[0].replace_options(clamp=False)))
     assert res.n_residuals == target.size - int(np.sum(censored & (fitted >= 1.0)))
+    assert not any("(censored)" in w for w in res.warnings)
+    # a target all at the clip: nothing measured, which the fit says (a review: a light
+    # position had come back +- 7e-5 without a word)
+    res = fitting.fit(np.ones_like(target), bright, ["materials.red.kd"], sigma=sigma,
+                      saturation_aware=True)
+    assert res.warnings[0].startswith(f"every one of the {target.size} target values "
+                                      f"fitted is at the clip (censored)")
 
 
 def test_stall_test_counts_the_residuals_of_the_result(scene_a, monkeypatch):
@@ -1812,11 +1819,12 @@ def test_a_component_too_weak_to_measure_is_unidentifiable():
     assert np.isinf(u.stderr[1]) and np.isinf(u.stderr[2])
     assert np.isnan(u.covariance[1, 1]) and np.isnan(u.covariance[0, 2])
     assert u.warnings == [
-        "b[r] is not identifiable from these data: across its range it changes the images "
-        "by at most 5e-10 of what the most influential value does (below rcond)",
+        "b[r] is not identifiable from these data: across its range (bounds, or a box) it "
+        "changes the images by at most 5e-10 of what the most influential value does "
+        "(below rcond)",
         "c is not identifiable from these data: the images do not change with it at any "
-        "pixel (also the case for a value that acts only through a hard edge, such as a "
-        "spot's cutoff with smooth = 0)"]
+        "pixel the fit weighs (also the case for a value that acts only through a hard "
+        "edge, such as a spot's cutoff with smooth = 0)"]
     # the span decides: the same column over a 1e10 times wider range is measurable
     wide = fitting.analyse_gram(np.diag([4.0, 1e-18]), 10.0, ["a", "b"], ["a", "b"], 100,
                                 spans=np.array([1.0, 1e10]))
@@ -2000,7 +2008,8 @@ def test_a_direction_the_images_do_not_depend_on_is_left_to_the_dead_rule(scene_
     alone = fitting.fit(y, s, ["materials.red.kd"], sigma=0.01)
     assert both.warnings[-1].startswith(
         "lights.1.direction[x], lights.1.direction[y], lights.1.direction[z] are not "
-        "identifiable from these data: the images do not change with them at any pixel")
+        "identifiable from these data: the images do not change with them at any pixel the "
+        "fit weighs")
     np.testing.assert_allclose(both.stderr["materials.red.kd"],
                                alone.stderr["materials.red.kd"], rtol=1e-6)
     assert both.scale_free["lights.1.direction"]["angle_stderr_deg"] == np.inf
@@ -2270,8 +2279,8 @@ def test_a_value_collinear_with_one_too_weak_to_measure_keeps_its_error():
                              scale_by_residuals=False, check_chi2=False)
     np.testing.assert_allclose(u.stderr, [1.0 / np.sqrt(5.0), np.inf], rtol=1e-12)
     assert len(u.warnings) == 1 and u.warnings[0].startswith(
-        "a is not identifiable from these data: across its range it changes the images by "
-        "at most 1e-08")
+        "a is not identifiable from these data: across its range (bounds, or a box) it "
+        "changes the images by at most 1e-08")
     # well-measured and exactly collinear (a's column 0.5 k's): both free, as before
     u = fitting.analyse_gram((jac * [1.0, 5e7]).T @ (jac * [1.0, 5e7]), 1.0, ["k", "a"],
                              ["k", "a"], 40, scale_by_residuals=False, check_chi2=False)

@@ -503,8 +503,11 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
             isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES and x.shape == want
             for x, want in zip(leaves, shapes)):
         if not any(isinstance(x, jax.core.Tracer) for x in leaves):
-            while len(_CHECKED) >= 16:
-                _CHECKED.pop(next(iter(_CHECKED)))
+            try:
+                while len(_CHECKED) >= 16:
+                    _CHECKED.pop(next(iter(_CHECKED)), None)
+            except (RuntimeError, StopIteration):  # (another thread's change: no matter)
+                pass
             _CHECKED[id(value)] = weakref.ref(value)
         return value
     types = [x.dtype for x in leaves

@@ -1616,8 +1616,10 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
                    variance=None, space="linear") -> None:
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
-        shown = (f"an array of shape {np.shape(value)}" if np.ndim(value) > 0 else
-                 repr(value))  # (an image's worth of sigmas had been printed whole)
+        # (an image's worth of sigmas had been printed whole)
+        shown = (f"an array of shape {np.shape(value)}"
+                 if isinstance(value, np.ndarray | jax.Array) and np.ndim(value) > 0
+                 else repr(value))
         raise FitError(f"{name} = {shown}: must be {what}")
 
     if not (_number(starts) and float(starts).is_integer() and 1 <= starts <= MAX_STARTS):
@@ -1723,11 +1725,12 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                       else [variance])
     setups = []
     for k, args in enumerate(zip(targets_b, scenes_b, item_weights, item_variances)):
+        # (a batch's item had not been named: "every pixel is masked out", of which?)
         try:
             setups.append(_setup(args[0], args[1], free, boxes=boxes, weights=args[2],
                                  variance=args[3], **prep))
-        except FitError as e:  # (a batch's item had not been named: "every pixel is
-            if b == 1:  # masked out" of which?)
+        except FitError as e:
+            if b == 1:
                 raise
             raise FitError(f"item {k} of the batch: {e}") from None
     scenes_b = [list(st.args[0]) for st in setups]  # (checked: arrays of one float type)
@@ -1868,10 +1871,12 @@ def fit_batch(targets, scene: Scene | Sequence[Scene], free, **options) -> list[
     arrays, one per item, and ``variance`` one function or a list of them (for example
     each sample's ``data_synth`` ``sensor.target_variance``).
     """
-    try:  # (a nested list of one image had been taken as a batch of its rows)
-        shape = np.shape(targets)
-    except ValueError:  # images of different sizes: each is checked by its fit
-        shape = None
+    shape = None  # (a nested list of one image had been taken as a batch of its rows)
+    if isinstance(targets, np.ndarray | jax.Array | list | tuple):
+        try:
+            shape = np.shape(targets)
+        except ValueError:  # images of different sizes: each is checked by its fit
+            pass
     if shape is not None and shape != (0,) and len(shape) != 4:
         raise FitError(f"targets of shape {shape}: fit_batch needs a batch "
                        f"(B, H, W, 3) or a list of (H, W, 3) images (one image: fit)")

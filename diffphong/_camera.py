@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._safe import TINY, V3, cross, dot, safe_normalize, unit_direction
-from ._scene import Camera, _size
+from ._scene import Camera, _size, require_part
 
 
 def _frame(camera: Camera) -> tuple[V3, V3, V3]:
@@ -27,10 +27,7 @@ def camera_frame(camera: Camera) -> tuple[Array, Array, Array]:
 
 def _one_camera(camera) -> None:
     """Errors for what is not one :class:`Camera` (a scene, a stacked batch)."""
-    if not isinstance(camera, Camera):
-        hint = " (scene.camera)" if hasattr(camera, "camera") else ""
-        raise TypeError(f"camera must be a diffphong.Camera{hint}, not "
-                        f"{type(camera).__name__}")
+    require_part(camera, Camera, "camera")
     if jnp.ndim(camera.eye) != 1:  # (a stacked camera's rows had been taken for x, y, z)
         raise ValueError(f"camera.eye has shape {jnp.shape(camera.eye)}, not (3,): one "
                          f"camera, not a stacked batch of them (eqx.filter_vmap maps over one)")

@@ -27,7 +27,7 @@ from ._safe import (
     unit_direction,
     where3,
 )
-from ._scene import Planes, Spheres
+from ._scene import Planes, Spheres, require_part
 
 #: Hits closer than this (scene units) are ignored ("t > epsilon" of SPEC section 2).
 T_EPSILON = 1e-4
@@ -123,13 +123,6 @@ def vectors(x, name: str):
         raise ValueError(f"{name} has shape {jnp.shape(a)} and dtype {a.dtype}: must be an "
                          f"array of numbers whose last axis holds x, y, z (..., 3)")
     return a
-
-
-def require_part(value, cls, name: str) -> None:
-    """A ``TypeError`` naming ``name`` unless ``value`` is a ``cls`` (``scene.spheres``)."""
-    if not isinstance(value, cls):
-        raise TypeError(f"{name} must be a diffphong.{cls.__name__} (scene.{name}), not "
-                        f"{type(value).__name__}")
 
 
 def _split(origin, direction):

@@ -438,16 +438,26 @@ def require_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
                          f"{np.shape(value.camera.eye)}, not (3,)): {stacked}")
 
 
+def require_part(value, cls, name: str, source: str | None = None) -> None:
+    """A ``TypeError`` naming ``name`` unless ``value`` is a ``cls``; ``source``: where one
+    comes from (default ``scene.<name>``)."""
+    if not isinstance(value, cls):
+        raise TypeError(f"{name} must be a diffphong.{cls.__name__} "
+                        f"({source or f'scene.{name}'}), not {type(value).__name__}")
+
+
 def _short_repr(value) -> str:
     r = repr(value)
     return r if len(r) <= 60 else r[:57] + "..."
 
 
+#: Each part of a scene (``camera``, ``materials``, ...) and its class.
+_PARTS = {f.name: f.type if isinstance(f.type, type) else globals()[f.type]
+          for f in dataclasses.fields(Scene)}
+
 #: Every (part, field) of a scene that holds values, in the order of its leaves.
-_FIELDS = tuple((part.name, f.name) for part in dataclasses.fields(Scene)
-                for f in dataclasses.fields(part.type if isinstance(part.type, type)
-                                            else globals()[part.type])
-                if not f.metadata.get("static"))
+_FIELDS = tuple((part, f.name) for part, cls in _PARTS.items()
+                for f in dataclasses.fields(cls) if not f.metadata.get("static"))
 
 
 #: The float types a scene's values may have.
@@ -478,10 +488,8 @@ _CHECKED: dict[int, weakref.ref] = {}
 def _shapes(materials: int, spheres: int, planes: int, lights: int) -> tuple:
     """The shapes of a scene's leaves, in order, for these counts."""
     count = {"materials": materials, "spheres": spheres, "planes": planes, "lights": lights}
-    cls = {f.name: f.type for f in dataclasses.fields(Scene)}
     return tuple(tuple(int(d) if d.isdigit() else count.get(p, 0)
-                       for d in _dims(globals()[cls[p]] if isinstance(cls[p], str) else cls[p],
-                                      n) or ())
+                       for d in _dims(_PARTS[p], n) or ())
                  for p, n in _FIELDS)
 
 

@@ -21,7 +21,6 @@ from ._geometry import (
     gathered,
     looped,
     occluded_v3,
-    require_part,
     vectors,
 )
 from ._safe import (
@@ -35,7 +34,7 @@ from ._safe import (
     unit_direction,
     where3,
 )
-from ._scene import Scene, checked_scene
+from ._scene import Scene, checked_scene, require_part
 
 #: Shadow rays start this far off the surface, along the viewer-facing normal.
 SHADOW_OFFSET = 1e-3
@@ -233,7 +232,7 @@ def shade(scene: Scene, hit: Hit, ray_dir, material_index):
     does both).
     """
     scene = checked_scene(scene)
-    require_part(hit, Hit, "hit")
+    require_part(hit, Hit, "hit", "from diffphong.intersect")
     ray_dir = vectors(ray_dir, "ray_dir")
     try:
         idx = jnp.asarray(material_index)

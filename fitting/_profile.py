@@ -41,6 +41,7 @@ from ._fit import (
     fit,
     fit_multi,
     free_specs,
+    loss_floor,
     preparation,
 )
 from ._params import FitError, ParamView, available_params, resolve, split_component
@@ -320,10 +321,9 @@ def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> 
     # (without its free set: one compiled loss for every profile with these options)
     residual = dataclasses.replace(st.residual, specs=(), maps=((),) * len(targets))
     rss = float(_rss(residual, list(result.scenes), st.args))
-    eps = 64 * float(np.finfo(result.scene.camera.eye.dtype).eps)
-    # the loss's change from predictions off by eps (|y| + 1) each, at most
-    e2 = sum(float(np.sum(np.square(np.asarray(w) * eps * (np.abs(np.asarray(y)) + 1.0))))
-             for y, w in zip(st.args[1], st.args[2]))
+    # the loss's change, at most, from predictions off by 64 eps relative each: e2 =
+    # sum (64 eps w y)^2, from the fit's rounding level 0.5 sum (eps w y)^2
+    e2 = 2 * 64**2 * float(loss_floor(st.args))
     tol = 1e-3 * result.loss + 2.0 * math.sqrt(result.loss * e2) + e2
     if not abs(rss - result.loss) <= tol:
         raise FitError(f"result is not a fit of these data: its loss is {result.loss:.6g}, "

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 TINY = 1e-12
 
@@ -178,7 +179,13 @@ def safe_pow(base, exponent, threshold=1e-10):
     # call per element, while exp and log are vectorised (the specular pow was 40 % of a
     # 512^2 render). The derivatives are the same expressions; the relative error is
     # ~eps |e log b|, ~1e-5 in float32 for the largest highlights' exponents.
-    return jnp.where(ok, jnp.exp(exponent * jnp.log(b)), jnp.where(exponent == 0, 1.0, 0.0))
+    x = exponent * jnp.log(b)
+    # Where exp(x) underflows to 0, its forward-mode tangent exp(x) (log b de + e db / b)
+    # is 0 * inf for huge exponents (e db / b overflows: float32, alpha = 1e30, gave NaN
+    # JVPs of an image that was finite): 0 there, with a zero derivative.
+    live = x > float(np.log(jnp.finfo(jnp.result_type(b)).tiny))
+    power = jnp.where(live, jnp.exp(jnp.where(live, x, 0.0)), 0.0)
+    return jnp.where(ok, power, jnp.where(exponent == 0, 1.0, 0.0))
 
 
 def safe_div(num, den, eps=TINY):

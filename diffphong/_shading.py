@@ -27,7 +27,6 @@ from ._safe import (
     V3,
     dot,
     materialise,
-    safe_div,
     safe_inv_norm,
     safe_normalize,
     safe_pow,
@@ -50,8 +49,11 @@ def attenuation_denominator(coeffs, q):
 
 def smoothstep(e0, e1, x):
     """Hermite smoothstep from 0 at ``e0`` to 1 at ``e1`` (GLSL's), finite when e0 == e1."""
-    t = jnp.clip(safe_div(x - e0, e1 - e0), 0.0, 1.0)
-    t = jnp.where(e1 > e0, t, jnp.where(x >= e0, 1.0, 0.0))
+    # (a double where on e1 > e0, not safe_div's |den| > 1e-12: a band narrower than
+    # that, float64 smooth <= ~6e-11 degrees, had made t = 0 everywhere and the spot dark)
+    wide = e1 > e0
+    t = jnp.clip((x - e0) / jnp.where(wide, e1 - e0, 1.0), 0.0, 1.0)
+    t = jnp.where(wide, t, jnp.where(x >= e0, 1.0, 0.0))
     return t * t * (3.0 - 2.0 * t)
 
 
@@ -66,7 +68,7 @@ def spot_factor(l: V3, axis, cutoff_deg, exponent, smooth_deg):
     cos_t = -dot(l, s)
     cos_cut = jnp.cos(jnp.deg2rad(cutoff_deg))
     cos_in = jnp.cos(jnp.deg2rad(cutoff_deg - smooth_deg))
-    falloff = safe_pow(cos_t, exponent)
+    falloff = safe_pow(jnp.minimum(cos_t, 1.0), exponent)  # (rounding: see specular_lobe)
     edge = smoothstep(cos_cut, cos_in, cos_t)
     hard = jnp.where(cos_t >= cos_cut, 1.0, 0.0)
     return falloff * jnp.where(smooth_deg > 0, edge, hard)
@@ -78,7 +80,10 @@ def specular_lobe(model: str, l: V3, n: V3, v: V3, ln, alpha):
         c = 2.0 * ln * dot(n, v) - dot(l, v)  # r.v with r = 2 (l.n) n - l
     else:
         c = dot(n, safe_normalize(l + v))
-    return safe_pow(jnp.where(ln > 0, c, 0.0), alpha)
+    # A cosine of unit vectors is at most 1, but its rounding is not: at a mirror-aligned
+    # pixel r.v reached 1 + 1e-7 in float32, which alpha = 1e8 raised to 1e10 (and 1e12
+    # to inf, with NaN derivatives). Capped at 1, S <= 1 for every alpha.
+    return safe_pow(jnp.where(ln > 0, jnp.minimum(c, 1.0), 0.0), alpha)
 
 
 def _lit(o: V3, d: V3, t_max, spheres, planes):
@@ -225,7 +230,9 @@ def shade(scene: Scene, hit: Hit, ray_dir, material_index):
     :func:`diffphong.intersect`.
 
     ``ray_dir``: the unit ray direction ``(..., 3)``, from the eye towards the point (the
-    shading's view vector is ``v = -ray_dir``). ``material_index``: each point's index
+    shading's view vector is ``v = -ray_dir``); it is not normalised here (unlike
+    :func:`diffphong.intersect` and :func:`diffphong.radiance`): pass unit vectors.
+    ``material_index``: each point's index
     into ``scene.materials`` (a value out of range at a hit is a ``ValueError`` where it
     is not traced). The radiance is that of SPEC section 4 before the clamp: it is not clamped,
     and where ``hit`` is False it is not the background (:func:`diffphong.radiance`

@@ -684,3 +684,92 @@ def test_hit_distance_derivative_matches_finite_differences_for_arbitrary_rays()
     assert float(tangent[3]) == 0.0
     grad = jax.grad(lambda h: jnp.sum(t_of(h)))(0.0)
     np.testing.assert_allclose(float(grad), float(jnp.sum(fd)), rtol=1e-7)
+
+
+# ----------------------------------------------------------------------------- float32 rounding
+
+
+def _jvp_all_leaves(scene, seed=0):
+    """The image's JVP along a random tangent of every float leaf (one program per structure)."""
+    params, static = eqx.partition(scene, eqx.is_inexact_array)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    rng = np.random.default_rng(seed)
+    t = jax.tree_util.tree_unflatten(
+        treedef, [jnp.asarray(rng.normal(size=np.shape(x)), x.dtype) for x in leaves])
+    return _render_jvp(params, t, static)
+
+
+@eqx.filter_jit
+def _render_jvp(params, t, static):
+    return jax.jvp(lambda p: dp.render(eqx.combine(p, static)), (params,), (t,))
+
+
+def test_tiny_sphere_is_finite_in_float32():
+    """A sphere of radius 1.1e-6 (scene files accept radii above 1e-6) hit by the centre
+    ray at |p| = 2: the hit point's float32 rounding (~1e-7) is ~10 % of the radius, so
+    (p - c) / r is up to ~1.1 long (README: not normalised, which cost 1.3-1.5x of the
+    forward render at 512^2), l.n and r.v exceed 1, and (r.v)^1e4 had been inf (image and
+    every derivative non-finite). The cosine's cap at 1 keeps S <= 1."""
+    scene = build(**down(sphere=([0.0, 0.0, 2.0], 1.1e-6))).astype(jnp.float32)
+    scene = eqx.tree_at(lambda s: s.materials.alpha, scene, jnp.full((2,), 1e4, jnp.float32))
+    aux = dp.render_aux(scene)
+    on = np.asarray(aux.object_id) == 0
+    assert on.sum() >= 1
+    assert np.linalg.norm(np.asarray(aux.normal), axis=-1)[on].max() > 1.01  # (the setting)
+    assert_finite_gradient(scene, jnp.asarray(WEIGHTS, jnp.float32))
+    img, dimg = _jvp_all_leaves(scene)
+    assert np.all(np.isfinite(np.asarray(img))) and np.all(np.isfinite(np.asarray(dimg)))
+
+
+def _mirror_scenes():
+    """Planes seen head-on from a point light at the eye (specular only, unattenuated,
+    ks = Ls = 1), in float32: the centre pixels are mirror-aligned, r.v = 1 up to rounding."""
+    rng = np.random.default_rng(1)
+    for _ in range(24):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        eye = list(n * rng.uniform(1, 5))
+        scene = build(eye=eye, target=[0.0, 0.0, 0.0], up=(0.3, 0.7, 0.1), fov_y=1.0,
+                      sphere=([40.0, 40.0, 40.0], 1.0), plane=[*n, 0.0], global_ambient=0.0,
+                      lights=dict(point=dict(position=eye, specular=1.0,
+                                             attenuation=[1.0, 0.0, 0.0])))
+        for f, v in [("ka", 0.0), ("kd", 0.0), ("ks", 1.0), ("ke", 0.0)]:
+            scene = eqx.tree_at(lambda s, f=f: getattr(s.materials, f), scene,
+                                jnp.full((2, 3), v))
+        yield scene.astype(jnp.float32)
+
+
+@pytest.mark.parametrize("model", ["phong", "blinn-phong"])
+def test_specular_lobe_is_at_most_one_at_huge_shininess_in_float32(model):
+    """S = max(r.v, 0)^alpha <= 1: r.v's rounding above 1 (1 + 1e-7) had been raised to
+    the power: at alpha = 1e8 a highlight of 1e10 (one light of unit specular colour), at
+    1e12 inf with NaN gradients, and at 1e30 NaN JVPs where exp(alpha log b) underflows
+    (0 times an overflowed tangent)."""
+    w = jnp.asarray(WEIGHTS, jnp.float32)
+    for scene in _mirror_scenes():
+        scene = scene.replace_options(model=model)
+        for alpha in (1e4, 1e8, 1e12, 1e30):
+            s = eqx.tree_at(lambda s: s.materials.alpha, scene,
+                            jnp.full((2,), alpha, jnp.float32))
+            img, _ = assert_finite_gradient(s, w)
+            assert img.max() <= 1.0 + 1e-6, (alpha, img.max())
+            _, dimg = _jvp_all_leaves(s)
+            assert np.all(np.isfinite(np.asarray(dimg))), alpha
+
+
+@pytest.mark.parametrize("smooth", [1e-11, 1e-12, 1e-15])
+def test_spot_with_a_very_narrow_smooth_band_is_the_hard_edged_spot(smooth):
+    """smooth -> 0+ tends to the hard cone. The smoothstep's band cos(cutoff - smooth) -
+    cos(cutoff) had gone through safe_div, which reads a denominator below 1e-12 as 0: in
+    float64, smooth <= ~6e-11 degrees (cutoff 25) gave t = 0 at every point, and the spot
+    lit nothing."""
+    spot = dict(cutoff=25.0, exponent=0.0, position=[0.0, 0.0, 2.0],
+                direction=[0.0, 0.0, -1.0], diffuse=1.0, specular=1.0, ambient=0.0)
+    hard = build(**down(spot=dict(spot, smooth=0.0)))
+    soft = build(**down(spot=dict(spot, smooth=smooth)))
+    lit = np.asarray(value_and_grad(hard, jnp.asarray(WEIGHTS))[0][1])
+    img, _ = assert_finite_gradient(soft)
+    no_spot = build(**down(spot=dict(spot, diffuse=0.0, specular=0.0)))
+    dark = np.asarray(value_and_grad(no_spot, jnp.asarray(WEIGHTS))[0][1])
+    assert np.any(lit > dark + 1e-3)  # the hard spot lights some pixels
+    np.testing.assert_allclose(img, lit, rtol=1e-12, atol=1e-12)

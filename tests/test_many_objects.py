@@ -17,6 +17,12 @@ from diffphong import _geometry as G
 from tests import helpers
 from tests.test_gradients import FAST_COMPILE
 
+#: FAST_COMPILE without XLA:CPU's fusion emitters: at optimisation level 0 they compiled
+#: the unrolled three-sphere program's JVP wrongly (jaxlib 0.10.2: three tangents up to
+#: 0.006 off finite differences, which the default options, the looped program and this
+#: one match to 6e-9; README, "A miscompiled forward-mode derivative")
+EXACT_FAST = {**FAST_COMPILE, "xla_cpu_use_fusion_emitters": False}
+
 
 def _lights(n_point=0):
     rows = [dict(position=[-1, 5, 2], direction=[0.2, -1, -0.4], cutoff=35, smooth=6,
@@ -69,7 +75,7 @@ def _programs(scene, t, w):
         hit = dp.intersect(o, d, s.spheres, s.planes)
         return aux, vg, tan, hit, dp.radiance(s, o, d)[0]
 
-    return jax.jit(run).lower(params).compile(compiler_options=FAST_COMPILE)(params)
+    return jax.jit(run).lower(params).compile(compiler_options=EXACT_FAST)(params)
 
 
 @pytest.mark.parametrize("n_spheres, n_planes, unroll, shadows, samples", [

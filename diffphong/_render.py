@@ -218,7 +218,7 @@ def render_planes(scene: Scene, hits=None) -> tuple[Array, Array, Array]:
     fitting residual passes them (``diffphong._render.primary_hits``, an internal helper)
     when no free parameter moves the camera or the geometry. Leave it ``None``.
     """
-    scene = checked_scene(scene)
+    scene = checked_scene(scene, camera=True)
     image = _image(scene, stored=False)
     if image is not None:
         return image[..., 0], image[..., 1], image[..., 2]
@@ -265,14 +265,15 @@ def render(scene: Scene) -> Float[Array, "h w 3"]:
     Differentiable with respect to every float leaf of the scene.
     """
     # (not a JAX error about an "abstract array" from inside the jit)
-    return _render_jit(checked_scene(scene))
+    return _render_jit(checked_scene(scene, camera=True))
 
 
 def render_aux(scene: Scene) -> RenderOutput:
     """Like :func:`render`, plus depth, normal, object id and hit-mask buffers."""
-    return _render_aux_jit(checked_scene(scene))
+    return _render_aux_jit(checked_scene(scene, camera=True))
 
 
 def render_nojit(scene: Scene, aux: bool = False):
-    """The same computation as :func:`render` without ``jit`` (for checks and debugging)."""
-    return _render(checked_scene(scene), aux=aux)
+    """The same computation as :func:`render` without ``jit`` (for checks and debugging);
+    with ``aux=True`` that of :func:`render_aux` (a :class:`RenderOutput`)."""
+    return _render(checked_scene(scene, camera=True), aux=aux)

@@ -480,8 +480,9 @@ def _dims(cls, name: str) -> tuple[str, ...] | None:
 
 
 #: The scenes :func:`checked_scene` passed last, by id (a weak reference tells a scene from
-#: a later object at the same address), so that rendering one scene again costs no check.
-_CHECKED: dict[int, weakref.ref] = {}
+#: a later object at the same address) and whether its camera was checked, so that
+#: rendering one scene again costs no check.
+_CHECKED: dict[int, tuple[weakref.ref, bool]] = {}
 
 
 @functools.lru_cache(maxsize=64)
@@ -493,16 +494,20 @@ def _shapes(materials: int, spheres: int, planes: int, lights: int) -> tuple:
                  for p, n in _FIELDS)
 
 
-def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> Scene:
+def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED,
+                  camera: bool = False) -> Scene:
     """``value`` after :func:`require_scene`, its values checked: each an array of float32
     or float64 of the shape its field has (``materials.kd``: one row of three per
     material). A value set as a Python number or list (``eqx.tree_at(..., 45.0)``) or an
     integer array is converted to the scene's float type; float16 and other types, and
     wrong shapes, are errors naming the field (they had failed deep inside the render, or
-    rendered NaN or black)."""
+    rendered NaN or black). ``camera``: the camera's values too, as :func:`load_scene`
+    checks them, where they are not traced (a target at the eye had rendered black, an
+    ``up`` parallel to the view or a ``fov_y`` of 0 or 200 an image of no such camera):
+    a ``ValueError`` naming the value."""
     seen = _CHECKED.get(id(value))
-    if seen is not None and seen() is value:  # (checked before: scenes are immutable)
-        return value
+    if seen is not None and seen[0]() is value and (seen[1] or not camera):
+        return value  # (checked before: scenes are immutable)
     require_scene(value, what, stacked)
     leaves = jax.tree_util.tree_leaves(value)
     shapes = _shapes(len(value.materials.names), len(value.spheres.material),
@@ -511,12 +516,14 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
             isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES and x.shape == want
             for x, want in zip(leaves, shapes)):
         if not any(isinstance(x, jax.core.Tracer) for x in leaves):
+            if camera:
+                _check_camera(value.camera, what)
             try:
                 while len(_CHECKED) >= 16:
                     _CHECKED.pop(next(iter(_CHECKED)), None)
             except (RuntimeError, StopIteration):  # (another thread's change: no matter)
                 pass
-            _CHECKED[id(value)] = weakref.ref(value)
+            _CHECKED[id(value)] = (weakref.ref(value), camera)
         return value
     types = [x.dtype for x in leaves
              if isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES]
@@ -542,4 +549,21 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
     for (p, n), x in changes.items():
         value = eqx.tree_at(lambda s, p=p, n=n: getattr(getattr(s, p), n), value,
                             jnp.asarray(x))
+    if camera and not any(isinstance(x, jax.core.Tracer)
+                          for x in jax.tree_util.tree_leaves(value.camera)):
+        _check_camera(value.camera, what)
     return value
+
+
+def _check_camera(c: Camera, what: str) -> None:
+    """A ``ValueError`` naming the first of the camera's values that :func:`load_scene`
+    refuses (see :func:`checked_scene`)."""
+    from ._scene_io import _fmt, camera_problem  # (that module imports this one)
+
+    values = {k: np.asarray(getattr(c, k), np.float64).tolist()
+              for k in ("eye", "target", "up", "fov_y")}
+    problem = camera_problem(**values)
+    if problem is not None:
+        key, reason = problem
+        field = f"{what}'s camera.{key}" if " " in what else f"{what}.camera.{key}"
+        raise ValueError(f"{field} = {_fmt(values[key])}: {reason}")

@@ -64,6 +64,7 @@ each light is written with only the keys its type uses, and ``[render]`` is writ
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import math
 import numbers
@@ -71,6 +72,8 @@ import os
 import re
 import sys
 import tomllib
+import types
+import weakref
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -199,6 +202,13 @@ def _working() -> np.dtype:
     at least its smallest normal number once rounded to it (float32: 1.2e-38), or it is
     the zero vector there. (The renderer normalises directions of any other length.)
     """
+    return _working_type(bool(jax.config.jax_enable_x64))
+
+
+@functools.lru_cache(maxsize=2)
+def _working_type(x64: bool) -> np.dtype:
+    # (by the flag it is called under: JAX's type promotion had taken half of a check's
+    # time, called for each value)
     return np.dtype(jnp.result_type(float))
 
 
@@ -539,14 +549,39 @@ def _parallel(a, b) -> bool:
     return _norm(_cross(a, b)) <= tolerance * na * nb
 
 
+def camera_problem(eye, target, up, fov_y) -> tuple[str, str] | None:
+    """``(key, reason)`` for the first camera value :func:`load_scene` refuses (``target``
+    at the eye, ``up`` zero or parallel to the view, ``fov_y`` outside (0, 180)), or
+    ``None``; the values are sequences of Python floats."""
+    if tuple(target) == tuple(eye):
+        return "target", f"must differ from eye = {_fmt(eye)}"
+    forward = _sub(_rounded(target), _rounded(eye))
+    if _too_short(forward):
+        return "target", (f"is too close to eye = {_fmt(eye)}: target - eye = {_fmt(forward)}"
+                          f" is {_short_note()}")
+    if _parallel(forward, up):
+        return "up", f"must be non-zero and not parallel to target - eye = {_fmt(forward)}"
+    if not 0.0 < fov_y < 180.0:
+        return "fov_y", "must be in (0, 180)"
+    if not _positive(fov_y):
+        return "fov_y", _positive_note(fov_y)
+    return None
+
+
 # --------------------------------------------------------------------------------------
 # The reader
 # --------------------------------------------------------------------------------------
 
 
 class _Reader:
-    def __init__(self, source: str):
+    def __init__(self, source: str, build: bool = True):
         self.source = source
+        self.build = build
+
+    def make(self, cls, *args, **kw):
+        """``cls(*args, **kw)``; when only checking (``build`` false: no arrays made, ~4x
+        faster), just the material names the object tables refer to."""
+        return cls(*args, **kw) if self.build else types.SimpleNamespace(names=kw.get("names"))
 
     # -- errors ------------------------------------------------------------------------
 
@@ -637,7 +672,7 @@ class _Reader:
         spheres = self.spheres(data, materials.names)
         planes = self.planes(data, materials.names)
         lights = self.lights(data)
-        return Scene(camera, materials, spheres, planes, lights, options)
+        return self.make(Scene, camera, materials, spheres, planes, lights, options)
 
     def camera(self, data) -> Camera:
         t = "[camera]"
@@ -651,30 +686,19 @@ class _Reader:
         fov_y = self.get(t, c, "fov_y", _p_number)
         width = self.get(t, c, "width", _p_int)
         height = self.get(t, c, "height", _p_int)
-        self.check(t, c, "target", target != eye, f"must differ from eye = {_fmt(eye)}")
-        forward = _sub(_rounded(target), _rounded(eye))
-        self.check(t, c, "target", not _too_short(forward),
-                   f"is too close to eye = {_fmt(eye)}: target - eye = {_fmt(forward)} is "
-                   f"{_short_note()}")
-        self.check(
-            t,
-            c,
-            "up",
-            not _parallel(forward, up),
-            f"must be non-zero and not parallel to target - eye = {_fmt(forward)}",
-        )
-        self.check(t, c, "fov_y", 0.0 < fov_y < 180.0, "must be in (0, 180)")
-        self.check(t, c, "fov_y", _positive(fov_y), _positive_note(fov_y))
+        problem = camera_problem(eye, target, up, fov_y)
+        if problem is not None:
+            raise self.bad(t, problem[0], c[problem[0]], problem[1])
         for key, n in (("width", width), ("height", height)):
             self.check(t, c, key, n >= 1, "must be a positive integer")
             self.check(t, c, key, n <= MAX_SIZE, TOO_LARGE)
-        return Camera(eye, target, up, fov_y, width, height)
+        return self.make(Camera, eye, target, up, fov_y, width, height)
 
     def render(self, data) -> RenderOptions:
         t = "[render]"
         r = self.table(data, "render")
         if r is None:
-            return RenderOptions()
+            return self.make(RenderOptions)
         self.check_keys(t, r, RENDER_KEYS)
         model = self.get(t, r, "model", _p_str, "phong")
         if "model" in r:
@@ -694,7 +718,8 @@ class _Reader:
         for key, rgb in (("background", background), ("global_ambient", global_ambient)):
             if key in r:
                 self.nonneg(t, r, key, rgb)
-        return RenderOptions(
+        return self.make(
+            RenderOptions,
             background=background,
             global_ambient=global_ambient,
             model=model,
@@ -733,7 +758,8 @@ class _Reader:
             rows["ke"].append(ke)
             names.append(name)
         n = len(names)
-        return Materials(
+        return self.make(
+            Materials,
             ka=np.array(rows["ka"], dtype=np.float64).reshape(n, 3),
             kd=np.array(rows["kd"], dtype=np.float64).reshape(n, 3),
             ks=np.array(rows["ks"], dtype=np.float64).reshape(n, 3),
@@ -765,7 +791,8 @@ class _Reader:
             radii.append(radius)
             mats.append(self.material_ref(t, s, names))
         n = len(mats)
-        return Spheres(
+        return self.make(
+            Spheres,
             np.array(centers, dtype=np.float64).reshape(n, 3),
             np.array(radii, dtype=np.float64).reshape(n),
             mats,
@@ -779,7 +806,7 @@ class _Reader:
             eqs.append(self.plane_equation(t, p))
             mats.append(self.material_ref(t, p, names))
         n = len(mats)
-        return Planes(np.array(eqs, dtype=np.float64).reshape(n, 4), mats)
+        return self.make(Planes, np.array(eqs, dtype=np.float64).reshape(n, 4), mats)
 
     def plane_equation(self, t: str, p: Mapping) -> tuple[float, float, float, float]:
         forms = [k for k in ("equation", "points", "point", "normal") if k in p]
@@ -905,7 +932,7 @@ class _Reader:
         arrays = {
             k: np.array(v, dtype=np.float64).reshape(shapes.get(k, (n, 3))) for k, v in cols.items()
         }
-        return Lights(tuple(kinds), **arrays)
+        return self.make(Lights, tuple(kinds), **arrays)
 
 
 # --------------------------------------------------------------------------------------
@@ -920,7 +947,35 @@ def scene_from_dict(data: Mapping, source: str = "<dict>") -> Scene:
     ``source``, the table, the key and the value) on any problem; see the module docstring
     for the schema.
     """
-    return _Reader(source).scene(data)
+    return _vouched(_Reader(source).scene(data))
+
+
+#: The scenes the reader returned or :func:`check_loadable` passed last, by id (a weak
+#: reference tells a scene from a later object at the same address).
+_LOADABLE: dict[int, weakref.ref] = {}
+
+
+def _vouched(scene: Scene) -> Scene:
+    try:
+        while len(_LOADABLE) >= 64:
+            _LOADABLE.pop(next(iter(_LOADABLE)), None)
+    except (RuntimeError, StopIteration):  # (another thread's change: no matter)
+        pass
+    _LOADABLE[id(scene)] = weakref.ref(scene)
+    return scene
+
+
+def check_loadable(scene: Scene, source: str = "the scene", text: str | None = None) -> None:
+    """The :class:`SceneError` that :func:`load_scene` raises reading the file of ``scene``
+    (:func:`scene_to_dict`, or ``text``), if any: the values the constructors do not check (a
+    radius <= 0, alpha <= 0, ka > 1, attenuation all zero, ...). ~1 ms, once per scene:
+    scenes read by the loader and scenes that passed are remembered."""
+    seen = _LOADABLE.get(id(scene))
+    if seen is not None and seen() is scene:
+        return
+    data = scene_to_dict(scene) if text is None else read_toml(text)
+    _Reader(source, build=False).scene(data)
+    _vouched(scene)
 
 
 def loads_scene(text: str, source: str = "<string>") -> Scene:
@@ -1002,9 +1057,10 @@ def scene_to_dict(scene: Scene, short_floats: bool = False) -> dict:
     complete; ``ke`` is omitted where it is zero; empty object lists are omitted.
     """
     scene = checked_scene(scene)
-    if short_floats:
-        scene = jax.tree_util.tree_map(
-            lambda x: shortest_floats(x) if eqx.is_inexact_array(x) else x, scene)
+    # (host arrays: indexing JAX arrays, one dispatch each, had taken 2.3 ms a scene)
+    scene = jax.tree_util.tree_map(
+        lambda x: (shortest_floats(x) if short_floats else np.asarray(x))
+        if eqx.is_inexact_array(x) else x, scene)
     cam = scene.camera
     opts = scene.options
     out: dict[str, Any] = {
@@ -1109,8 +1165,9 @@ def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False,
     ``short_floats``).
 
     An existing file is refused (``FileExistsError``) unless ``overwrite`` is true, and so
-    are a directory and a missing parent directory (see
-    :func:`diffphong._files.check_output`). The file is written atomically: to a temporary
+    are a directory (``IsADirectoryError``) and a missing parent directory
+    (``FileNotFoundError``; see :func:`diffphong._files.check_output`). The file is
+    written atomically: to a temporary
     file in the same directory, then renamed over ``path``, so a reader never sees a
     partial file and a failure leaves none behind. A scene that :func:`load_scene` would
     refuse (a radius <= 0, alpha <= 0, a NaN: values the constructors do not check) is a
@@ -1122,7 +1179,7 @@ def save_scene(scene: Scene, path: str | os.PathLike, overwrite: bool = False,
                         "(the scene first)")
     text = dumps_scene(scene, short_floats)
     try:
-        loads_scene(text, source="the scene")
+        check_loadable(scene, text=text)
     except SceneError as e:
         raise SceneError(f"{path}: not written: {e} (load_scene would refuse the file)",
                          source=os.fspath(path), table=e.table, key=e.key) from None

@@ -9,6 +9,8 @@ CPU: see BATCH_MODES).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import os
 import time
@@ -29,6 +31,7 @@ from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
 from diffphong._scene import checked_scene, stacked_size, structure_difference
+from diffphong._scene_io import SceneError, check_loadable
 
 from ._bounds import (
     NUDGE,
@@ -1302,6 +1305,33 @@ def free_specs(scenes, free, boxes=None):
     return specs, per_scene
 
 
+#: True inside :func:`fitting.profile`'s fits (see :func:`trusted`).
+TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar("trusted", default=False)
+
+
+@contextlib.contextmanager
+def trusted():
+    """Fits whose scenes need no :func:`loadable` check: a profile's, whose scenes are
+    fits of scenes checked before, with values in their boxes (the check costs ~10 ms a
+    scene, as much as a profile point's fit)."""
+    token = TRUSTED.set(True)
+    try:
+        yield
+    finally:
+        TRUSTED.reset(token)
+
+
+def loadable(scenes) -> None:
+    """A :class:`FitError` for the first value of ``scenes`` that :func:`load_scene` would
+    refuse, fixed values too (a radius of -1 or alpha 0 had been fitted around silently;
+    see :func:`diffphong._scene_io.check_loadable`)."""
+    for k, sc in enumerate(scenes):
+        try:
+            check_loadable(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]")
+        except SceneError as e:
+            raise FitError(f"{e} (load_scene refuses such a scene)") from None
+
+
 def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     if len(targets) != len(scenes):
         raise FitError(f"{len(targets)} targets but {len(scenes)} scenes: give one scene "
@@ -1312,7 +1342,8 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     for k, sc in enumerate(scenes):
         try:
             sc = checked_scene(sc, "the initial scene" if len(scenes) == 1 else f"scenes[{k}]",
-                               stacked="fitting.fit_batch fits one target per scene of it")
+                               stacked="fitting.fit_batch fits one target per scene of it",
+                               camera=True)
         except (TypeError, ValueError) as e:
             raise FitError(str(e)) from None
         # one float type: a float64 value set into a float32 scene (under x64) had made
@@ -1346,6 +1377,8 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
     notes = [f"{n} is shared by the scenes but their initial values differ: the fit "
              f"started from the first scene's that has it" for n in notes]
     check_initial(view, theta0)
+    if not TRUSTED.get():  # (after the free values' bounds, named as parameters)
+        loadable(scenes)
     ys, ws, sats, n_used = [], [], [], 0
     of = counted(len(targets), "target")
     per_target = _each(prep.get("weights"), len(targets), of, "target")
@@ -1824,8 +1857,10 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
 def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult:
     """Fit the free parameters of ``scene`` so that it renders ``target``.
 
-    ``free``: parameter names or prefixes (SPEC section 8), a list or a comma-separated
-    string. Options: ``solver`` (lm | gn | dogleg | bfgs | adam), ``starts``, ``seed``,
+    ``free``: parameter names or prefixes of whole name parts (``materials.red``,
+    ``lights.0``; not ``materials.re``), or one component (``lights.0.position[y]``), a
+    list or a comma-separated string. Options: ``solver`` (lm | gn | dogleg | bfgs |
+    adam), ``starts``, ``seed``,
     ``rtol``, ``atol``, ``max_steps``, ``learning_rate`` (adam), ``boxes`` ({name: (lo,
     hi)}: a box within a parameter's bounds, which it replaces; extra starts are drawn
     uniformly in it), ``mask`` (bool (H, W) array or image path), ``weights``
@@ -1838,7 +1873,10 @@ def fit(target, scene: Scene, free: Sequence[str] | str, **options) -> FitResult
     one per target: residuals times ``1 / sqrt(variance)``, from the observed values first
     and refitted from the model's, as for poisson; absolute standard errors),
     ``poisson_floor`` (default 1e-3), ``saturation_aware``, ``clip``, ``space`` (linear
-    | srgb), ``nan_policy`` (error | mask), ``scale_covariance``, ``rcond``, ``batch``
+    | srgb), ``nan_policy`` (error | mask), ``scale_covariance`` (default None: the
+    covariance is scaled by the residual variance ``loss / dof`` unless ``sigma`` or
+    ``variance`` is given; so with ``weights`` or ``noise = "poisson"`` alone the errors
+    are scaled, not absolute; True or False forces it), ``rcond``, ``batch``
     (auto | vmap | map: how several starts or batch items share the compiled solve, see
     :data:`BATCH_MODES`). Failures to converge come back in ``result.status``; bad
     values raise :class:`FitError`, an unknown option a ``TypeError``.

@@ -41,8 +41,10 @@ from ._fit import (
     fit,
     fit_multi,
     free_specs,
+    loadable,
     loss_floor,
     preparation,
+    trusted,
 )
 from ._params import FitError, ParamView, available_params, resolve, split_component
 from ._result import FitResult, _jsonable
@@ -199,7 +201,10 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     ``target``/``scene``: as for :func:`fitting.fit`, or lists of them as for
     :func:`fitting.fit_multi`; ``free`` and ``options``: the fit's. ``components``:
     component names (``materials.red.kd[r]``, ``materials.red.alpha``) or parameter names
-    (all their components); ``None``: every free component. ``result``: the fit of these
+    (all their components); ``None``: every free component except those of a light
+    direction or plane equation free as a whole (their profiles are flat: their error is
+    the fit's ``scale_free`` angle), so that a fit of only such values gives ``{}``;
+    naming one of them is a :class:`FitError`. ``result``: the fit of these
     data, if done already (else it is fitted here). Each profile point is a fit of the
     other free values from the neighbouring point's, with the same options (one compiled
     program per profiled component).
@@ -224,11 +229,13 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         options = _held(targets, result, options)
         scenes, result = list(result.scenes), None
     view, chosen = _checked(scenes, free, components, level, max_fits, options)
+    loadable(scenes)
 
     def run(scs, fr, **more):
         opts = {**options, **more}
-        return (fit_multi(targets, scs, fr, **opts) if many
-                else fit(targets[0], scs[0], fr, **opts))
+        with trusted():  # (the scenes are checked once, here)
+            return (fit_multi(targets, scs, fr, **opts) if many
+                    else fit(targets[0], scs[0], fr, **opts))
 
     if result is None:
         result = run(scenes, free)
@@ -276,7 +283,8 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
             if rest:  # from the neighbouring point's fit, with the boxes of what it frees
                 r = run(scs, rest, starts=1, boxes=_boxes_of(boxes, rest))
                 return float(r.loss), r.scenes, r.status
-            st = _setup(targets, scs, [name], boxes=_boxes_of(boxes, [name]), **prep)
+            with trusted():
+                st = _setup(targets, scs, [name], boxes=_boxes_of(boxes, [name]), **prep)
             return float(_rss(st.residual, list(scs), st.args)), scs, "successful"
 
         spec = next(sp for sp, sl in view.slices() if sl.start <= k < sl.stop)

@@ -28,6 +28,8 @@ import dataclasses
 
 import numpy as np
 
+from ._params import FitError
+
 
 @dataclasses.dataclass
 class Uncertainty:
@@ -167,6 +169,14 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     to the rules for those. ``dof`` is ``n_used - p`` plus the number of gauges kept."""
     G = np.asarray(gram, dtype=np.float64)
     p = G.shape[0]
+    if not np.all(np.isfinite(G)):
+        # (numpy's eigensolver had raised a bare LinAlgError: a tiny sphere's float32
+        # normals had made derivatives inf, an adversarial review)
+        bad = [names[k] for k in range(p) if not np.all(np.isfinite(G[k]))]
+        raise FitError(f"the images' derivatives with respect to {', '.join(bad)} are not "
+                       f"finite (J^T J holds NaN or inf): no standard errors can be "
+                       f"computed; a scene that makes them so is a renderer defect worth "
+                       f"reporting")
     col = np.sqrt(np.maximum(np.diag(G), 0.0))
     dead = col <= 1e-150
     span = np.ones(p) if spans is None else np.asarray(spans, np.float64)

@@ -1457,6 +1457,30 @@ def test_scenes_and_options_set_by_hand_are_taken_as_meant(scene_a, target_a):
         fitting.fit(target_a, scene_a, KD, weights=w)
 
 
+def test_fixed_values_a_scene_file_may_not_hold_are_refused(scene_a, target_a):
+    """Values set by hand that load_scene refuses (SPEC sections 2-4: radius > 0, alpha >
+    0, attenuation not all zero) had been fitted around silently where they were fixed
+    (a sphere of radius -1 renders as one of radius 1, with inward normals)."""
+    cases = [
+        (lambda s: s.spheres.radius, -1.0, r"\[\[spheres\]\] #0 radius = -1(\.0)?: must be > 0"),
+        (lambda s: s.materials.alpha, 0.0,
+         r"\[materials\.red\] alpha = 0(\.0)?: must be > 0"),
+        (lambda s: s.lights.attenuation, 0.0,
+         r"\[\[lights\]\] #0 \(point\) attenuation = \[0\.0, 0\.0, 0\.0\]: must not be "
+         r"all zero"),
+    ]
+    for where, value, message in cases:
+        bad = eqx.tree_at(where, scene_a, jnp.full_like(where(scene_a), value))
+        with pytest.raises(FitError, match=rf"^the initial scene: {message} \(load_scene "
+                                           rf"refuses such a scene\)"):
+            fitting.fit(target_a, bad, KD)
+        with pytest.raises(FitError, match=rf"^scenes\[1\]: {message}"):
+            fitting.fit_multi([target_a, target_a], [scene_a, bad], KD)
+    with pytest.raises(FitError, match=r"the initial scene's camera\.fov_y = 0(\.0)?: must be "
+                                       r"in \(0, 180\)"):
+        fitting.fit(target_a, scene_a.replace_camera(fov_y=0.0), KD)
+
+
 def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
     scene_nan = with_leaves(scene_a, **{"materials.ks": jnp.asarray(scene_a.materials.ks)
                                         .at[0, 1].set(jnp.nan)})
@@ -1807,6 +1831,18 @@ def check_table(res, table, truth=None):
 
 # ------------------------------------------------------ identifiability from Gram matrices
 # Hand-made J^T J: the expectations are arithmetic on them, independent of any fit.
+
+
+def test_a_gram_matrix_that_is_not_finite_is_a_fit_error():
+    """A NaN or inf derivative (a renderer defect) had reached numpy's eigensolver, whose
+    bare LinAlgError named nothing; the error names the values."""
+    gram = np.array([[4.0, 1.0, 0.0], [1.0, np.nan, 0.0], [0.0, 0.0, 1.0]])
+    with pytest.raises(FitError, match=r"^the images' derivatives with respect to b\[r\] "
+                                       r"are not finite"):
+        fitting.analyse_gram(gram, 10.0, ["a", "b[r]", "c"], ["a", "b", "c"], 100)
+    gram[1, 1], gram[2, 2] = 1.0, np.inf
+    with pytest.raises(FitError, match=r"with respect to c are not finite"):
+        fitting.analyse_gram(gram, 10.0, ["a", "b[r]", "c"], ["a", "b", "c"], 100)
 
 
 def test_a_component_too_weak_to_measure_is_unidentifiable():

@@ -303,6 +303,16 @@ def test_profile_options_are_checked(linear_problem):
         "materials.red.kd[r]", "materials.red.ks[g]"]
 
 
+def test_a_scene_load_scene_refuses_is_refused_with_a_result_given(linear_problem):
+    """The profile's own fits are not checked again (their scenes are fits of checked
+    ones), so the given scene is checked once, here, also when its fit is given."""
+    y, start, result, _ = linear_problem
+    bad = eqx.tree_at(lambda s: s.spheres.radius, start, -start.spheres.radius)
+    with pytest.raises(fitting.FitError, match=r"^the initial scene: \[\[spheres\]\] #0 "
+                                               r"radius = -1(\.0)?: must be > 0"):
+        fitting.profile(y, bad, FREE, ["materials.red.kd[b]"], result=result, sigma=SIGMA)
+
+
 def test_a_result_fitted_with_other_options_is_refused(linear_problem):
     """The fit was weighted by 1 / sigma; a profile without sigma had taken its loss, in
     sigmas, as unweighted (an audit: alpha's interval [1.58, 1000] instead of [30.9,

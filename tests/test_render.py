@@ -1121,6 +1121,35 @@ def test_scene_values_set_by_hand_are_arrays_of_the_right_type_and_shape():
     assert scene.astype(jnp.float32).camera.eye.dtype == jnp.float32
 
 
+def test_a_camera_set_by_hand_is_checked_as_scene_files_are():
+    """SPEC section 1's frame needs target != eye and an up not parallel to target - eye,
+    and tan(fov_y / 2) a positive finite number: set by hand (replace_camera,
+    eqx.tree_at), a target at the eye had rendered black, an up along the view an image of
+    another up, and fov_y = 0, -45 or 200 images of no such camera, silently."""
+    scene = helpers.example_scene(8, 6)  # eye (0, 1.5, 5), target (0, 0.5, 0)
+    cases = [
+        (dict(target=[0.0, 1.5, 5.0]), r"camera\.target = \[0(\.0)?, 1\.5, 5(\.0)?\]: must "
+                                       r"differ from eye"),
+        (dict(up=[0.0, -2.0, -10.0]), r"camera\.up = \[0(\.0)?, -2(\.0)?, -10(\.0)?\]: must be "
+                                      r"non-zero and not parallel to target - eye"),
+        (dict(up=[0.0, 0.0, 0.0]), r"camera\.up = .*: must be non-zero"),
+    ] + [(dict(fov_y=v), rf"camera\.fov_y = {v:g}(\.0)?: must be in \(0, 180\)")
+         for v in (0.0, 180.0, -45.0, 200.0)]
+    for change, message in cases:
+        bad = scene.replace_camera(**change)
+        for call in (dp.render, dp.render_aux, dp.render_nojit, dp.render_planes):
+            with pytest.raises(ValueError, match=rf"^scene\.{message}"):
+                call(bad)
+    # (set by eqx.tree_at, after radiance, which does not use the camera's frame, took it)
+    bad = eqx.tree_at(lambda s: s.camera.target, scene, scene.camera.eye)
+    d = jnp.asarray([[0.0, -0.2, -1.0]], scene.camera.eye.dtype)
+    assert np.isfinite(np.asarray(dp.radiance(bad, bad.camera.eye, d)[0])).all()
+    with pytest.raises(ValueError, match=r"camera\.target = .*: must differ from eye"):
+        dp.render(bad)
+    # a camera near the limit is one
+    assert np.isfinite(np.asarray(dp.render(scene.replace_camera(fov_y=179.0)))).all()
+
+
 def test_lower_level_functions_check_their_arguments():
     scene = helpers.example_scene(16, 16)
     eye, d = scene.camera.eye, jnp.asarray([[0.0, -0.2, -1.0]], scene.camera.eye.dtype)

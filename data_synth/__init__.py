@@ -2,8 +2,9 @@
 
 A :class:`SynthConfig` (read from TOML with :func:`load_config`) holds the priors of the
 scenes and the sensor model; :func:`sample_scenes` draws scenes from it with a seed,
-:func:`render_batch` renders many scenes of one structure in vmapped calls of up to
-``chunk`` scenes each,
+:func:`render_batch` renders many scenes of one structure, stacked on the host in chunks
+of ``chunk`` scenes, each chunk rendered by one compiled vmapped program of a fixed
+:func:`~data_synth._batch.lanes` scenes per call (8 on CPU, 64 on an accelerator),
 :func:`apply_noise` applies the :class:`SensorModel`, :func:`generate_dataset` writes a
 resumable, checksummed dataset directory and :class:`Dataset` reads one back.
 """

@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--chunk", type=int, default=64,
-        help="scenes sampled and rendered together, 8 per compiled call (default 64)"
+        help="scenes sampled and rendered together, 8 per compiled call on CPU, 64 on "
+        "an accelerator (default 64)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 

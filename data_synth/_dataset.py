@@ -376,8 +376,11 @@ def generate_dataset(
 
     Raises:
         DatasetExistsError: ``out`` holds a complete or different dataset (or other files)
-            and ``force`` is false.
+            and ``force`` is false; or, even with ``force``, files that are not a
+            dataset's and that the dataset would replace.
         ConfigError: Bad ``seed``, or spheres that cannot be placed.
+        ValueError: ``n`` outside ``[1, 2**32]`` or ``chunk`` < 1.
+        TypeError: ``config`` is not a :class:`SynthConfig` (a path, say).
     """
     config = SynthConfig() if config is None else config
     if not isinstance(config, SynthConfig):

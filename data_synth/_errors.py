@@ -63,4 +63,6 @@ class DatasetError(ValueError):
 
 
 class DatasetExistsError(DatasetError, FileExistsError):
-    """The output directory already holds a (complete or different) dataset; use ``force``."""
+    """The output directory already holds a (complete or different) dataset (use
+    ``force``), or files that are not a dataset's: without ``force`` any, with it those
+    the dataset would replace (then choose another directory)."""

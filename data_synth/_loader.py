@@ -161,8 +161,11 @@ class Dataset:
         return _read_json(self.files(i)["noise"], "noise record")
 
     def sensor(self, i: int) -> SensorModel:
-        """The :class:`SensorModel` that made sample ``i``'s observed image (for its
-        :meth:`SensorModel.weights` in a fit)."""
+        """The :class:`SensorModel` that made sample ``i``'s observed image. To fit the
+        sample: ``target, _ = sensor.fit_inputs(observed)``, then
+        ``fitting.fit(target, scene, free, variance=sensor.target_variance)``
+        (:meth:`SensorModel.weights`, plug-in weights from the observed values, bias the
+        fit low)."""
         return SensorModel.from_record(self.noise(i))
 
     def load_batch(self, indices: Sequence[int] | slice | None = None) -> Batch:

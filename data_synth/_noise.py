@@ -64,9 +64,11 @@ class SensorModel:
             shot noise off (default 1000, >= 0).
         read_sigma: Standard deviation of the additive Gaussian read noise, linear units
             (default 0.002, >= 0).
-        clip: Clip to ``[0, 1]`` (default true).
-        bits: 8 or 16: sRGB-encode and quantise, observed images are PNG; 0: keep floats,
-            observed images are EXR (default 8).
+        clip: Clip to ``[0, 1]`` (default true). Quantising (``bits`` 8 or 16) clips
+            whatever ``clip`` says; ``clip = false`` keeps values outside ``[0, 1]`` only
+            with ``bits = 0``.
+        bits: 8 or 16: clip, sRGB-encode and quantise, observed images are PNG; 0: keep
+            floats, observed images are EXR (default 8).
 
     ``SensorModel(photons=0, read_sigma=0, bits=0)`` only clips.
     """

@@ -33,11 +33,19 @@ Conventions of the NumPy functions:
 
 from __future__ import annotations
 
-import colour
 import jax
 import jax.numpy as jnp
 import numpy as np
-from colour.utilities import domain_range_scale
+
+# colour-science sets numpy's legacy printing mode (1.13) on import, a configuration
+# change for the whole program (repr(np.float64(1.0)) had become '1.0' after importing
+# diffphong, a review): the options are put back as they were
+_PRINT_OPTIONS = np.get_printoptions()
+import colour  # noqa: E402
+from colour.utilities import domain_range_scale  # noqa: E402
+
+np.set_printoptions(**_PRINT_OPTIONS)
+del _PRINT_OPTIONS
 
 __all__ = [
     "SRGB_DECODE_BREAKPOINT",
@@ -344,8 +352,10 @@ def srgb_encode_jax(x) -> jnp.ndarray:
     above it.
 
     The input's floating dtype (float32 or float64) is preserved; integer input
-    is promoted to JAX's default float dtype.  Works under ``jit``/``vmap``/``grad``.
+    is promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
+    traced (see :func:`srgb_encode`).  Works under ``jit``/``vmap``/``grad``.
     """
+    _refuse_codes(x, "srgb_encode_jax", "linear")
     x = _as_jax_float(x)
     linear = x <= SRGB_ENCODE_BREAKPOINT
     safe = jnp.where(linear, jnp.ones_like(x), x)

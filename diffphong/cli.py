@@ -191,7 +191,8 @@ def _add_fit(sub):
     p.add_argument("--noise", default="gaussian", choices=("gaussian", "poisson", "none"),
                    help="gaussian (default): weights 1 / --sigma, or without --sigma "
                         "unweighted with the errors scaled by the residuals; poisson: "
-                        "weights 1 / sqrt(prediction) (shot noise, unit gain); none: "
+                        "weights 1 / sqrt(prediction) (shot noise, unit gain), the errors "
+                        "scaled by the residuals (the gain is not assumed); none: "
                         "unweighted least squares, the errors scaled by the residuals "
                         "(gaussian without --sigma)")
     p.add_argument("--sigma", type=_positive_float("--sigma"),
@@ -211,8 +212,9 @@ def _add_fit(sub):
     p.add_argument("--max-steps", type=_positive_int("--max-steps", "MAX_STEPS"))
     p.add_argument("--profile", metavar="NAMES",
                    help="profile-likelihood intervals of these free components or "
-                   "parameters (comma-separated; 'all': every free component), printed and "
-                   "added to the report")
+                   "parameters (comma-separated; 'all': every free component but those of a "
+                   "direction or plane equation free as a whole, whose profiles are flat), "
+                   "printed and added to the report")
     p.add_argument("--level", type=_level, default=0.95,
                    help="confidence level of the --profile intervals (default 0.95)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")

@@ -45,7 +45,8 @@ def _scalar_or_list(v: np.ndarray):
 @dataclasses.dataclass
 class FitResult:
     """Everything a fit found. Per-parameter dicts are keyed by parameter name and hold
-    natural-unit arrays (length 3 for RGB or xyz values, 1 for scalars).
+    natural-unit arrays (length 3 for RGB, xyz or attenuation values, 4 for a plane
+    equation, 1 for scalars).
 
     ``stderr`` is ``inf`` for parameters in an unidentifiable direction (listed in
     ``warnings``); in JSON, non-finite numbers are written as ``null``. A scale-free
@@ -73,6 +74,7 @@ class FitResult:
     #: the residual sum of squares ``|r|^2`` at the solution (not ``0.5 |r|^2``), of the
     #: weighted residuals (in noise sigmas with ``sigma``)
     loss: float
+    #: ``sqrt(loss / n_residuals)``: the root mean square of the weighted residuals
     rms: float
     residual_variance: float  # rss / (n - p): chi^2 / dof when the residuals are in sigmas
     #: seconds from the first solve to the last (its resumes and Poisson passes, with the
@@ -209,7 +211,8 @@ class FitResult:
     def save_scene(self, path, overwrite: bool = False, index: int = 0) -> None:
         """Write the fitted scene as a TOML scene file (loadable as any scene), float32
         values in their shortest decimal forms (an untouched ``ka = 0.1`` stays ``0.1``;
-        ``diffphong.save_scene``'s ``short_floats``)."""
+        ``diffphong.save_scene``'s ``short_floats``). ``index``: which of the fit's
+        scenes (one per target of a ``fit_multi``; an ``IndexError`` out of range)."""
         from diffphong._scene_io import save_scene
 
         if not -len(self.scenes) <= index < len(self.scenes):

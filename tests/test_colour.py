@@ -204,16 +204,20 @@ def test_srgb_jax_gradient_of_reduction_under_jit():
 
 
 def test_srgb_jax_integer_input_promoted():
-    assert jnp.issubdtype(srgb_encode_jax(jnp.arange(3)).dtype, jnp.floating)
+    assert jnp.issubdtype(srgb_encode_jax(jnp.arange(2)).dtype, jnp.floating)
 
 
 def test_srgb_encoding_refuses_integer_codes():
-    # (codes of 128 had been encoded as linear values: 1.055 * 128^(1/2.4) - 0.055 = 7.9)
-    with pytest.raises(ValueError, match=r"srgb_encode: integer input \(dtype uint8\): the "
-                                         r"linear values are fractions in \[0, 1\]"):
-        srgb_encode(np.array([0, 128, 255], np.uint8))
-    # the integers 0 and 1 are linear fractions: black and white
-    np.testing.assert_allclose(srgb_encode(np.array([0, 1])), [0.0, 1.0], atol=1e-15)
+    # (codes of 128 had been encoded as linear values: 1.055 * 128^(1/2.4) - 0.055 = 7.9;
+    # in JAX too, a review: srgb_encode_jax(jnp.array([5])) had been 2.0)
+    for encode, name in ((srgb_encode, "srgb_encode"), (srgb_encode_jax, "srgb_encode_jax")):
+        with pytest.raises(ValueError, match=rf"^{name}: integer input \(dtype uint8\): the "
+                                             r"linear values are fractions in \[0, 1\]"):
+            encode(np.array([0, 128, 255], np.uint8))
+        # the integers 0 and 1 are linear fractions: black and white
+        np.testing.assert_allclose(np.asarray(encode(np.array([0, 1]))), [0.0, 1.0],
+                                   atol=1e-6)
+    assert float(jax.jit(srgb_encode_jax)(jnp.int32(5))) > 1  # (traced: not looked at)
 
 
 def test_srgb_decoding_refuses_integer_codes():
@@ -392,3 +396,18 @@ def test_a_scalar_nan_stays_nan(fn):
     assert np.isnan(fn(np.nan)) and np.isnan(fn(np.array(np.nan)))
     assert np.shape(fn(np.array(np.nan))) == ()
     assert fn(0.5) == pytest.approx(fn(np.array([0.5]))[0], rel=0, abs=0)
+
+
+def test_importing_diffphong_leaves_numpy_printing_alone():
+    """colour-science sets numpy's legacy (1.13) printing on import; diffphong, which
+    imports it, puts the options back (a review: repr(np.float64(1.0)) had become '1.0'
+    for the whole program). In a fresh interpreter, whose numpy prints in its own mode."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np; before = np.get_printoptions(); print(repr(np.float64(0.5)));"
+            " import diffphong, fitting, data_synth; print(repr(np.float64(0.5))); "
+            "assert np.get_printoptions() == before, np.get_printoptions()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert len(out) == 2 and out[0] == out[1], out

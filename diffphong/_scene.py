@@ -524,6 +524,10 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED,
             except (RuntimeError, StopIteration):  # (another thread's change: no matter)
                 pass
             _CHECKED[id(value)] = (weakref.ref(value), camera)
+        elif camera and not any(isinstance(x, jax.core.Tracer)
+                                for x in jax.tree_util.tree_leaves(value.camera)):
+            # (a gradient or jit of other values only: the camera is concrete, and checked)
+            _check_camera(value.camera, what)
         return value
     types = [x.dtype for x in leaves
              if isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES]
@@ -558,11 +562,15 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED,
 def _check_camera(c: Camera, what: str) -> None:
     """A ``ValueError`` naming the first of the camera's values that :func:`load_scene`
     refuses (see :func:`checked_scene`)."""
-    from ._scene_io import _fmt, camera_problem  # (that module imports this one)
+    from ._scene_io import _fmt, camera_problem, working_as  # (that module imports this one)
 
     values = {k: np.asarray(getattr(c, k), np.float64).tolist()
               for k in ("eye", "target", "up", "fov_y")}
-    problem = camera_problem(**values)
+    # in the float type it renders in (a float32 camera under x64: float32's limits)
+    dtype = np.result_type(*(np.asarray(getattr(c, k)).dtype
+                             for k in ("eye", "target", "up", "fov_y")))
+    with working_as(jax.dtypes.canonicalize_dtype(dtype)):
+        problem = camera_problem(**values)
     if problem is not None:
         key, reason = problem
         field = f"{what}'s camera.{key}" if " " in what else f"{what}.camera.{key}"

@@ -63,6 +63,8 @@ each light is written with only the keys its type uses, and ``[render]`` is writ
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import datetime
 import functools
 import json
@@ -202,7 +204,24 @@ def _working() -> np.dtype:
     at least its smallest normal number once rounded to it (float32: 1.2e-38), or it is
     the zero vector there. (The renderer normalises directions of any other length.)
     """
-    return _working_type(bool(jax.config.jax_enable_x64))
+    given = _WORKING_AS.get()
+    return given if given is not None else _working_type(bool(jax.config.jax_enable_x64))
+
+
+#: A float type that :func:`_working` gives instead of JAX's (:func:`working_as`).
+_WORKING_AS: contextvars.ContextVar[np.dtype | None] = contextvars.ContextVar(
+    "working_as", default=None)
+
+
+@contextlib.contextmanager
+def working_as(dtype):
+    """Check values as for scenes of ``dtype`` (a float32 scene under x64 renders in
+    float32: its camera is checked in float32, not float64)."""
+    token = _WORKING_AS.set(np.dtype(dtype))
+    try:
+        yield
+    finally:
+        _WORKING_AS.reset(token)
 
 
 @functools.lru_cache(maxsize=2)
@@ -561,8 +580,9 @@ def camera_problem(eye, target, up, fov_y) -> tuple[str, str] | None:
                           f" is {_short_note()}")
     if _parallel(forward, up):
         return "up", f"must be non-zero and not parallel to target - eye = {_fmt(forward)}"
-    if not 0.0 < fov_y < 180.0:
-        return "fov_y", "must be in (0, 180)"
+    if not 0.0 < fov_y < 180.0 or not _rounded([fov_y])[0] < 180.0:
+        # (a float32 scene file's fov_y = 179.999999 is 180 there: tan(fov_y / 2) < 0)
+        return "fov_y", f"must be in (0, 180){_as_working(fov_y)}"
     if not _positive(fov_y):
         return "fov_y", _positive_note(fov_y)
     return None
@@ -952,7 +972,7 @@ def scene_from_dict(data: Mapping, source: str = "<dict>") -> Scene:
 
 #: The scenes the reader returned or :func:`check_loadable` passed last, by id (a weak
 #: reference tells a scene from a later object at the same address).
-_LOADABLE: dict[int, weakref.ref] = {}
+_LOADABLE: dict[int, tuple[weakref.ref, np.dtype]] = {}
 
 
 def _vouched(scene: Scene) -> Scene:
@@ -961,7 +981,9 @@ def _vouched(scene: Scene) -> Scene:
             _LOADABLE.pop(next(iter(_LOADABLE)), None)
     except (RuntimeError, StopIteration):  # (another thread's change: no matter)
         pass
-    _LOADABLE[id(scene)] = weakref.ref(scene)
+    # (with the float type it was checked for: x64 switched off, a float64 scene's
+    # 1e39 is beyond float32's range)
+    _LOADABLE[id(scene)] = (weakref.ref(scene), _working())
     return scene
 
 
@@ -971,8 +993,9 @@ def check_loadable(scene: Scene, source: str = "the scene", text: str | None = N
     radius <= 0, alpha <= 0, ka > 1, attenuation all zero, ...). ~1 ms, once per scene:
     scenes read by the loader and scenes that passed are remembered."""
     seen = _LOADABLE.get(id(scene))
-    if seen is not None and seen() is scene:
-        return
+    if text is None and seen is not None and seen[0]() is scene and seen[1] == _working():
+        return  # (a text is always read: a scene the loader returned need not load again,
+        # its float32 fov_y 179.999999 is 180.0 in the file written)
     data = scene_to_dict(scene) if text is None else read_toml(text)
     _Reader(source, build=False).scene(data)
     _vouched(scene)

@@ -215,6 +215,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         isinstance(target, list | tuple) and len(target) > 0 and np.ndim(target[0]) >= 3)
     targets = list(target) if many else [target]
     scenes = list(scene) if many else [scene]
+    given = scenes  # (checked below: with variance, the fit's scenes replace them)
     if options.get("variance") is not None:
         # Weights from the model (option variance) change with every profile point, and
         # its losses would not be comparable: the weights are held at the fit's
@@ -229,7 +230,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
         options = _held(targets, result, options)
         scenes, result = list(result.scenes), None
     view, chosen = _checked(scenes, free, components, level, max_fits, options)
-    loadable(scenes)
+    loadable(given)
 
     def run(scs, fr, **more):
         opts = {**options, **more}
@@ -289,7 +290,9 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
 
         spec = next(sp for sp, sl in view.slices() if sl.start <= k < sl.stop)
         closed = (spec.bound.kind in ("unit", "box", "nonneg"),
-                  spec.bound.kind in ("unit", "box", "scaled"))
+                  spec.bound.kind in ("unit", "box", "scaled")
+                  # (a fov_y of 180 is no camera: render refuses it)
+                  and not (base == "camera.fov_y" and float(hi[k]) >= 180.0))
         est = _component(result, name)
         probe = _Probe(evaluate, result.loss, scale)
         probe.seen[est] = (result.loss, result.scenes)
@@ -325,7 +328,9 @@ def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> 
     fit of other data, given as ``result``, had been profiled without a word: an interval
     7e-8 wide about the other data's estimate, a review). Up to the renders' rounding:
     the fit's program and this one differ by ~1e-5 relative per value in float32."""
-    st = _setup(targets, list(result.scenes), free, boxes=options.get("boxes"), **prep)
+    with trusted():  # (a fit's scenes: its free values may end where files refuse them,
+        # a spot's cutoff below its fixed smooth)
+        st = _setup(targets, list(result.scenes), free, boxes=options.get("boxes"), **prep)
     # (without its free set: one compiled loss for every profile with these options)
     residual = dataclasses.replace(st.residual, specs=(), maps=((),) * len(targets))
     rss = float(_rss(residual, list(result.scenes), st.args))

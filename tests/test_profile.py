@@ -382,3 +382,81 @@ def test_a_result_of_other_data_is_refused_and_a_nested_list_is_one_target(linea
     (theta, se) = ols[2]  # (blue: its ks stays inside its bound, as above)
     assert by_list.lower == pytest.approx(theta[0] - Z95 * se[0], abs=0.02 * se[0])
     assert by_list.upper == pytest.approx(theta[0] + Z95 * se[0], abs=0.02 * se[0])
+
+
+SPOT = """
+[camera]
+eye = [0, 4, 0.01]
+target = [0, 0, 0]
+up = [0, 0, -1]
+fov_y = 60
+width = 16
+height = 16
+[materials.floor]
+ka = 0.0
+kd = 0.8
+ks = 0.0
+alpha = 8
+[[planes]]
+equation = [0, 1, 0, 0]
+material = "floor"
+[[lights]]
+type = "spot"
+position = [0, 3, 0]
+direction = [0, -1, 0]
+diffuse = 5
+specular = 0
+cutoff = %s
+smooth = %s
+"""
+
+
+def test_a_fit_whose_cutoff_ends_below_its_fixed_smooth_is_profiled():
+    """The fit frees cutoff in (0, 90] whatever the fixed smooth: a fit from cutoff 30,
+    smooth 20 of a spot of cutoff 12 ends at 12.2 < smooth, a scene load_scene refuses.
+    profile had refused the fit's own scenes (with result given, and with variance, whose
+    profile starts from its own fit's scenes): the given scenes are the ones checked."""
+    target = dp.render(dp.loads_scene(SPOT % (12, 2)))
+    start = dp.loads_scene(SPOT % (30, 20))
+    result = fitting.fit(target, start, ["lights.0.cutoff"])
+    assert float(result.scenes[0].lights.cutoff[0]) < 20.0
+    p = fitting.profile(target, start, ["lights.0.cutoff"], result=result, max_fits=8)
+    assert p["lights.0.cutoff"].lower < 12.2 < p["lights.0.cutoff"].upper
+    p = fitting.profile(target, start, ["lights.0.cutoff"], max_fits=8,
+                        variance=lambda m: 1e-4 + 0.01 * m)
+    assert p["lights.0.cutoff"].lower < p["lights.0.cutoff"].upper < 20.0
+
+
+FLAT = """
+[camera]
+eye = [0, 4, 0]
+target = [0, 0, 0]
+up = [0, 0, -1]
+fov_y = 170
+width = 8
+height = 8
+[materials.floor]
+ka = 0.0
+kd = 0.5
+ks = 0.0
+alpha = 8
+[[planes]]
+equation = [0, 1, 0, 0]
+material = "floor"
+[[lights]]
+type = "directional"
+direction = [0, -1, 0]
+diffuse = 1
+specular = 0
+"""
+
+
+def test_a_profile_of_fov_y_stops_short_of_180():
+    """fov_y = 180 is no camera (render refuses it); the profile of a fov_y the data do not
+    bind had evaluated the bound itself and failed there with a FitError."""
+    s = dp.loads_scene(FLAT)  # (every pixel the same plane, lit the same way)
+    y = np.asarray(dp.render(s))
+    y = y + np.random.default_rng(1).normal(0.0, 0.01, y.shape)
+    p = fitting.profile(y, s, ["camera.fov_y", "materials.floor.kd"], ["camera.fov_y"],
+                        max_fits=12)
+    assert p["camera.fov_y"].upper_at_bound

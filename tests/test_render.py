@@ -1150,6 +1150,32 @@ def test_a_camera_set_by_hand_is_checked_as_scene_files_are():
     assert np.isfinite(np.asarray(dp.render(scene.replace_camera(fov_y=179.0)))).all()
 
 
+def test_a_camera_is_checked_when_other_values_are_traced_and_in_its_own_float_type():
+    """A gradient or jit of the materials alone leaves the camera concrete: it is checked
+    (fov_y = 200 had rendered under jax.grad). A float32 camera under x64 renders in
+    float32: an up 8e-9 rad off the view, parallel there, had been checked in float64 and
+    rendered with a frame of rounding noise (r 20 degrees off float64's)."""
+    scene = helpers.example_scene(8, 6)
+    bad = scene.replace_camera(fov_y=200.0)
+
+    def loss(kd):
+        return dp.render(eqx.tree_at(lambda s: s.materials.kd, bad, kd)).sum()
+
+    for f in (jax.grad(loss), jax.jit(loss)):
+        with pytest.raises(ValueError, match=r"^scene\.camera\.fov_y = 200(\.0)?: must be in "):
+            f(bad.materials.kd)
+    eye = np.array([0.1, 1.3, 4.7], np.float32)
+    target = np.array([0.3, 0.2, -0.1], np.float32)
+    forward = target.astype(np.float64) - eye.astype(np.float64)
+    up = (forward * 1.0000001 + np.array([3e-8, -2e-8, 1e-8])).astype(np.float32)
+    near = scene.replace_camera(eye=eye.astype(np.float64), target=target.astype(np.float64),
+                                up=up.astype(np.float64))
+    dp.render(near)  # (float64: 8e-9 rad is a frame)
+    with pytest.raises(ValueError, match=r"^scene\.camera\.up = .*: must be non-zero and not "
+                                         r"parallel"):
+        dp.render(near.astype(jnp.float32))
+
+
 def test_lower_level_functions_check_their_arguments():
     scene = helpers.example_scene(16, 16)
     eye, d = scene.camera.eye, jnp.asarray([[0.0, -0.2, -1.0]], scene.camera.eye.dtype)

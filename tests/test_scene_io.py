@@ -561,6 +561,26 @@ def test_save_refuses_a_scene_that_would_not_load(tmp_path):
         save_scene(path, good)
 
 
+def test_save_checks_the_file_written_also_for_a_scene_the_loader_returned(tmp_path):
+    """save_scene reads back the text it writes: a scene that loaded need not load again
+    (a float64 scene's 1e39, x64 switched off since; a review: it had been written, and
+    load_scene refused the file). And a float32 fov_y that rounds to 180 is refused where
+    it is read (it had loaded as 180.0, and its image had been of tan(fov_y / 2) < 0)."""
+    path = tmp_path / "scene.toml"
+    s = loads_scene(EXAMPLE.replace("diffuse = 20", "diffuse = 1e39", 1))  # (x64: float64)
+    with jax.enable_x64(False):
+        with pytest.raises(SceneError, match=r"not written: .*diffuse = 1e\+39: must lie "
+                                             r"within float32's range"):
+            save_scene(s, path)
+        assert not path.exists()
+        text = re.sub(r"fov_y = .*", "fov_y = 179.999999", EXAMPLE)
+        with pytest.raises(SceneError, match=r"\[camera\] fov_y = 179\.999999: must be in "
+                                             r"\(0, 180\) \(180\.0 as a float32\)"):
+            loads_scene(text)
+        loads_scene(re.sub(r"fov_y = .*", "fov_y = 179.99999", EXAMPLE))  # (179.99998)
+    assert float(loads_scene(text).camera.fov_y) == 179.999999  # (float64: not 180)
+
+
 def test_save_into_a_directory_or_a_missing_one_is_a_clear_error(tmp_path):
     (tmp_path / "d.toml").mkdir()
     for overwrite in (False, True):  # not "pass --force", which could not help

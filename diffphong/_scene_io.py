@@ -88,6 +88,7 @@ import tomli_w
 
 from ._files import write_atomic
 from ._geometry import DISC_EPSILON
+from ._safe import TINY
 from ._scene import (
     LIGHT_KINDS,
     MATERIAL_NAME_RULE,
@@ -177,9 +178,9 @@ _ALL_LIGHT_KEYS = tuple(dict.fromkeys(k for keys in LIGHT_KEYS.values() for k in
 
 #: Two vectors whose cross product is below this many machine epsilons of the working
 #: float type (:func:`_working`) times the product of their lengths (the sine of the angle
-#: between them: float32 7.6e-6, float64 1.4e-14) count as parallel: closer, the
-#: renderer's cross product (the camera's right vector, a plane's normal) is rounding
-#: noise.
+#: between them: float32 7.6e-6, float64 1.4e-14, but at least 2e-12) count as parallel:
+#: closer, the renderer's cross product (the camera's right vector, a plane's normal) is
+#: rounding noise.
 PARALLEL_EPS = 64
 
 
@@ -564,7 +565,10 @@ def _parallel(a, b) -> bool:
     if _too_short(a) or _too_short(b):
         return True
     na, nb = _norm(a), _norm(b)
-    tolerance = PARALLEL_EPS * float(np.finfo(_working()).eps)
+    # (and the renderer's own floor: the camera's right vector normalises a cross product
+    # of unit vectors, which counts as zero below TINY = 1e-12; in float64 an up 1e-13
+    # rad off the view had passed and rendered one constant colour, a review)
+    tolerance = max(PARALLEL_EPS * float(np.finfo(_working()).eps), 2.0 * TINY)
     return _norm(_cross(a, b)) <= tolerance * na * nb
 
 

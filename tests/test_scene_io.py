@@ -1113,3 +1113,22 @@ def test_error_source_names():
     e = info.value
     assert isinstance(e, ValueError)
     assert (e.source, e.table, e.key) == ("x.toml", "[[spheres]] #0", "radius")
+
+
+def test_an_up_nearer_the_view_than_the_renderers_floor_is_refused_in_float64():
+    """The camera's right vector normalises cross(f, up) of unit vectors, which the
+    renderer counts as zero below 1e-12; float64's 64 epsilons (1.4e-14) had let an up
+    5e-13 rad off the view through, whose image was of another frame (a review)."""
+    f = np.array([0.0, -1.0, -5.0]) / math.sqrt(26.0)  # the example's target - eye
+    for angle, ok in ((5e-13, False), (1e-11, True)):
+        up = [float(x) for x in f + angle * np.array([1.0, 0.0, 0.0])]
+        text = re.sub(r"up = .*", f"up = [{up[0]!r}, {up[1]!r}, {up[2]!r}]", EXAMPLE)
+        if ok:
+            # r = normalize(cross(f, up)) = normalize(cross(f, x)): (0, -5, 1) / sqrt(26)
+            r = dp.camera_frame(loads_scene(text).camera)[1]
+            np.testing.assert_allclose(np.asarray(r), np.array([0.0, -5.0, 1.0]) / math.sqrt(26),
+                                       atol=1e-6)
+        else:
+            with pytest.raises(SceneError, match=r"\[camera\] up = .*: must be non-zero and "
+                                                 r"not parallel to target - eye"):
+                loads_scene(text)

@@ -888,11 +888,13 @@ def test_values_are_checked_against_the_working_float_type():
           "distances overflow float64 beyond)")
     fails(EXAMPLE.replace("direction = [-1, -1, -0.5]", "direction = [0, -1e-320, 0]"),
           "direction = [0, -1e-320, 0]: is zero in float64")
-    # A sine of 2e-16 between up and target - eye is rounding noise in float64 ...
+    # A sine of 2e-16 between up and target - eye is rounding noise in float64, and 2e-13
+    # below the renderer's floor for the right vector (1e-12: it is zero there) ...
     fails(EXAMPLE.replace("up = [0, 1, 0]", "up = [1e-15, -1, -5]"), "not parallel")
-    # ... 2e-13 is not, and neither are float32-sized differences (3.8e-7, rejected in a
+    fails(EXAMPLE.replace("up = [0, 1, 0]", "up = [1e-12, -1, -5]"), "not parallel")
+    # ... 2e-11 is not, and neither are float32-sized differences (3.8e-7, rejected in a
     # float32 process), nor a radius of 1e39 or lengths of 1e-30 and 1e-40.
-    for old, new in (("up = [0, 1, 0]", "up = [1e-12, -1, -5]"),
+    for old, new in (("up = [0, 1, 0]", "up = [1e-10, -1, -5]"),
                      ("up = [0, 1, 0]", "up = [0, -1, -5.00001]"),
                      ("radius = 1.0", "radius = 1e39"),
                      ("direction = [-1, -1, -0.5]", "direction = [0, -1e-40, 0]"),

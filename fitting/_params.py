@@ -149,8 +149,13 @@ def available_params(scene: Scene) -> list[ParamSpec]:
             add(ParamSpec(f"{p}.attenuation", lambda s: s.lights.attenuation, (i,),
                           ("a", "b", "c"), NONNEG))
         if kind == "spot":
+            # (0, 90], and at least the spot's smooth band, which is not a parameter: a
+            # fit had ended with cutoff 12.2 below smooth 20, a scene files refuse, whose
+            # result could not be saved or fitted again; a review)
+            smooth = float(np.asarray(L.smooth[i]))
             add(ParamSpec(f"{p}.cutoff", lambda s: s.lights.cutoff, (i,), ("",),
-                          Bound("scaled", 0.0, 90.0)))
+                          Bound("box", smooth, 90.0) if smooth > 0
+                          else Bound("scaled", 0.0, 90.0)))
             add(ParamSpec(f"{p}.exponent", lambda s: s.lights.exponent, (i,), ("",), NONNEG))
     for i in range(len(scene.spheres)):
         add(ParamSpec(f"spheres.{i}.center", lambda s: s.spheres.center, (i,), XYZ, FREE))

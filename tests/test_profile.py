@@ -411,21 +411,25 @@ smooth = %s
 """
 
 
-def test_a_fit_whose_cutoff_ends_below_its_fixed_smooth_is_profiled():
-    """The fit frees cutoff in (0, 90] whatever the fixed smooth: a fit from cutoff 30,
-    smooth 20 of a spot of cutoff 12 ends at 12.2 < smooth, a scene load_scene refuses.
-    profile had refused the fit's own scenes (with result given, and with variance, whose
-    profile starts from its own fit's scenes): the given scenes are the ones checked."""
+def test_a_spots_cutoff_is_fitted_down_to_its_fixed_smooth_and_profiled(tmp_path):
+    """cutoff's bound is [smooth, 90] for a spot with a smooth band (smooth is no
+    parameter; files refuse smooth > cutoff): a fit from cutoff 30, smooth 20 of a spot of
+    cutoff 12 had ended at 12.2, a scene that could not be saved, fitted again or, given
+    as the result, profiled. It ends at the bound, 20, and says so; its scene is a scene
+    file; its profile stops at the bound (also with variance, which starts from its own
+    fit)."""
     target = dp.render(dp.loads_scene(SPOT % (12, 2)))
     start = dp.loads_scene(SPOT % (30, 20))
     result = fitting.fit(target, start, ["lights.0.cutoff"])
-    assert float(result.scenes[0].lights.cutoff[0]) < 20.0
+    assert result.value["lights.0.cutoff"][0] == pytest.approx(20.0, abs=1e-6)
+    assert any("lights.0.cutoff = 20 ended at a bound" in w for w in result.warnings)
+    result.save_scene(tmp_path / "fit.toml")
+    assert float(dp.load_scene(tmp_path / "fit.toml").lights.cutoff[0]) >= 20.0
     p = fitting.profile(target, start, ["lights.0.cutoff"], result=result, max_fits=8)
-    assert p["lights.0.cutoff"].lower < 12.2 < p["lights.0.cutoff"].upper
+    assert p["lights.0.cutoff"].lower_at_bound and p["lights.0.cutoff"].lower == 20.0
     p = fitting.profile(target, start, ["lights.0.cutoff"], max_fits=8,
                         variance=lambda m: 1e-4 + 0.01 * m)
-    assert p["lights.0.cutoff"].lower < p["lights.0.cutoff"].upper < 20.0
-
+    assert p["lights.0.cutoff"].lower == 20.0 < p["lights.0.cutoff"].upper < 21.0
 
 FLAT = """
 [camera]

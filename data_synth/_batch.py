@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 
 from diffphong._compile import jit
 from diffphong._render import _render
-from diffphong._scene import Scene, structure_difference
+from diffphong._scene import Scene, _check_camera, structure_difference
 
 from ._errors import integer_at_least
 
@@ -55,10 +55,28 @@ def render_stacked(stacked: Scene) -> jax.Array:
         return jax.vmap(_one)(stacked)  # inside jit / vmap / grad: one vmap, traced
     k = lanes()
     host = jax.tree_util.tree_map(np.asarray, stacked)  # (slices of host arrays are views)
+    _check_cameras(host.camera)
     host = pad_batch(host, -(-n // k) * k)
     parts = [_render_lanes(jax.tree_util.tree_map(lambda x, a=a: x[a:a + k], host))
              for a in range(0, n, k)]  # dispatched asynchronously, one after another
     return (parts[0] if len(parts) == 1 else jnp.concatenate(parts))[:n]
+
+
+def _check_cameras(cameras) -> None:
+    """The check :func:`diffphong.render` makes of one camera, for each of a stacked
+    batch's (host arrays): a target at the eye had rendered black. The exact check runs
+    only for cameras not clearly valid (it costs ~36 us a camera, a third of a 16^2
+    render of 256 scenes)."""
+    eye, target, up, fov = (np.asarray(getattr(cameras, k), np.float64)
+                            for k in ("eye", "target", "up", "fov_y"))
+    f = target - eye
+    with np.errstate(all="ignore"):
+        lengths = np.linalg.norm(f, axis=-1) * np.linalg.norm(up, axis=-1)
+        sine = np.linalg.norm(np.cross(f, up), axis=-1) / lengths
+        clear = (np.linalg.norm(f, axis=-1) > 1e-3) & (sine > 1e-3) & (fov > 1e-3) & (
+            fov < 179.0)
+    for j in np.flatnonzero(~clear):
+        _check_camera(jax.tree_util.tree_map(lambda x, j=j: x[j], cameras), f"scenes[{j}]")
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> Scene:

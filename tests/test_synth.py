@@ -1101,3 +1101,26 @@ def test_recover_dataset_example_keeps_a_dataset_it_did_not_write(tmp_path, caps
     assert example.main(["--n", "1", "--size", "8", "--seed", "-1"]) == 2
     assert capsys.readouterr().err.strip() == ("recover_dataset.py: error: seed = -1: must be "
                                                "an integer in [0, 2**32)")
+
+
+def test_batched_renders_check_each_camera_as_render_does():
+    """dp.render refuses a camera scene files refuse; render_batch and render_stacked had
+    rendered one silently (a target at the eye: a black image; a review). Each is named by
+    its place in the batch; cameras near the limits (fov_y 179.5, up 1e-5 off the view in
+    float64) take the exact check and render."""
+    scene = dp.load_scene("examples/scene.toml").replace_camera(width=8, height=6)
+    for bad, message in ((scene.replace_camera(target=scene.camera.eye), "target = .*: must "
+                          "differ from eye"),
+                         (scene.replace_camera(fov_y=180.0), r"fov_y = 180(\.0)?: must be in"),
+                         (scene.replace_camera(up=[0.0, -2.0, -10.0]), "up = .*: must be "
+                          "non-zero and not parallel")):
+        with pytest.raises(ValueError, match=rf"^scenes\[2\]\.camera\.{message}"):
+            ds.render_batch([scene, scene, bad])
+        with pytest.raises(ValueError, match=rf"^scenes\[1\]\.camera\.{message}"):
+            ds.render_stacked(ds.stack_scenes([scene, bad]))
+    f = np.array([0.0, -1.0, -5.0]) / math.sqrt(26.0)
+    near = [scene.replace_camera(fov_y=179.5),
+            scene.replace_camera(up=list(f + 1e-5 * np.array([1.0, 0.0, 0.0])))]
+    images = ds.render_batch([scene] + near)
+    for k, s in enumerate(near, start=1):
+        np.testing.assert_allclose(images[k], np.asarray(dp.render(s)), atol=1e-6)

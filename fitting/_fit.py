@@ -1312,8 +1312,8 @@ TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar("trusted", defaul
 @contextlib.contextmanager
 def trusted():
     """Fits whose scenes need no :func:`loadable` check: a profile's, whose scenes are
-    fits of scenes checked before, with values in their boxes (the check costs ~10 ms a
-    scene, as much as a profile point's fit)."""
+    fits of scenes checked before, with values in their boxes (the check costs ~0.7-1 ms
+    a scene, a tenth of a small profile point's fit)."""
     token = TRUSTED.set(True)
     try:
         yield

@@ -66,7 +66,7 @@ def _whole(name: str, v, least: int, what: str) -> int:
     except (TypeError, ValueError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} = {v!r}: must be {what}")
+        raise ValueError(f"{name} = {_short_repr(v)}: must be {what}")
     return int(v)
 
 
@@ -79,7 +79,7 @@ TOO_LARGE = f"must be at most {MAX_SIZE} (2^24: pixel coordinates are exact in f
 def _size(name: str, v) -> int:
     n = _whole(name, v, 1, "an integer >= 1")
     if n > MAX_SIZE:
-        raise ValueError(f"{name} = {v!r}: {TOO_LARGE}")
+        raise ValueError(f"{name} = {_short_repr(v)}: {TOO_LARGE}")
     return n
 
 
@@ -89,7 +89,7 @@ def _switch(name: str, v) -> bool:
     concrete_bool = (getattr(v, "dtype", None) == np.bool_ and np.ndim(v) == 0
                      and not isinstance(v, jax.core.Tracer))
     if not (isinstance(v, bool | np.bool_) or concrete_bool):
-        raise ValueError(f"{name} = {v!r}: must be True or False (a static switch: it "
+        raise ValueError(f"{name} = {_short_repr(v)}: must be True or False (a static switch: it "
                          f"chooses the compiled program)")
     return bool(v)
 
@@ -447,7 +447,10 @@ def require_part(value, cls, name: str, source: str | None = None) -> None:
 
 
 def _short_repr(value) -> str:
-    r = repr(value)
+    """``repr(value)``, cut at 60 characters; a numpy scalar as its Python value
+    (``np.int64(0)`` reads ``0``, as it had while colour-science's legacy printing mode
+    was left on)."""
+    r = repr(value.item() if isinstance(value, np.generic) else value)
     return r if len(r) <= 60 else r[:57] + "..."
 
 

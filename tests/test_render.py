@@ -138,6 +138,11 @@ def test_scene_constructors_reject_bad_structure():
          r"must be an integer >= 1"),
         (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, "7", H), r"camera.width = '7': "),
         (lambda: dp.RenderOptions(samples=2.5), r"render.samples = 2.5: "),
+        # a numpy scalar is shown as its value (np.int64(0) once colour-science's legacy
+        # printing mode was no longer left on at import)
+        (lambda: dp.Camera(EYE, [0, 0, 0], [0, 1, 0], 60.0, np.int64(0), H),
+         r"camera.width = 0: must be an integer >= 1"),
+        (lambda: dp.RenderOptions(samples=np.float64(2.5)), r"render.samples = 2.5: "),
         (lambda: dp.Spheres([[0, 0, 0]], [1.0], [-1]), r"spheres.material\[0\] = -1: must "
          r"be a material index"),
         (lambda: dp.Materials(0.1, 0.5, 0.5, 10.0, 0.0, ("a", "b", "a")),

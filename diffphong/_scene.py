@@ -482,10 +482,31 @@ def _dims(cls, name: str) -> tuple[str, ...] | None:
     return None if match is None else tuple(match.group(1).split())
 
 
-#: The scenes :func:`checked_scene` passed last, by id (a weak reference tells a scene from
-#: a later object at the same address) and whether its camera was checked, so that
-#: rendering one scene again costs no check.
-_CHECKED: dict[int, tuple[weakref.ref, bool]] = {}
+class Remembered:
+    """The last ``size`` objects given to :meth:`remember`, by id, each with a tag (a weak
+    reference tells an object from a later one at the same address): for checks of
+    immutable scenes that need not be made twice."""
+
+    def __init__(self, size: int):
+        self.size, self.items = size, {}
+
+    def tag(self, obj):
+        """The tag ``obj`` was remembered with, or ``None``."""
+        seen = self.items.get(id(obj))
+        return seen[1] if seen is not None and seen[0]() is obj else None
+
+    def remember(self, obj, tag) -> None:
+        try:
+            while len(self.items) >= self.size:
+                self.items.pop(next(iter(self.items)), None)
+        except (RuntimeError, StopIteration):  # (another thread's change: no matter)
+            pass
+        self.items[id(obj)] = (weakref.ref(obj), tag)
+
+
+#: The scenes :func:`checked_scene` passed last, tagged with whether their camera was
+#: checked, so that rendering one scene again costs no check.
+_CHECKED = Remembered(16)
 
 
 @functools.lru_cache(maxsize=64)
@@ -508,30 +529,30 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED,
     checks them, where they are not traced (a target at the eye had rendered black, an
     ``up`` parallel to the view or a ``fov_y`` of 0 or 200 an image of no such camera):
     a ``ValueError`` naming the value."""
-    seen = _CHECKED.get(id(value))
-    if seen is not None and seen[0]() is value and (seen[1] or not camera):
+    seen = _CHECKED.tag(value)
+    if seen is True or (seen is False and not camera):
         return value  # (checked before: scenes are immutable)
     require_scene(value, what, stacked)
     leaves = jax.tree_util.tree_leaves(value)
     shapes = _shapes(len(value.materials.names), len(value.spheres.material),
                      len(value.planes.material), len(value.lights.kind))
-    if len(leaves) == len(shapes) and all(
-            isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES and x.shape == want
-            for x, want in zip(leaves, shapes)):
-        if not any(isinstance(x, jax.core.Tracer) for x in leaves):
-            if camera:
-                _check_camera(value.camera, what)
-            try:
-                while len(_CHECKED) >= 16:
-                    _CHECKED.pop(next(iter(_CHECKED)), None)
-            except (RuntimeError, StopIteration):  # (another thread's change: no matter)
-                pass
-            _CHECKED[id(value)] = (weakref.ref(value), camera)
-        elif camera and not any(isinstance(x, jax.core.Tracer)
-                                for x in jax.tree_util.tree_leaves(value.camera)):
-            # (a gradient or jit of other values only: the camera is concrete, and checked)
-            _check_camera(value.camera, what)
-        return value
+    as_given = len(leaves) == len(shapes) and all(
+        isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES and x.shape == want
+        for x, want in zip(leaves, shapes))
+    if not as_given:
+        value = _converted(value, leaves, shapes, what)
+    # (also under a gradient or jit of other values only: the camera is concrete there)
+    if camera and not any(isinstance(x, jax.core.Tracer)
+                          for x in jax.tree_util.tree_leaves(value.camera)):
+        _check_camera(value.camera, what)
+    if as_given and not any(isinstance(x, jax.core.Tracer) for x in leaves):
+        _CHECKED.remember(value, camera)
+    return value
+
+
+def _converted(value: Scene, leaves, shapes, what: str) -> Scene:
+    """``value`` with Python numbers, lists and integer arrays converted to its float type
+    (see :func:`checked_scene`); other types and wrong shapes are errors naming the field."""
     types = [x.dtype for x in leaves
              if isinstance(x, jax.Array | np.ndarray) and x.dtype in FLOAT_TYPES]
     dtype = np.result_type(*types) if types else np.dtype(jnp.zeros(()).dtype)
@@ -556,9 +577,6 @@ def checked_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED,
     for (p, n), x in changes.items():
         value = eqx.tree_at(lambda s, p=p, n=n: getattr(getattr(s, p), n), value,
                             jnp.asarray(x))
-    if camera and not any(isinstance(x, jax.core.Tracer)
-                          for x in jax.tree_util.tree_leaves(value.camera)):
-        _check_camera(value.camera, what)
     return value
 
 

@@ -75,7 +75,6 @@ import re
 import sys
 import tomllib
 import types
-import weakref
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -99,6 +98,7 @@ from ._scene import (
     Lights,
     Materials,
     Planes,
+    Remembered,
     RenderOptions,
     Scene,
     Spheres,
@@ -974,20 +974,14 @@ def scene_from_dict(data: Mapping, source: str = "<dict>") -> Scene:
     return _vouched(_Reader(source).scene(data))
 
 
-#: The scenes the reader returned or :func:`check_loadable` passed last, by id (a weak
-#: reference tells a scene from a later object at the same address).
-_LOADABLE: dict[int, tuple[weakref.ref, np.dtype]] = {}
+#: The scenes the reader returned or :func:`check_loadable` passed last, tagged with the
+#: float type they were checked for (x64 switched off, a float64 scene's 1e39 is beyond
+#: float32's range).
+_LOADABLE = Remembered(64)
 
 
 def _vouched(scene: Scene) -> Scene:
-    try:
-        while len(_LOADABLE) >= 64:
-            _LOADABLE.pop(next(iter(_LOADABLE)), None)
-    except (RuntimeError, StopIteration):  # (another thread's change: no matter)
-        pass
-    # (with the float type it was checked for: x64 switched off, a float64 scene's
-    # 1e39 is beyond float32's range)
-    _LOADABLE[id(scene)] = (weakref.ref(scene), _working())
+    _LOADABLE.remember(scene, _working())
     return scene
 
 
@@ -996,8 +990,8 @@ def check_loadable(scene: Scene, source: str = "the scene", text: str | None = N
     (:func:`scene_to_dict`, or ``text``), if any: the values the constructors do not check (a
     radius <= 0, alpha <= 0, ka > 1, attenuation all zero, ...). ~1 ms, once per scene:
     scenes read by the loader and scenes that passed are remembered."""
-    seen = _LOADABLE.get(id(scene))
-    if text is None and seen is not None and seen[0]() is scene and seen[1] == _working():
+    checked_for = _LOADABLE.tag(scene)  # (not None: np.dtype(None) is float64)
+    if text is None and checked_for is not None and checked_for == _working():
         return  # (a text is always read: a scene the loader returned need not load again,
         # its float32 fov_y 179.999999 is 180.0 in the file written)
     data = scene_to_dict(scene) if text is None else read_toml(text)

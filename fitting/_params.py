@@ -47,6 +47,15 @@ class Bound:
     kind: str
     lo: float = -math.inf
     hi: float = math.inf
+    #: a ``scaled`` bound open at ``hi`` too: ``(0, hi)`` (a camera's fov_y of 180 is no
+    #: camera, and render refuses it)
+    open_hi: bool = False
+
+    @property
+    def closed(self) -> tuple[bool, bool]:
+        """Whether each end is a value of the range (a fit or a profile may reach it)."""
+        return (self.kind in ("unit", "nonneg", "box"),
+                self.kind in ("unit", "box") or (self.kind == "scaled" and not self.open_hi))
 
     def contains(self, x: np.ndarray) -> bool:
         """Whether ``x`` is within the bound, a closed edge's float32 rounding included: a
@@ -57,15 +66,15 @@ class Bound:
         if self.kind == "free":
             return bool(np.all(np.isfinite(x)))
         x = np.asarray(x, np.float64)
-        closed_lo = self.kind in ("unit", "nonneg", "box")
         lo, hi = self.lo - _rounding(self.lo), self.hi + _rounding(self.hi)
-        lo_ok = x >= lo if closed_lo else x > self.lo
-        return bool(np.all(lo_ok & (x <= hi)))
+        lo_ok = x >= lo if self.closed[0] else x > self.lo
+        hi_ok = x < self.hi if self.open_hi else x <= hi
+        return bool(np.all(lo_ok & hi_ok))
 
     def describe(self) -> str:
         return {
             "unit": "[0, 1]",
-            "scaled": f"(0, {self.hi:g}]",
+            "scaled": f"(0, {self.hi:g}{')' if self.open_hi else ']'}",
             "positive": f"({self.lo:g}, inf)",
             "nonneg": "[0, inf)",
             "box": f"[{self.lo:g}, {self.hi:g}]",
@@ -166,7 +175,7 @@ def available_params(scene: Scene) -> list[ParamSpec]:
     add(ParamSpec("camera.eye", lambda s: s.camera.eye, (), XYZ, FREE))
     add(ParamSpec("camera.target", lambda s: s.camera.target, (), XYZ, FREE))
     add(ParamSpec("camera.fov_y", lambda s: s.camera.fov_y, (), ("",),
-                  Bound("scaled", 0.0, 180.0)))
+                  Bound("scaled", 0.0, 180.0, open_hi=True)))
     add(ParamSpec("render.global_ambient", lambda s: s.options.global_ambient, (), RGB, NONNEG,
                   True))
     return specs

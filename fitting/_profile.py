@@ -289,10 +289,7 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
             return float(_rss(st.residual, list(scs), st.args)), scs, "successful"
 
         spec = next(sp for sp, sl in view.slices() if sl.start <= k < sl.stop)
-        closed = (spec.bound.kind in ("unit", "box", "nonneg"),
-                  spec.bound.kind in ("unit", "box", "scaled")
-                  # (a fov_y of 180 is no camera: render refuses it)
-                  and not (base == "camera.fov_y" and float(hi[k]) >= 180.0))
+        closed = spec.bound.closed
         est = _component(result, name)
         probe = _Probe(evaluate, result.loss, scale)
         probe.seen[est] = (result.loss, result.scenes)

@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 
 from diffphong._compile import jit
 from diffphong._render import _render
-from diffphong._scene import Scene, _check_camera, structure_difference
+from diffphong._scene import Scene, _check_camera, shown, structure_difference
 
 from ._errors import integer_at_least
 
@@ -125,7 +125,7 @@ def index_scene(stacked: Scene, i: int) -> Scene:
         except TypeError:
             k = None
         if k is None or not -n <= k < n:
-            raise IndexError(f"i = {i!r}: must be an integer in [-{n}, {n}) for a stacked "
+            raise IndexError(f"i = {shown(i)}: must be an integer in [-{n}, {n}) for a stacked "
                              f"scene of {n}")
     return jax.tree_util.tree_map(lambda x: x[i], stacked)
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from diffphong._scene import shown
 from diffphong._scene_io import joined
 
 #: The largest magnitude of any number in a configuration: datasets render in float32,
@@ -42,7 +43,7 @@ def integer_at_least(name: str, v: Any, least: int) -> int:
     """``v`` as an int if it is an integer (numpy's too, not a bool) >= ``least``, else a
     ``ValueError`` naming ``name`` and the value."""
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < least:
-        raise ValueError(f"{name} = {v!r}: must be an integer >= {least}")
+        raise ValueError(f"{name} = {shown(v)}: must be an integer >= {least}")
     return int(v)
 
 

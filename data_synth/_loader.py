@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffphong._image_io import load_image
-from diffphong._scene import Scene
+from diffphong._scene import Scene, shown
 from diffphong._scene_io import load_scene
 
 from ._batch import stack_scenes
@@ -137,7 +137,7 @@ class Dataset:
 
     def _entry(self, i: int) -> dict:
         if isinstance(i, bool) or not isinstance(i, int | np.integer):
-            raise TypeError(f"a sample index must be an integer, not {i!r} (for several "
+            raise TypeError(f"a sample index must be an integer, not {shown(i)} (for several "
                             f"samples: load_batch(indices) or a loop)")
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range for a dataset of {len(self)}")

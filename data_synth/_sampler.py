@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffphong._colour import hsv_to_rgb
-from diffphong._scene import Camera, Lights, Materials, Planes, RenderOptions, Scene, Spheres
+from diffphong._scene import Camera, Lights, Materials, Planes, RenderOptions, Scene, Spheres, shown
 
 from ._config import LightPrior, SynthConfig
 from ._errors import ConfigError, integer_at_least
@@ -47,7 +47,7 @@ def sphere_material_name(i: int) -> str:
 
 def _check_seed(seed) -> int:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**32:
-        raise ConfigError(f"seed = {seed!r}: must be an integer in [0, 2**32)")
+        raise ConfigError(f"seed = {shown(seed)}: must be an integer in [0, 2**32)")
     return int(seed)
 
 

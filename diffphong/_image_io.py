@@ -53,6 +53,7 @@ import OpenImageIO as oiio
 
 from ._colour import srgb_decode, srgb_encode
 from ._files import NameTooLongError, check_output
+from ._scene import shown
 
 __all__ = [
     "FLOAT_EXTENSIONS",
@@ -192,10 +193,10 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     """What is wrong with writing ``ext`` with ``bits`` and ``half``, or ``None``; the
     options are named ``bits_name``/``half_name`` (the command line passes its flags)."""
     if not isinstance(half, bool | np.bool_):  # ("no" had written half floats)
-        return f"half={half!r}: must be True or False"
+        return f"half={shown(half)}: must be True or False"
     if ext in FLOAT_EXTENSIONS:
         if bits not in (None, 32):
-            return (f"{bits_name}{bits!r} is not valid for {ext} (a float format); use "
+            return (f"{bits_name}{shown(bits)} is not valid for {ext} (a float format); use "
                     f"{half_name} for 16-bit half floats in EXR")
         if half and ext not in _HALF_EXTENSIONS:
             return f"{half_name} is only valid for .exr files, not {ext}"
@@ -205,7 +206,7 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     # (16.0 had passed `in (None, 8, 16)` and failed later in a shift: a bare TypeError)
     if bits is not None and (isinstance(bits, bool) or not isinstance(bits, int | np.integer)
                              or bits not in (8, 16)):
-        return f"{bits_name}{bits!r}: must be 8 or 16 for {ext}"
+        return f"{bits_name}{shown(bits)}: must be 8 or 16 for {ext}"
     if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
         return f"{ext} supports only 8 bits per channel, got {bits_name}16"
     return None

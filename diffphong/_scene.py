@@ -66,7 +66,7 @@ def _whole(name: str, v, least: int, what: str) -> int:
     except (TypeError, ValueError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} = {_short_repr(v)}: must be {what}")
+        raise ValueError(f"{name} = {shown(v)}: must be {what}")
     return int(v)
 
 
@@ -79,7 +79,7 @@ TOO_LARGE = f"must be at most {MAX_SIZE} (2^24: pixel coordinates are exact in f
 def _size(name: str, v) -> int:
     n = _whole(name, v, 1, "an integer >= 1")
     if n > MAX_SIZE:
-        raise ValueError(f"{name} = {_short_repr(v)}: {TOO_LARGE}")
+        raise ValueError(f"{name} = {shown(v)}: {TOO_LARGE}")
     return n
 
 
@@ -89,7 +89,7 @@ def _switch(name: str, v) -> bool:
     concrete_bool = (getattr(v, "dtype", None) == np.bool_ and np.ndim(v) == 0
                      and not isinstance(v, jax.core.Tracer))
     if not (isinstance(v, bool | np.bool_) or concrete_bool):
-        raise ValueError(f"{name} = {_short_repr(v)}: must be True or False (a static switch: it "
+        raise ValueError(f"{name} = {shown(v)}: must be True or False (a static switch: it "
                          f"chooses the compiled program)")
     return bool(v)
 
@@ -431,7 +431,7 @@ def require_scene(value, what: str = "scene", stacked: str = ONE_OF_STACKED) -> 
         hint = (" (diffphong.load_scene reads a scene file)"
                 if isinstance(value, str | bytes | os.PathLike) else "")
         raise TypeError(f"{what} must be a diffphong.Scene, not {type(value).__name__} "
-                        f"{_short_repr(value)}{hint}")
+                        f"{shown(value)}{hint}")
     n = stacked_size(value)
     if n is not None:
         raise ValueError(f"{what} is a stacked batch of {n} scenes (its camera.eye has shape "
@@ -446,7 +446,7 @@ def require_part(value, cls, name: str, source: str | None = None) -> None:
                         f"({source or f'scene.{name}'}), not {type(value).__name__}")
 
 
-def _short_repr(value) -> str:
+def shown(value) -> str:
     """``repr(value)``, cut at 60 characters; a numpy scalar as its Python value
     (``np.int64(0)`` reads ``0``, as it had while colour-science's legacy printing mode
     was left on)."""
@@ -570,7 +570,7 @@ def _converted(value: Scene, leaves, shapes, what: str) -> Scene:
             try:
                 x = np.asarray(v, dtype)
             except (TypeError, ValueError):
-                raise TypeError(f"{field} = {_short_repr(v)}: must be an array of numbers")
+                raise TypeError(f"{field} = {shown(v)}: must be an array of numbers")
             changes[(p, n)] = x
         if np.shape(x) != want:
             raise ValueError(f"{field} has shape {np.shape(x)}, not {want}")

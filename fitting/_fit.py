@@ -30,7 +30,7 @@ from diffphong import Scene
 from diffphong._colour import srgb_encode, srgb_encode_jax
 from diffphong._compile import jit
 from diffphong._render import primary_hits
-from diffphong._scene import checked_scene, stacked_size, structure_difference
+from diffphong._scene import checked_scene, shown, stacked_size, structure_difference
 from diffphong._scene_io import SceneError, check_loadable
 
 from ._bounds import (
@@ -67,7 +67,7 @@ def resolve_batch_mode(batch: str, *, minimiser: bool = False, items: int = 1) -
     """"vmap" or "map" for a :data:`BATCH_MODES` value on the default backend, for
     ``items`` solves (batch items x starts) with a minimiser (BFGS, Adam) or not."""
     if batch not in BATCH_MODES:
-        raise FitError(f"batch = {batch!r}: must be one of {', '.join(BATCH_MODES)}")
+        raise FitError(f"batch = {shown(batch)}: must be one of {', '.join(BATCH_MODES)}")
     if batch != "auto":
         return batch
     if jax.default_backend() != "cpu":
@@ -236,7 +236,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def __check_init__(self):
         if self.scaling not in ("marquardt", "identity"):
-            raise ValueError(f"scaling = {self.scaling!r}: must be 'marquardt' or 'identity'")
+            raise ValueError(f"scaling = {shown(self.scaling)}: must be 'marquardt' or 'identity'")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         p = y.shape[0]
@@ -1102,7 +1102,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
         m = m & ~bad  # nan_policy == "mask" (the options are checked by _check_options)
         y = np.where(bad[..., None], 0.0, y)
     if space not in SPACES:
-        raise FitError(f"space = {space!r}: must be one of {', '.join(SPACES)}")
+        raise FitError(f"space = {shown(space)}: must be one of {', '.join(SPACES)}")
     w = np.ones_like(y)
     if noise == "gaussian" and sigma is not None:
         w = w / sigma
@@ -1137,7 +1137,7 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     if not everywhere:
         w = w * m[..., None]
     if saturation_aware and space == "srgb" and clip > 1:
-        raise FitError(f"clip = {clip!r} with space = 'srgb': the sRGB comparison clips "
+        raise FitError(f"clip = {shown(clip)} with space = 'srgb': the sRGB comparison clips "
                        f"values to [0, 1], so a clip above 1 cannot be seen there; use "
                        f"space = 'linear' (--space linear) or a clip <= 1")
     sat = y >= clip - 1e-6 if saturation_aware else np.zeros(y.shape, bool)
@@ -1194,7 +1194,7 @@ def _check_weighted_range(y, w, dt, sigma, weighted=True, variance=False) -> Non
     if not used.any():
         return
     if sigma is not None:
-        what, fix = f"sigma = {sigma!r} (weights 1 / sigma)", "a smaller sigma"
+        what, fix = f"sigma = {shown(sigma)} (weights 1 / sigma)", "a smaller sigma"
     elif variance:
         what = ("the weights 1 / sqrt(variance)" + (" times the given weights" if weighted
                                                     else ""))
@@ -1270,6 +1270,18 @@ def _each(value, n: int, of: str, per: str, *, variance: bool = False) -> list:
     return list(value)
 
 
+def _narrower(a: ParamSpec, b: ParamSpec) -> ParamSpec:
+    """The one of two scenes' specs of a shared parameter whose bound every scene allows:
+    a spot's cutoff is bounded by its own fixed smooth band, [smooth, 90], and a cutoff
+    shared by spots of different bands had taken the first scene's, so that a fit could
+    end below another scene's smooth, a scene files refuse (a review)."""
+    (x, y) = (a.bound, b.bound)
+    if x.kind in ("box", "scaled") and y.kind in ("box", "scaled") and x.hi == y.hi:
+        return a if x.lo >= y.lo else b  # (a scaled bound's lo is 0)
+    raise FitError(f"{a.name} is bounded {x.describe()} in one scene and {y.describe()} in "
+                   f"another: a shared parameter needs one bound")
+
+
 def free_specs(scenes, free, boxes=None):
     """The free parameters of ``free`` over ``scenes``: ``(specs, per_scene)``, every
     distinct one in order of first appearance, and each scene's own (a name in several
@@ -1294,8 +1306,11 @@ def free_specs(scenes, free, boxes=None):
         found = resolve(sc, here, boxes=mine, available=ps) if here else []
         per_scene.append(found)
         for s in found:
-            if s.name not in [t.name for t in specs]:
+            k = next((j for j, t in enumerate(specs) if t.name == s.name), None)
+            if k is None:
                 specs.append(s)
+            elif s.bound != specs[k].bound:
+                specs[k] = _narrower(specs[k], s)
     missing = [n for n in names if not any(_has(avail, n) for avail in available)]
     if missing:
         resolve(scenes[0], missing)  # raises with the list of valid names
@@ -1670,8 +1685,8 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         bad("noise", noise, f"one of {', '.join(NOISE_MODELS)}")
     if sigma is not None:
         if noise != "gaussian":
-            raise FitError(f"sigma = {sigma!r} is the Gaussian noise level: it does not go "
-                           f"with noise = {noise!r}")
+            raise FitError(f"sigma = {shown(sigma)} is the Gaussian noise level: it does not go "
+                           f"with noise = {shown(noise)}")
         if not (_number(sigma) and 0 < sigma < np.inf):
             bad("sigma", sigma, "a finite number > 0 (for per-pixel sigmas pass weights = "
                 "1 / sigma)")
@@ -1689,11 +1704,11 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
             bad("variance", variance, "a function of the predicted linear values (H, W, 3) "
                 "giving their noise variance, or a list of them, one per target")
         if noise != "gaussian" or sigma is not None:
-            given = f"sigma = {sigma!r}" if sigma is not None else f"noise = {noise!r}"
+            given = f"sigma = {shown(sigma)}" if sigma is not None else f"noise = {shown(noise)}"
             raise FitError(f"variance gives the noise model: it does not go with {given}")
         if space != "linear":
             raise FitError(f"variance gives the noise of linear values: it does not go with "
-                           f"space = {space!r} (whose residuals are sRGB-encoded)")
+                           f"space = {shown(space)} (whose residuals are sRGB-encoded)")
     names = [free] if isinstance(free, str) else free
     if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
         bad("free", free, "parameter names: a list of strings or a comma-separated string")
@@ -1723,7 +1738,7 @@ def absolute_weights(scale_covariance, sigma, variance=None) -> bool:
     if isinstance(scale_covariance, np.bool_):
         scale_covariance = bool(scale_covariance)
     if not (scale_covariance is None or isinstance(scale_covariance, bool)):
-        raise FitError(f"scale_covariance = {scale_covariance!r}: must be None (scale unless "
+        raise FitError(f"scale_covariance = {shown(scale_covariance)}: must be None (scale unless "
                        f"sigma is given), True or False")
     known = sigma is not None or variance is not None
     return scale_covariance is False or (scale_covariance is None and known)
@@ -1737,7 +1752,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     batch_mode = resolve_batch_mode(batch, minimiser=solver in ("bfgs", "adam"),
                                     items=len(targets_b) * int(starts))
     if solver not in SOLVERS:
-        raise FitError(f"solver = {solver!r}: must be one of {', '.join(SOLVERS)}")
+        raise FitError(f"solver = {shown(solver)}: must be one of {', '.join(SOLVERS)}")
     prep = preparation(**given)
     if np.ndim(prep["sigma"]) == 0 and hasattr(prep["sigma"], "dtype") \
             and np.asarray(prep["sigma"]).dtype.kind in "iuf":
@@ -1788,7 +1803,7 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     # (an integral float, 2.0, is an integer, as for starts: it had been refused)
     if not (_number(max_steps) and float(max_steps).is_integer()
             and 1 <= max_steps <= MAX_STEPS):
-        raise FitError(f"max_steps = {max_steps!r}: must be an integer in [1, {MAX_STEPS}]")
+        raise FitError(f"max_steps = {shown(max_steps)}: must be an integer in [1, {MAX_STEPS}]")
     max_steps = int(max_steps)
     # The solve's loop bound is static (a new bound compiles a new program); the limit
     # itself is traced, so that any max_steps up to the default reuses one program.

@@ -30,6 +30,7 @@ import numpy as np
 from scipy import stats
 
 from diffphong import Scene
+from diffphong._scene import shown
 
 from ._bounds import component_bounds
 from ._fit import (
@@ -124,7 +125,7 @@ def _components(names: list[str], comp: list[str], components, gauged=()) -> lis
     if components is None:
         return [c for c in comp if split_component(c)[0] not in gauged]
     if not isinstance(components, str | list | tuple):
-        raise FitError(f"components = {components!r}: must be component or parameter names "
+        raise FitError(f"components = {shown(components)}: must be component or parameter names "
                        f"(a list, or a comma-separated string), or None for all")
     asked = components.split(",") if isinstance(components, str) else list(components)
     asked = [c.strip() for c in asked if isinstance(c, str) and c.strip()] or [components]
@@ -156,10 +157,10 @@ def _checked(scenes, free, components, level, max_fits, options):
     """:func:`check`'s work: ``(view of the free values, components to profile)``."""
     if not (isinstance(level, numbers.Real) and not isinstance(level, bool)
             and 0 < level < 1):
-        raise FitError(f"level = {level!r}: must be a number in (0, 1)")
+        raise FitError(f"level = {shown(level)}: must be a number in (0, 1)")
     if not (isinstance(max_fits, numbers.Integral) and not isinstance(max_fits, bool)
             and max_fits >= 2):
-        raise FitError(f"max_fits = {max_fits!r}: must be an integer >= 2")
+        raise FitError(f"max_fits = {shown(max_fits)}: must be an integer >= 2")
     if options.get("noise") == "poisson":
         raise FitError("noise = 'poisson' reweights the residuals from the model, so "
                        "profile losses at different values are not comparable: profile a "

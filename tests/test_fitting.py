@@ -1492,6 +1492,8 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(max_steps=10**10), "max_steps = 10000000000: must be an integer in [1, "
                                  "100000000]"),
         (dict(seed=-1), "seed = -1: must be an integer in [0, 2**32)"),
+        # (a numpy scalar had read np.int64(0) once numpy's legacy printing was off)
+        (dict(max_steps=np.int64(0)), "max_steps = 0: must be an integer in [1, 100000000]"),
         (dict(rcond=2.0), "rcond = 2.0: must be a number in (0, 1)"),
         (dict(rtol=float("nan")), "rtol = nan: must be a finite number >= 0"),
         (dict(learning_rate=-0.1), "learning_rate = -0.1: must be a finite number > 0"),

@@ -173,6 +173,7 @@ def test_hdr_round_trip_rgbe_precision(tmp_path, rng):
         ("a.png", {"bits": "16"}, "bits='16': must be 8 or 16 for .png"),
         ("a.exr", {"half": "no"}, "half='no': must be True or False"),  # (wrote halves)
         ("a.png", {"bits": 16.0}, "bits=16.0: must be 8 or 16 for .png"),  # (a TypeError)
+        ("a.png", {"bits": np.int64(12)}, "bits=12: must be 8 or 16 for .png"),  # (np.int64)
     ],
 )
 def test_invalid_options(tmp_path, ldr_image, name, kwargs, match):

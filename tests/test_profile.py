@@ -287,6 +287,7 @@ def test_profile_options_are_checked(linear_problem):
     y, start, result, _ = linear_problem
     for kwargs, message in (({"level": 1.5}, "level = 1.5: must be a number in"),
                             ({"max_fits": 1}, "max_fits = 1: must be an integer >= 2"),
+                            ({"level": np.float64(1.5)}, "level = 1.5: must be a number in"),
                             ({"noise": "poisson"}, "noise = 'poisson' reweights")):
         with pytest.raises(fitting.FitError, match=message):
             fitting.profile(y, start, FREE, result=result, **kwargs)
@@ -430,6 +431,21 @@ def test_a_spots_cutoff_is_fitted_down_to_its_fixed_smooth_and_profiled(tmp_path
     p = fitting.profile(target, start, ["lights.0.cutoff"], max_fits=8,
                         variance=lambda m: 1e-4 + 0.01 * m)
     assert p["lights.0.cutoff"].lower == 20.0 < p["lights.0.cutoff"].upper < 21.0
+
+def test_a_cutoff_shared_by_spots_of_different_smooth_bands_keeps_above_both(tmp_path):
+    """A cutoff shared by two scenes' spots (fit_multi) is bounded by the wider smooth
+    band, [20, 90]: it had taken the first scene's, [10, 90], and ended at 12.2, below
+    the second scene's smooth 20, a scene files refuse. In either order of the scenes."""
+    target = dp.render(dp.loads_scene(SPOT % (12, 2)))
+    narrow, wide = dp.loads_scene(SPOT % (30, 10)), dp.loads_scene(SPOT % (30, 20))
+    for scenes in ([narrow, wide], [wide, narrow]):
+        result = fitting.fit_multi([target, target], scenes, ["lights.0.cutoff"])
+        assert result.value["lights.0.cutoff"][0] == pytest.approx(20.0, abs=1e-6)
+        assert any("lights.0.cutoff = 20 ended at a bound" in w for w in result.warnings)
+        for k in range(2):
+            result.save_scene(tmp_path / f"fit{k}.toml", overwrite=True, index=k)
+            assert float(dp.load_scene(tmp_path / f"fit{k}.toml").lights.cutoff[0]) >= 20.0
+
 
 FLAT = """
 [camera]

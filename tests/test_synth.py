@@ -376,6 +376,10 @@ def test_sample_depends_only_on_seed_and_index():
         ds.sample_scenes(TINY, seed=7, indices=[1.7])
     with pytest.raises(ValueError, match="n = -1: must be an integer >= 0"):
         ds.sample_scenes(TINY, seed=7, n=-1)
+    with pytest.raises(ValueError, match="n = -1: must be an integer >= 0"):  # (np.int64(-1))
+        ds.sample_scenes(TINY, seed=7, n=np.int64(-1))
+    with pytest.raises(ds.ConfigError, match=r"seed = -1: must be an integer in \[0, 2\*\*32\)"):
+        ds.sample_scenes(TINY, seed=np.int64(-1), n=1)
     assert leaves_equal(ds.sample_scenes(TINY, seed=7, indices=[4.0])[0], a[4])
 
 

@@ -1530,6 +1530,7 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
         singular_values=unc.singular_values,
         warnings=warnings,
         identifiable=unc.identifiable,
+        unconstrained=unc.unconstrained,
         status=name,
         message=msg,
         success=name == "successful",

@@ -100,6 +100,14 @@ class FitResult:
     #: scale_covariance) as given, which ``fitting.profile(result=...)`` compares with its
     #: own; not in the report
     preparation: dict = dataclasses.field(default_factory=dict, repr=False)
+    #: the directions the data do not constrain (empty when ``identifiable``), each
+    #: ``{component name: coefficient}`` in natural units, scaled as ``warnings`` prints
+    #: it (its main components' largest coefficient is +-1), with every component whose
+    #: ``stderr`` it makes infinite: along it the images do not change to first order
+    #: (``materials.red.kd[r]`` and ``lights.0.diffuse[r]`` both free, with no other
+    #: light: one direction, along ``(kd[r], -diffuse[r])``, since the images see only
+    #: their product)
+    unconstrained: list[dict[str, float]] = dataclasses.field(default_factory=list)
 
     @property
     def scene(self) -> Scene:
@@ -184,6 +192,7 @@ class FitResult:
             "correlation": self.correlation,
             "singular_values": self.singular_values,
             "identifiable": self.identifiable,
+            "unconstrained": self.unconstrained,
             "warnings": self.warnings,
             "solver": self.solver,
             "status": self.status,

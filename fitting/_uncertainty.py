@@ -50,6 +50,8 @@ class Uncertainty:
     #: values is determined to first order where its gradient is orthogonal to them all
     estimable: np.ndarray | None = None
     free_directions: list[np.ndarray] = dataclasses.field(default_factory=list)
+    #: the unconstrained directions as the warnings give them (:func:`directions`)
+    unconstrained: list[dict[str, float]] = dataclasses.field(default_factory=list)
 
     @property
     def identifiable(self) -> bool:
@@ -71,6 +73,22 @@ def _describe_direction(n: np.ndarray, w: np.ndarray, names: list[str],
         return (f"{' and '.join(involved)} are identifiable only in combination; the images "
                 f"stay the same along", terms, big)
     return f"{involved[0]} is identifiable only up to a change along", terms, big
+
+
+def directions(basis: tuple[list[np.ndarray], list[np.ndarray]],
+               names: list[str]) -> list[dict[str, float]]:
+    """The unconstrained directions of ``basis`` (:func:`_sparse_basis`'s) as
+    ``{component name: coefficient}``, in natural units, scaled as the warnings print
+    them (the largest coefficient of the components with a main share is +-1): every
+    component whose share in column-scaled units is above 1e-3, those whose standard
+    errors the direction makes infinite. Along each, the images do not change to first
+    order."""
+    out = []
+    for n, w in zip(*basis):
+        big = np.abs(w) > 0.1 * np.abs(w).max()
+        natural = n / np.abs(n[big]).max()
+        out.append({names[i]: float(natural[i]) for i in np.flatnonzero(np.abs(w) > 1e-3)})
+    return out
 
 
 def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -339,7 +357,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # their own
     grouped: dict[str, list[str]] = {}
     named = set(alone)
-    for n, w in zip(*_sparse_basis(described, null_directions)):
+    basis = _sparse_basis(described, null_directions)
+    for n, w in zip(*basis):
         k = int(np.argmax(np.abs(w)))
         if k in alone and abs(w[k]) > 0.99:
             continue
@@ -360,7 +379,8 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # (the gauges' singular values are exact zeros: last)
     sv = np.concatenate([sv, np.zeros(len(kept))])
     return Uncertainty(cov, stderr, corr, sv, variance, dof, null_directions, warnings,
-                       [g for g, _ in kept], estimable, free_directions)
+                       [g for g, _ in kept], estimable, free_directions,
+                       directions(basis, names))
 
 
 def scale_free_summary(value: np.ndarray, cov: np.ndarray, free=()) -> dict:

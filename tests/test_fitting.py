@@ -10,6 +10,7 @@ scene structure (the SPEC section 6 scene at 32 x 32, ``scene_a``) and a few fre
 from __future__ import annotations
 
 import functools
+import json
 import re
 
 import equinox as eqx
@@ -946,6 +947,17 @@ def test_diffuse_reflectance_and_light_diffuse_are_degenerate(scene_a):
     assert np.all(np.isinf(res.stderr["materials.red.kd"]))
     prod = res.value["materials.red.kd"] * res.value["lights.0.diffuse"]
     assert np.allclose(prod, [14.0, 4.0, 4.0], rtol=1e-4)
+    # the directions themselves, by channel: the product kd_c D_c is what the images see,
+    # so d(kd_c) D_c + kd_c d(D_c) = 0: along (kd_c, -D_c), scaled to a largest |.| of 1
+    kd, d = res.value["materials.red.kd"], res.value["lights.0.diffuse"]
+    assert len(res.unconstrained) == 3
+    for c, label in enumerate("rgb"):
+        (u,) = [u for u in res.unconstrained if f"materials.red.kd[{label}]" in u]
+        assert set(u) == {f"materials.red.kd[{label}]", f"lights.0.diffuse[{label}]"}
+        v = np.array([u[f"materials.red.kd[{label}]"], u[f"lights.0.diffuse[{label}]"]])
+        want = np.array([kd[c], -d[c]]) / max(kd[c], d[c])
+        np.testing.assert_allclose(v * np.sign(v[1] * want[1]), want, rtol=1e-6)
+    assert json.loads(res.to_json())["unconstrained"] == res.unconstrained
 
 
 def test_float32_fit_uses_the_solvers_gram_only_where_rounding_cannot_matter(scene_a,
@@ -988,6 +1000,7 @@ def test_float32_fit_uses_the_solvers_gram_only_where_rounding_cannot_matter(sce
 
 def test_identifiable_fit_reports_no_warnings(material_fit):
     assert material_fit.identifiable and material_fit.warnings == []
+    assert material_fit.unconstrained == []
     assert np.all(np.isfinite(material_fit.covariance))
     assert np.allclose(np.diag(material_fit.correlation), 1.0)
 

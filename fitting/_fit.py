@@ -1693,6 +1693,14 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
                 "1 / sigma)")
     if not (_number(poisson_floor) and 0 < poisson_floor < np.inf):
         bad("poisson_floor", poisson_floor, "a finite number > 0")
+    if noise == "poisson" and space != "linear":
+        # (the linear values' shot-noise weights had been put on sRGB-encoded residuals,
+        # whose noise the encoding's slope scales: the estimates' spread was 0.42-1.55x
+        # their scaled standard errors, a 95 % interval of the light's x
+        # covered 44 % of 200 draws, and the background's zero residuals counted; a review)
+        raise FitError(f"noise = 'poisson' weights by the shot noise of linear values: it "
+                       f"does not go with space = {space!r} (whose residuals are "
+                       f"sRGB-encoded); fit the linear values (space = 'linear')")
     if not (_number(clip) and 0 < clip < np.inf):
         bad("clip", clip, "a finite number > 0 (the value clipped targets saturate at)")
     if nan_policy not in ("error", "mask"):

@@ -1514,6 +1514,11 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(sigma=np.full((H, W), 0.01)), "for per-pixel sigmas pass weights = 1 / sigma"),
         (dict(sigma=0.01, noise="poisson"), "it does not go with noise = 'poisson'"),
         (dict(noise="poisson", poisson_floor=0.0), "poisson_floor = 0.0: must be a finite"),
+        # (the linear shot-noise weights had been put on sRGB-encoded residuals: standard
+        # errors off by up to 2.4x, a 95 % interval covering 44 %; a review)
+        (dict(noise="poisson", space="srgb"), "noise = 'poisson' weights by the shot noise "
+         "of linear values: it does not go with space = 'srgb' (whose residuals are "
+         "sRGB-encoded)"),
         (dict(nan_policy="drop"), "nan_policy = 'drop': must be 'error' or 'mask'"),
         # clip: "x" was a bare TypeError, nan censored nothing, 0 censored everything
         (dict(clip="x"), "clip = 'x': must be a finite number > 0"),

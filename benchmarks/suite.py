@@ -264,11 +264,17 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     path = os.path.join(out_dir, "results.json")
     outputs = [path, os.path.join(out_dir, "report.md")] + [
         os.path.join(out_dir, name) for name in _report.PLOTS.values()]
-    existing = [p for p in outputs if os.path.exists(p)]
+    existing = [p for p in outputs if os.path.lexists(p)]
     if existing and not force:
         verb = "exists" if len(existing) == 1 else "exist"
         raise FileExistsError(f"{', '.join(existing)} {verb}; pass --force to overwrite")
     os.makedirs(out_dir, exist_ok=True)
+    from diffphong._files import check_output
+
+    # (the report and results, always written: one a directory had failed after the whole
+    # run as "[Errno 21] Is a directory", the other written; a plot that fails is left out)
+    for p in outputs[:2]:
+        check_output(p, overwrite=True)
 
     start = time.perf_counter()
     results = dict(meta=dict(level=level, seed=seed, sections=sections,

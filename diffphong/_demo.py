@@ -64,16 +64,18 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
 
     import fitting
     from diffphong import loads_scene, render, save_image
-    from diffphong._files import check_output_dir
+    from diffphong._files import check_output, check_output_dir
     from fitting._plot import plot_fit
 
     paths = {name: os.path.join(out_dir, name) for name in OUTPUTS}
     check_output_dir(out_dir)
-    existing = [p for p in paths.values() if os.path.exists(p)]
+    existing = [p for p in paths.values() if os.path.lexists(p)]
     if existing and not force:
         raise FileExistsError(f"{existing[0]} exists; pass --force to overwrite the demo "
                               f"outputs in {out_dir}")
     os.makedirs(out_dir, exist_ok=True)
+    for p in paths.values():  # (one a directory: had failed after the fit, the others written)
+        check_output(p, overwrite=True)
 
     t_start = time.perf_counter()
     truth = loads_scene(DEMO_SCENE.format(width=size, height=size), source="<demo scene>")

@@ -32,6 +32,8 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
         NotADirectoryError: that directory, or one above it, is a file.
         NameTooLongError: the name is so long that its temporary file's would not fit
             (it had failed after the work, naming the temporary file).
+        PermissionError: that directory cannot be written to (no write permission, or a
+            read-only file system: it had failed after the work, naming the temporary file).
     """
     path = Path(path)
     if path.is_dir():
@@ -45,6 +47,7 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
             if p.exists() and not p.is_dir():
                 raise NotADirectoryError(f"{path}: {p} is a file, not a directory")
         raise FileNotFoundError(f"{path}: directory {parent} does not exist")
+    _check_writable(path, parent)
     try:
         most = os.pathconf(parent, "PC_NAME_MAX")
     except (OSError, ValueError, AttributeError):  # (no pathconf: Windows)
@@ -57,16 +60,32 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     return path
 
 
+def _check_writable(path: Path, directory: Path, flag: str = "") -> None:
+    """A :class:`PermissionError` naming ``path`` when files cannot be made in the existing
+    ``directory`` (``os.access`` also answers for a read-only file system)."""
+    if not os.access(directory, os.W_OK | os.X_OK):
+        where = "" if directory == path else f"its directory {directory} "
+        raise PermissionError(f"{flag}{path}: {where}is not writable (no permission, or a "
+                              f"read-only file system)")
+
+
 def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> None:
-    """An output directory ``path`` can be made (``os.makedirs``) or is there.
+    """An output directory ``path`` can be made (``os.makedirs``) or is there, and can be
+    written to.
 
     Raises:
         NotADirectoryError: ``path`` or a parent exists and is not a directory.
+        PermissionError: ``path`` (or, where it is still to be made, the nearest parent
+            that exists) cannot be written to: a review, the demo and the benchmark suite
+            had found that out only after all their work.
     """
     path = Path(path)
     for p in (path, *path.parents):
         if p.exists() and not p.is_dir():
             raise NotADirectoryError(f"{flag} {path}: {p} is a file, not a directory")
+    existing = next((p for p in (path, *path.parents) if p.is_dir()), None)
+    if existing is not None:
+        _check_writable(path, existing, f"{flag} ")
 
 
 def write_atomic(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> None:

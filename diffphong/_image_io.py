@@ -342,7 +342,8 @@ def save_image(
         )
     try:
         check_output(path, overwrite)
-    except (IsADirectoryError, FileNotFoundError, NotADirectoryError, NameTooLongError) as exc:
+    except (IsADirectoryError, FileNotFoundError, NotADirectoryError, NameTooLongError,
+            PermissionError) as exc:
         raise ImageIOError(str(exc)) from None
 
     arr = _validate_image(path, image)

@@ -120,7 +120,8 @@ def _cmd_render(args) -> int:
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
-    _check_outputs([("-o", args.output, SUPPORTED_EXTENSIONS)], args.force)
+    _check_outputs([("-o", args.output, SUPPORTED_EXTENSIONS)], args.force,
+                   [("SCENE", args.scene)])
     problem = format_problem(os.path.splitext(args.output)[1].lower(), args.bits, args.half,
                              bits_name="--bits ", half_name="--half")
     if problem:
@@ -170,7 +171,9 @@ def _add_fit(sub):
         "--scene S pairs (a positional TARGET pairs with the first --scene).")
     p.add_argument("target", nargs="?", metavar="TARGET_IMAGE")
     p.add_argument("--target", dest="targets", action="append", default=[],
-                   metavar="T", help="another target image (pairs with the next --scene)")
+                   metavar="T", help="another target image; targets and --scene files "
+                   "pair in order: the k-th target (a positional TARGET first) with the k-th "
+                   "--scene")
     p.add_argument("--scene", dest="scenes", action="append", default=[], required=True,
                    metavar="INIT.toml", help="initial scene (one per target)")
     p.add_argument("--free", required=True, action="append", metavar="NAMES",
@@ -595,7 +598,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except JaxRuntimeError as exc:
-        if "RESOURCE_EXHAUSTED" not in str(exc):
+        # (an allocation that fails where a result is read, as synth's np.asarray of a
+        # batch is, comes as "INTERNAL: ... Out of memory allocating": it had been a traceback)
+        if "RESOURCE_EXHAUSTED" not in str(exc) and "Out of memory" not in str(exc):
             raise
         first = str(exc).strip().splitlines()[0]
         print(f"{PROG} {args.command}: error: out of memory ({first}); try a smaller "

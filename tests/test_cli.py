@@ -890,3 +890,108 @@ def test_synth_parses_chunk_and_quiet(tmp_path, monkeypatch):
     for extra, want in ((["--chunk", "5", "--quiet"], (5, False)), ([], (64, True))):
         assert main(["synth", "--n", "3", "--out", str(tmp_path / "d"), *extra]) == 0
         assert (calls[-1]["chunk"], calls[-1]["progress"]) == want
+
+
+# ------------------------------------------------------------ a review: outputs checked first
+def _unwritable(monkeypatch, directory):
+    """``os.access`` says no writes in ``directory`` (as for a read-only mount: the tests
+    may run as root, whom permission bits do not stop)."""
+    real = os.access
+    directory = os.path.realpath(directory)
+
+    def access(path, mode, *args, **kwargs):
+        if mode & os.W_OK and os.path.realpath(path) == directory:
+            return False
+        return real(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(os, "access", access)
+
+
+def test_outputs_in_an_unwritable_directory_are_refused_before_any_work(
+        tmp_path, scene_file, capsys, monkeypatch):
+    """An output directory that cannot be written had been found out only after the work
+    (the render, the fit, the demo's fit), as an OSError naming the temporary file
+    ("[Errno 30] Read-only file system: 'ro/.f.toml.1486a862e633.tmp'"), a fit's -o
+    written before its --report failed."""
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    _unwritable(monkeypatch, ro)
+    fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd"]
+    cases = [
+        (["render", str(scene_file), "-o", str(ro / "x.exr")], f"{ro / 'x.exr'}: its "),
+        ([*fit, "-o", str(ro / "f.toml")], f"{ro / 'f.toml'}: its "),
+        ([*fit, "-o", str(tmp_path / "f.toml"), "--report", str(ro / "r.json")],
+         f"{ro / 'r.json'}: its "),
+        ([*fit, "-o", str(tmp_path / "f.toml"), "--plot", str(ro / "p.png")],
+         f"{ro / 'p.png'}: its "),
+        (["demo", "--size", "8", "--out", str(ro)], f"--out {ro}: "),
+        (["demo", "--size", "8", "--out", str(ro / "sub")], f"--out {ro / 'sub'}: its "),
+    ]
+    for argv, head in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, err
+        assert head in err[0] and "is not writable (no permission, or a read-only file " \
+            "system)" in err[0], err
+    assert sorted(os.listdir(tmp_path)) == ["ro", "scene.toml", "t.exr"]
+    assert os.listdir(ro) == []
+    with pytest.raises(dp.ImageIOError, match="is not writable"):
+        dp.save_image(ro / "x.png", np.zeros((2, 2, 3), np.float32))
+
+
+def test_render_never_replaces_its_scene(tmp_path, capsys):
+    """A scene file named like an image (render checked no inputs): ``render s.png -o s.png
+    --force`` had rendered over its own scene."""
+    scene = tmp_path / "s.png"
+    scene.write_text(SCENE)
+    assert main(["render", str(scene), "-o", str(scene), "--force"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"diffphong render: error: -o {scene} is the input SCENE {scene}: an "
+                   f"output never replaces an input, even with --force; give another name")
+    assert scene.read_text() == SCENE
+
+
+def test_demo_and_bench_outputs_that_are_directories_are_refused_first(
+        tmp_path, capsys, monkeypatch):
+    """With --force, an output that is a directory (demo's report.json, bench's
+    results.json) had failed after all the work, the other outputs written (bench: as
+    "[Errno 21] Is a directory: '.../results.json'")."""
+    import benchmarks.suite
+
+    demo = tmp_path / "demo"
+    (demo / "report.json").mkdir(parents=True)
+    assert main(["demo", "--size", "8", "--out", str(demo), "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"diffphong demo: error: {demo / 'report.json'}: is a directory"]
+    assert os.listdir(demo) == ["report.json"]
+
+    monkeypatch.setattr(benchmarks.suite, "render_speed", lambda lv, log=print: {})
+    bench = tmp_path / "bench"
+    (bench / "results.json").mkdir(parents=True)
+    assert main(["bench", "--tiny", "--sections", "render_speed", "--out", str(bench),
+                 "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"diffphong bench: error: {bench / 'results.json'}: is a directory"
+    assert os.listdir(bench) == ["results.json"]
+
+
+def test_synth_out_of_memory_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    """A dataset too large for memory fails where its batch is read into numpy, as
+    "INTERNAL: Error dispatching computation: Out of memory ..." (no RESOURCE_EXHAUSTED):
+    it had been a traceback (``diffphong synth`` with [image] width = height = 20000)."""
+    from jax.errors import JaxRuntimeError
+
+    import data_synth._cli
+
+    def generate(out, config, **kwargs):
+        raise JaxRuntimeError("INTERNAL: Error dispatching computation: Out of memory "
+                              "allocating 38400000000 bytes.")
+
+    monkeypatch.setattr(data_synth._cli, "generate_dataset", generate)
+    assert main(["synth", "--n", "1", "--out", str(tmp_path / "d"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("diffphong synth: error: out of memory (INTERNAL: Error dispatching "
+                   "computation: Out of memory allocating 38400000000 bytes.); try a "
+                   "smaller image, fewer samples or fewer objects")

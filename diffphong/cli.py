@@ -163,17 +163,29 @@ def _cmd_render(args) -> int:
 
 
 # ---------------------------------------------------------------------------- fit
+class _TargetInOrder(argparse.Action):
+    """The positional target joins ``--target``'s list where it stands, so that targets
+    pair with ``--scene`` files in the order given (it had always been the first target:
+    ``--target b.exr --scene b.toml a.exr --scene a.toml`` fitted a.exr from b.toml, a
+    review)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if values is not None:
+            namespace.targets = [*(namespace.targets or []), values]
+
+
 def _add_fit(sub):
     p = sub.add_parser(
         "fit", help="fit scene parameters to target image(s)",
         description="Recover the parameters named by --free from TARGET, starting from the "
         "scene INIT.toml. Several images with shared parameters: repeat --target T "
-        "--scene S pairs (a positional TARGET pairs with the first --scene).")
-    p.add_argument("target", nargs="?", metavar="TARGET_IMAGE")
+        "--scene S pairs (targets, TARGET_IMAGE among them, pair with --scene files in the "
+        "order given).")
+    p.add_argument("target", nargs="?", metavar="TARGET_IMAGE", action=_TargetInOrder)
     p.add_argument("--target", dest="targets", action="append", default=[],
-                   metavar="T", help="another target image; targets and --scene files "
-                   "pair in order: the k-th target (a positional TARGET first) with the k-th "
-                   "--scene")
+                   metavar="T", help="another target image; targets (TARGET_IMAGE or "
+                   "--target) and --scene files pair in the order given: the k-th target "
+                   "with the k-th --scene")
     p.add_argument("--scene", dest="scenes", action="append", default=[], required=True,
                    metavar="INIT.toml", help="initial scene (one per target)")
     p.add_argument("--free", required=True, action="append", metavar="NAMES",
@@ -273,7 +285,7 @@ def _cmd_fit(args) -> int:
 
     # (a repeated --free had kept only the last)
     args.free = ",".join(args.free)
-    targets = ([args.target] if args.target else []) + args.targets
+    targets = list(args.targets)  # (the positional one among them, in order)
     if not targets:
         raise CLIError("no target image: give TARGET_IMAGE or --target T")
     if args.sigma is not None and args.noise != "gaussian":

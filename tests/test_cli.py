@@ -213,6 +213,15 @@ def test_fit_of_several_targets_writes_every_fitted_scene(tmp_path, scene_file):
                                rtol=1e-3)
     assert "blue" not in dp.load_scene(out).materials.names
     assert plot.stat().st_size > 0 and (tmp_path / "fit.1.png").stat().st_size > 0
+    # the positional target pairs where it stands (it had always been the first target:
+    # here the red image's pair was fitted from the blue scene and the other way round)
+    mixed = [*paths[:4], paths[5], paths[6], paths[7]]  # --target t0 --scene i0 t1 --scene i1
+    assert mixed[4:] == [str(tmp_path / "t1.exr"), "--scene", str(tmp_path / "init1.toml")]
+    assert main(["fit", *mixed, "--free", "materials.red.ks,materials.blue.kd", "-o",
+                 str(tmp_path / "mixed.toml")]) == 0
+    blue = dp.load_scene(tmp_path / "mixed.1.toml").materials
+    np.testing.assert_allclose(np.asarray(blue.kd[blue.names.index("blue")]), [0.1, 0.2, 0.8],
+                               rtol=1e-3)
 
 
 def test_fit_errors(tmp_path, scene_file, capsys):

@@ -20,7 +20,9 @@ naming the key and the value, e.g. ``spheres.radius = [0.8, 0.2]: empty range (l
     ``x = [-1.8, 1.8]``, ``z = [-1.5, 1.0]``; the lowest point of each sphere is
     ``lift = 0`` (a range >= 0) above the plane, so spheres rest on (or float over) the
     floor and never cut it; ``min_gap = 0.02``: the least distance between two spheres'
-    surfaces. Positions are drawn by rejection sampling.
+    surfaces. Positions are drawn by rejection sampling, one sphere after another, and the
+    spheres are then put in a random order (so that no index is favoured; the radii of
+    a dense configuration come out below uniform, as the larger spheres fit less often).
 ``[plane]``
     The floor ``y = height`` (``height = 0``) with a fixed material: ``ka = 0.1``,
     ``kd = 0.5``, ``ks = 0.05`` (RGB), ``alpha = 8``.

@@ -108,6 +108,11 @@ class Dataset:
                      or n in ("", ".", "..")]
             if stray:
                 raise ValueError(f"{stray[0]!r} is not a file name in the dataset directory")
+            # every sample file has a checksum (one left out of "files" had been read
+            # unverified, a review)
+            unlisted = [e[r] for e in self._samples for r in ROLES if e[r] not in self._files]
+            if unlisted:
+                raise ValueError(f"{unlisted[0]!r} has no checksum in its files")
         except KeyError as exc:
             raise DatasetError(f"{manifest_path}: malformed manifest: no {exc.args[0]!r}"
                                ) from None

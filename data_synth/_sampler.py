@@ -140,7 +140,13 @@ def _place_spheres(config: SynthConfig, rng: np.random.Generator):
             else:
                 fails += 1
         if len(centers) == sc.count:
-            return _f32(centers), _f32(radii)
+            # In a random order: placed one after another, the later spheres are those that
+            # fit beside the earlier ones, so that sphere i's radius had depended on i (with
+            # 6 spheres of radius [0.25, 0.6], sphere 5's mean was 0.373 against sphere
+            # 0's 0.425, a review); shuffled, every sphere (and material m<i>) is drawn
+            # alike. One sphere consumes no draw (its datasets are as before)
+            order = rng.permutation(sc.count)
+            return _f32(centers)[order], _f32(radii)[order]
     raise ConfigError(
         f"spheres: could not place {sc.count} spheres of radius {list(sc.radius)} with "
         f"min_gap {sc.min_gap} in x {list(sc.x)}, z {list(sc.z)}; widen spheres.x / "

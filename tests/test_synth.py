@@ -23,7 +23,7 @@ import pytest
 
 import data_synth as ds
 import diffphong as dp
-from data_synth import _cli, _noise
+from data_synth import _cli, _noise, _sampler
 from diffphong._colour import rgb_to_hsv, srgb_encode
 from diffphong._image_io import load_image, save_image
 
@@ -290,6 +290,19 @@ def test_a_config_refused_while_drawing_leaves_nothing_behind(tmp_path):
     assert tree_hashes(new) == before
 
 
+def test_a_sample_file_without_a_checksum_is_refused(tmp_path):
+    """The loader verifies the files of the manifest's "files": a sample file left out of
+    them had been read unverified."""
+    out = tmp_path / "d"
+    generate(out, n=2)
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["files"]["00001_scene.toml"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ds.DatasetError, match=r"malformed manifest: '00001_scene.toml' has no "
+                                              r"checksum in its files"):
+        ds.Dataset(out)
+
+
 def test_a_damaged_complete_dataset_is_named_as_such(tmp_path):
     """A complete dataset with a sample file deleted had been refused as "already holds a
     complete dataset" alone (a review): the refusal names what is missing or changed."""
@@ -310,6 +323,30 @@ def test_a_damaged_complete_dataset_is_named_as_such(tmp_path):
         generate(out, n=4, seed=7)
     generate(out, n=4, force=True)
     ds.Dataset(out)
+
+
+def test_every_sphere_index_has_the_same_radius_distribution():
+    """Spheres placed one after another had been returned in that order: the later ones
+    are those that fit beside the earlier ones, so sphere i's radius (and with it material
+    m<i>'s sphere) depended on i. Exchangeable spheres have one distribution at every
+    index: the mean radius of the last is that of the first, within 4.5 standard errors
+    of the difference (uniform over [0.25, 0.6]: sd 0.35 / sqrt(12) each). The old order
+    gave 0.373 against 0.425 over 1000 layouts (16 standard errors of one mean)."""
+    cfg = ds.SynthConfig(spheres=ds.SpheresConfig(count=6, radius=(0.25, 0.6),
+                                                  x=(-1.6, 1.6), z=(-1.5, 0.8)))
+    n = 500
+    radii = np.array([_sampler._place_spheres(cfg, _noise.host_rng(i))[1] for i in range(n)],
+                     np.float64)
+    se_diff = math.sqrt(2.0) * (0.35 / math.sqrt(12.0)) / math.sqrt(n)
+    means = radii.mean(axis=0)
+    assert abs(means[-1] - means[0]) < 4.5 * se_diff, means
+    assert abs(means[-2] - means[1]) < 4.5 * se_diff, means
+    # each layout is still a valid one: the same spheres, any order
+    one = _sampler._place_spheres(cfg, _noise.host_rng(0))
+    c, r = (np.asarray(x, np.float64) for x in one)
+    for i in range(6):
+        for j in range(i):
+            assert np.linalg.norm(c[i] - c[j]) >= r[i] + r[j] + cfg.spheres.min_gap
 
 
 def test_sampled_scenes_respect_ranges_and_never_intersect():

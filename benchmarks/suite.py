@@ -314,11 +314,13 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
         if os.path.isfile(stale):
             os.remove(stale)
             log(f"removed {stale} (an earlier run's plot, not made by this run's sections)")
-    with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write(_report.report_markdown(results, plots))
-    with open(path, "w") as f:
-        json.dump(_plain(results, json_ready=True), f, indent=1, allow_nan=False)
-        f.write("\n")
+    from diffphong._files import write_atomic
+
+    # (atomically, as every other output: an interrupted write had left a partial file)
+    write_atomic(os.path.join(out_dir, "report.md"),
+                 _report.report_markdown(results, plots).encode("utf-8"), overwrite=True)
+    write_atomic(path, (json.dumps(_plain(results, json_ready=True), indent=1,
+                                   allow_nan=False) + "\n").encode("utf-8"), overwrite=True)
     log(_report.summary(results))
     log(f"wrote {path}, {os.path.join(out_dir, 'report.md')} and {len(plots)} plots")
     return results

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from diffphong._files import check_output_dir
 from diffphong._image_io import ImageIOError
 
 from ._config import load_config
@@ -56,6 +57,14 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.seed < 2**32:
         _error(f"--seed {args.seed}: must be in [0, 2**32)")
         return 2
+    try:  # (an unwritable --out had failed as "[Errno 30] Read-only file system:
+        # 'out/progress'", after the config's checks, without naming the flag; a review)
+        check_output_dir(args.out, "--out")
+    except PermissionError as exc:
+        _error(str(exc))
+        return 2
+    except NotADirectoryError:
+        pass  # (generate_dataset names it, as for the API)
     try:
         config = load_config(args.config)
         result = generate_dataset(

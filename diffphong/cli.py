@@ -350,7 +350,11 @@ def _cmd_fit(args) -> int:
         else:
             result = fitting.fit_multi(images, scenes, args.free, **opts)
     except fitting.FitError as exc:
-        raise CLIError(_named_targets(str(exc), targets)) from None
+        msg = _named_targets(str(exc), targets)
+        if args.mask and msg.startswith("every pixel is masked out"):
+            # (the mask is a file here: name it, a review)
+            msg += f" (--mask {args.mask})"
+        raise CLIError(msg) from None
     print(result.table())
     absolute = " (in noise sigmas: ~1 when the noise model fits)" \
         if opts.get("scale_covariance") is False else ""

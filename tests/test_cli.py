@@ -937,6 +937,8 @@ def test_outputs_in_an_unwritable_directory_are_refused_before_any_work(
          f"{ro / 'p.png'}: its "),
         (["demo", "--size", "8", "--out", str(ro)], f"--out {ro}: "),
         (["demo", "--size", "8", "--out", str(ro / "sub")], f"--out {ro / 'sub'}: its "),
+        # (synth had failed as "[Errno 30] Read-only file system: 'ro/d/progress'")
+        (["synth", "--n", "1", "--out", str(ro / "d"), "--quiet"], f"--out {ro / 'd'}: its "),
     ]
     for argv, head in cases:
         assert main(argv) == 2, argv
@@ -948,6 +950,17 @@ def test_outputs_in_an_unwritable_directory_are_refused_before_any_work(
     assert os.listdir(ro) == []
     with pytest.raises(dp.ImageIOError, match="is not writable"):
         dp.save_image(ro / "x.png", np.zeros((2, 2, 3), np.float32))
+
+
+def test_a_mask_that_masks_everything_is_named(tmp_path, scene_file, capsys):
+    """"every pixel is masked out" had not said which file did it."""
+    target, mask = tmp_path / "t.exr", tmp_path / "m.png"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    dp.save_image(mask, np.zeros((20, 24, 3), np.float32))
+    assert main(["fit", str(target), "--scene", str(scene_file), "--free",
+                 "materials.red.kd", "--mask", str(mask), "-o", str(tmp_path / "f.toml")]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"diffphong fit: error: every pixel is masked out: nothing to fit (--mask {mask})")
 
 
 def test_render_never_replaces_its_scene(tmp_path, capsys):

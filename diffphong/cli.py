@@ -116,7 +116,7 @@ def _add_render(sub):
 def _cmd_render(args) -> int:
     import numpy as np
 
-    from ._image_io import SUPPORTED_EXTENSIONS, format_problem, save_image
+    from ._image_io import _HALF_MAX, SUPPORTED_EXTENSIONS, format_problem, save_image
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
@@ -149,6 +149,10 @@ def _cmd_render(args) -> int:
                        f"inf) of {image.shape[0] * image.shape[1]}: with clamp = false the "
                        f"scene's values (emission, light colours, global ambient) can "
                        f"overflow {dtype.name}; nothing written")
+    over = int(np.sum(np.abs(np.asarray(image)) > _HALF_MAX)) if args.half else 0
+    if over:  # (save_image's message names its keyword, half=False; a review)
+        raise CLIError(f"-o {args.output}: {over} value(s) exceed the half-float range "
+                       f"(|x| > {_HALF_MAX}); drop --half to save float32; nothing written")
     o = scene.options
     settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "
                 f"ambient_attenuation={o.ambient_attenuation}")

@@ -839,6 +839,21 @@ def test_render_bits_and_half_set_the_stored_pixel_type(tmp_path, scene_file):
         np.testing.assert_array_equal(pixels, stored(tmp_path / f"lib_{name}"))
 
 
+def test_render_half_beyond_its_range_names_the_flag(tmp_path, capsys):
+    """An unclamped render above 65504 (the largest half float) with --half: the error had
+    said "save as float32 (half=False)", the library's keyword, and wrote nothing."""
+    bright = tmp_path / "bright.toml"
+    bright.write_text(SCENE.replace("ka = 0.1", "ka = 0.1\nke = 1e5") + "[render]\nclamp = false\n")
+    out = tmp_path / "b.exr"
+    assert main(["render", str(bright), "-o", str(out), "--half"]) == 2
+    err = capsys.readouterr().err.strip()
+    n = int(np.sum(np.asarray(dp.render(dp.load_scene(bright))) > 65504))  # the sphere's
+    assert n > 0 and err == (f"diffphong render: error: -o {out}: {n} value(s) exceed the "
+                             f"half-float range (|x| > 65504.0); drop --half to save "
+                             f"float32; nothing written")
+    assert not out.exists()
+
+
 def test_x64_flag_computes_in_float64(tmp_path):
     """``diffphong --x64 fit`` computes in float64, and without the flag in float32 (the
     library's default; a subprocess has no test conftest): float32 gives a final loss that

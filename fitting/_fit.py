@@ -1052,9 +1052,12 @@ def _load_mask(mask, shape) -> np.ndarray:
                        f"per-target weights, 0 where masked, which leave those pixels out "
                        f"of the fit)")
     if path:
-        from diffphong._image_io import load_image
+        from diffphong._image_io import ImageIOError, load_image
 
-        m = load_image(mask).mean(axis=-1) > 0.5
+        try:
+            m = load_image(mask).mean(axis=-1) > 0.5
+        except ImageIOError as e:  # (had been the image reader's error, naming no option)
+            raise FitError(f"mask = {os.fspath(mask)!r}: {e}") from None
     else:
         m = np.asarray(mask)
         if m.dtype != bool and not np.issubdtype(m.dtype, np.number):
@@ -1818,9 +1821,13 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
     # itself is traced, so that any max_steps up to the default reuses one program.
     bound = max(bound, int(max_steps))
     opt = step_capped(make_solver(solver, rtol, atol, learning_rate), int(max_steps))
-    rng = np.random.default_rng(seed)
     u0 = []
     for st in setups:
+        # Each item's starts from its own generator of ``seed``: those of fit(target_k,
+        # scene_k, seed=seed). One generator for the batch had drawn item k's starts after
+        # items 0..k-1's, so that an item's starts (its spread, n_at_best, and where the
+        # problem has several minima its fit) depended on its position in the batch.
+        rng = np.random.default_rng(seed)
         rows = [to_unconstrained(st.view, st.theta0)]
         rows += [to_unconstrained(st.view, random_natural(st.view, st.theta0, rng))
                  for _ in range(int(starts) - 1)]

@@ -293,6 +293,32 @@ def test_batch_fit_takes_one_weight_array_per_item(noise_study):
         fitting.fit_batch(noisy[:2], start, MATERIAL, weights=[w[0], 0 * w[1]])
 
 
+def test_batch_items_draw_the_starts_of_their_own_fits():
+    """fit_batch's item k is fit(targets[k], scene, seed=seed) with several starts too:
+    each item draws its random starts from its own generator of ``seed``. (One generator
+    for the whole batch had drawn item 1's starts after item 0's, so that an item's
+    starts, their spread and ``n_at_best``, and on a problem with several minima its fit,
+    depended on where it stood in the batch.)"""
+    scene = helpers.example_scene(width=12, height=12)
+    rng = np.random.default_rng(3)
+    clean = render(scene)
+    ya, yb = (clean + 0.01 * rng.standard_normal(clean.shape) for _ in range(2))
+    start = perturbed(scene, KD)
+    # one step: the starts end apart, where they began shows
+    kw = dict(starts=3, seed=5, max_steps=1)
+    single = fitting.fit(yb, start, KD, **kw)
+    for batch, k in ((fitting.fit_batch([ya, yb], start, KD, **kw), 1),
+                     (fitting.fit_batch([yb, ya], start, KD, **kw), 0)):
+        got = batch[k].starts
+        # the same starts end at the same values, whatever the item's place
+        assert got["max"]["materials.red.kd"][0] - got["min"]["materials.red.kd"][0] > 0.01
+        for key in ("min", "max"):
+            np.testing.assert_allclose(got[key]["materials.red.kd"],
+                                       single.starts[key]["materials.red.kd"],
+                                       rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(got["losses"], single.starts["losses"], rtol=1e-5)
+
+
 def test_batch_fit_takes_a_stacked_scene(noise_study, scene_a):
     """A stacked batch (``Dataset.load_batch``'s scene) starts item i from its scene i; it
     had reached NumPy's broadcasting ("could not broadcast input array from shape (12,)
@@ -1367,6 +1393,18 @@ def test_nan_pixels_can_be_masked(scene_a, target_a):
     assert res.success
     assert res.n_residuals == 3 * (W * H - 32)
     assert rel_err(res, scene_a, MATERIAL) < RECOVERY_RTOL
+
+
+def test_a_mask_file_that_cannot_be_read_is_a_fit_error(scene_a, target_a, tmp_path):
+    """A mask path that does not exist, or is not an image, is a FitError naming option
+    mask (it had been the image reader's ImageIOError, which names no option)."""
+    missing = tmp_path / "missing.png"
+    with pytest.raises(FitError, match=r"^mask = '.*missing\.png': .*does not exist"):
+        fitting.fit(target_a, scene_a, KD, mask=missing)
+    junk = tmp_path / "junk.png"
+    junk.write_text("not an image")
+    with pytest.raises(FitError, match=r"^mask = '.*junk\.png': "):
+        fitting.fit(target_a, scene_a, KD, mask=str(junk))
 
 
 def test_unknown_parameter_name_lists_valid_names(scene_a, target_a):

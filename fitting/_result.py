@@ -103,7 +103,9 @@ class FitResult:
     #: the directions the data do not constrain (empty when ``identifiable``), each
     #: ``{component name: coefficient}`` in natural units, scaled as ``warnings`` prints
     #: it (its main components' largest coefficient is +-1), with every component whose
-    #: ``stderr`` it makes infinite: along it the images do not change to first order
+    #: ``stderr`` it makes infinite: along it the images do not change to first order;
+    #: its first main component (in parameter order) positive, the directions in the order
+    #: of their main components
     #: (``materials.red.kd[r]`` and ``lights.0.diffuse[r]`` both free, with no other
     #: light: one direction, along ``(kd[r], -diffuse[r])``, since the images see only
     #: their product)

@@ -91,6 +91,22 @@ def directions(basis: tuple[list[np.ndarray], list[np.ndarray]],
     return out
 
 
+def _canonical(basis: tuple[list[np.ndarray], list[np.ndarray]]):
+    """``basis`` with each direction's sign and the directions' order fixed: its first main
+    component (share above a tenth of the largest, in parameter order) positive, the
+    directions in the order of their main components. The elimination's pivots fall on
+    exactly tied shares wherever columns are parallel, and rounding picks among them: the
+    same degeneracy had come back with other signs and channels in another order from a
+    fit of the same data with sigma given (a review)."""
+    keyed = []
+    for n, w in zip(*basis):
+        big = tuple(int(i) for i in np.flatnonzero(np.abs(w) > 0.1 * np.abs(w).max()))
+        sign = -1.0 if n[big[0]] < 0 else 1.0
+        keyed.append((big, sign * n, sign * w))
+    keyed.sort(key=lambda t: t[0])
+    return [n for _, n, _ in keyed], [w for _, _, w in keyed]
+
+
 def _sparse_basis(naturals, scaled) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The same subspace as the null directions ``scaled`` (column-scaled units, rows of
     unit length) and ``naturals`` (the same directions in natural units, each scaled as
@@ -357,7 +373,7 @@ def analyse_gram(gram: np.ndarray, rss: float, names: list[str], bases: list[str
     # their own
     grouped: dict[str, list[str]] = {}
     named = set(alone)
-    basis = _sparse_basis(described, null_directions)
+    basis = _canonical(_sparse_basis(described, null_directions))
     for n, w in zip(*basis):
         k = int(np.argmax(np.abs(w)))
         if k in alone and abs(w[k]) > 0.99:

@@ -986,6 +986,24 @@ def test_diffuse_reflectance_and_light_diffuse_are_degenerate(scene_a):
     assert json.loads(res.to_json())["unconstrained"] == res.unconstrained
 
 
+def test_unconstrained_directions_do_not_depend_on_how_the_noise_is_given():
+    """ka and ke of the sphere both free: the images see ka_c A + ke_c, A = 0.05 global +
+    0.1 of the point light's ambient (unattenuated), so one direction per channel along
+    (1, -A), ka first and positive, channels in order, whether sigma is given or not (the
+    elimination's pivots fall on tied shares, and rounding had flipped signs and put the
+    channels in another order between the two; a review)."""
+    scene = helpers.example_scene(width=12, height=12)
+    clean = np.asarray(render(scene), np.float64)
+    y = clean + 0.01 * np.random.default_rng(11).standard_normal(clean.shape)
+    names = ["materials.red.ka", "materials.red.ke"]
+    want = [{f"materials.red.ka[{c}]": 1.0, f"materials.red.ke[{c}]": -0.15} for c in "rgb"]
+    for kw in ({}, {"sigma": 0.01}):
+        got = fitting.fit(y, scene, names, **kw).unconstrained
+        assert [list(u) for u in got] == [list(u) for u in want], (kw, got)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(list(g.values()), list(w.values()), rtol=1e-5)
+
+
 def test_float32_fit_uses_the_solvers_gram_only_where_rounding_cannot_matter(scene_a,
                                                                              monkeypatch):
     # A float32 LM fit takes J^T J from its own final state when the equilibrated Gram is

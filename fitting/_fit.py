@@ -1318,6 +1318,13 @@ def free_specs(scenes, free, boxes=None):
     if missing:
         resolve(scenes[0], missing)  # raises with the list of valid names
     stray = set(boxes) - {n for s in specs for n in (s.name, split_component(s.name)[0])}
+    whole = {s.name for s in specs}
+    parts = sorted(k for k in stray if split_component(k)[0] in whole)
+    if parts:  # (it had read "not free", of a component of a value free as a whole)
+        base = split_component(parts[0])[0]
+        raise FitError(f"box given for {parts[0]}, a component of {base}, which is free as "
+                       f"a whole: a component's box applies when it is free by itself "
+                       f"(free {parts[0]}); or give {base} one box")
     if stray:
         raise FitError(f"box given for parameters that are not free: {sorted(stray)}")
     return specs, per_scene

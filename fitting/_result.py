@@ -30,10 +30,12 @@ def _jsonable(x: Any):
     return x
 
 
-def _row(label: str, true: float | None, initial: float, fitted: float, se: float) -> str:
-    """One row of :meth:`FitResult.table` (``true`` ``None``: no truth column)."""
+def _row(label: str, true: float | None, initial: float, fitted: float, se: float,
+         why: str = "unidentifiable") -> str:
+    """One row of :meth:`FitResult.table` (``true`` ``None``: no truth column; ``why``:
+    what an infinite ``se`` means)."""
     tr = "" if true is None else f"{true:>10.5g}"
-    se_s = "   (unidentifiable)" if not np.isfinite(se) else f" +- {se:<10.3g}"
+    se_s = f"   ({why})" if not np.isfinite(se) else f" +- {se:<10.3g}"
     return f"{label:<32}{tr}{initial:>12.5g}{fitted:>12.5g}{se_s}"
 
 
@@ -136,7 +138,11 @@ class FitResult:
                 raise ValueError(f"truth[{n!r}] has {np.size(truth[n])} value(s); the "
                                  f"parameter has {np.size(self.value[n])}")
         tru = flat(truth) if truth is not None else None
-        rows = [_row(label, None if tru is None else tru[k], ini[k], val[k], se[k])
+        # (an infinite error of a value in no unconstrained direction is one scaled by an
+        # undefined residual variance, dof 0: it had read "unidentifiable", a review)
+        loose = {c for u in self.unconstrained for c in u}
+        rows = [_row(label, None if tru is None else tru[k], ini[k], val[k], se[k],
+                     "unidentifiable" if label in loose or self.dof > 0 else "undefined: 0 dof")
                 for k, label in enumerate(self.component_names)]
         for name, info in self.scale_free.items():
             rows += self._scale_free_rows(name, info, truth)

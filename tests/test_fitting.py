@@ -912,6 +912,9 @@ def test_a_fit_without_a_degree_of_freedom_has_no_scaled_errors():
     res = fitting.fit(y, scene, KD)
     assert res.dof == 0 and np.all(np.isinf(res.stderr[KD[0]]))
     assert any("no degree of freedom is left" in w for w in res.warnings)
+    # identifiable, its errors undefined (the table had said "unidentifiable")
+    assert res.identifiable and res.unconstrained == []
+    assert res.table().count("(undefined: 0 dof)") == 3 and "unidentifiable" not in res.table()
     with pytest.raises(FitError, match="no degree of freedom left"):
         fitting.profile(y, scene, KD, ["materials.red.kd[r]"], result=res)
     known = fitting.fit(y, scene, KD, sigma=0.01)
@@ -1467,6 +1470,12 @@ def test_other_bad_options(scene_a, target_a, tmp_path):
         fitting.fit(target_a, scene_a, KD, solver="newton")
     with pytest.raises(FitError, match=r"box given for parameters that are not free"):
         fitting.fit(target_a, scene_a, KD, boxes={"lights.0.position": (0, 1)})
+    # (a component's box, its vector free as a whole, had read "not free")
+    with pytest.raises(FitError, match=re.escape(
+            "box given for materials.red.kd[r], a component of materials.red.kd, which is "
+            "free as a whole: a component's box applies when it is free by itself (free "
+            "materials.red.kd[r]); or give materials.red.kd one box")):
+        fitting.fit(target_a, scene_a, KD, boxes={"materials.red.kd[r]": (0.1, 0.9)})
     with pytest.raises(FitError, match=r"mask shape \(4, 4\)"):
         fitting.fit(target_a, scene_a, KD, mask=np.ones((4, 4), bool))
     # a list of masks (one per target, as weights may be) had been stacked into one array:

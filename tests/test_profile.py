@@ -266,7 +266,9 @@ def test_boxes_apply_to_a_component_free_by_itself():
     for key in ("lights.0.position[x]", "lights.0.position"):
         (spec,), _ = free_specs([scene], ["lights.0.position[x]"], {key: (2.0, 2.8)})
         assert (spec.bound.kind, spec.bound.lo, spec.bound.hi) == ("box", 2.0, 2.8)
-    with pytest.raises(fitting.FitError, match="box given for parameters that are not free"):
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "box given for lights.0.position[x], a component of lights.0.position, which is "
+            "free as a whole")):
         free_specs([scene], ["lights.0.position"], {"lights.0.position[x]": (2.0, 2.8)})
 
 

@@ -316,7 +316,8 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
             log(f"removed {stale} (an earlier run's plot, not made by this run's sections)")
     from diffphong._files import write_atomic
 
-    # (atomically, as every other output: an interrupted write had left a partial file)
+    # (atomically, as the image, scene and report files are: an interrupted write had
+    # left a partial file)
     write_atomic(os.path.join(out_dir, "report.md"),
                  _report.report_markdown(results, plots).encode("utf-8"), overwrite=True)
     write_atomic(path, (json.dumps(_plain(results, json_ready=True), indent=1,

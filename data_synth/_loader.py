@@ -112,7 +112,7 @@ class Dataset:
             # unverified, a review)
             unlisted = [e[r] for e in self._samples for r in ROLES if e[r] not in self._files]
             if unlisted:
-                raise ValueError(f"{unlisted[0]!r} has no checksum in its files")
+                raise ValueError(f"{unlisted[0]!r} has no checksum in its \"files\"")
         except KeyError as exc:
             raise DatasetError(f"{manifest_path}: malformed manifest: no {exc.args[0]!r}"
                                ) from None

@@ -19,7 +19,7 @@ from ._scene import Scene as Scene
 from ._scene import Spheres as Spheres
 from ._shading import shade as shade
 
-__version__ = "0.1.0"
+__version__ = "0.1.1"
 
 from ._colour import srgb_decode as srgb_decode  # noqa: E402
 from ._colour import srgb_decode_jax as srgb_decode_jax  # noqa: E402

@@ -212,6 +212,14 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     return None
 
 
+def half_overflow(arr) -> str | None:
+    """Why ``arr`` cannot be stored as half floats, or ``None``: its values beyond the
+    half range."""
+    over = int(np.sum(np.abs(np.asarray(arr)) > _HALF_MAX))
+    return (f"{over} value(s) exceed the half-float range (|x| > {_HALF_MAX})" if over
+            else None)
+
+
 def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
     """Return ``(pixels, oiio_format, colorspace)`` ready to hand to OIIO."""
     problem = format_problem(ext, bits, half)
@@ -224,12 +232,9 @@ def _pixels_for(path: Path, arr: np.ndarray, ext: str, bits, half: bool):
                 f"({int(np.sum(arr < 0))} negative channel value(s)); use .exr"
             )
         if half:
-            over = int(np.sum(np.abs(arr) > _HALF_MAX))
+            over = half_overflow(arr)
             if over:
-                raise ImageIOError(
-                    f"{path}: {over} value(s) exceed the half-float range "
-                    f"(|x| > {_HALF_MAX}); save as float32 (half=False)"
-                )
+                raise ImageIOError(f"{path}: {over}; save as float32 (half=False)")
             # (C order: OIIO refuses channels that are not contiguous, as a transposed
             # channel-first array's are, a review)
             return np.ascontiguousarray(arr, np.float16), "half", _LINEAR_COLORSPACE

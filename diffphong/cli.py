@@ -116,7 +116,7 @@ def _add_render(sub):
 def _cmd_render(args) -> int:
     import numpy as np
 
-    from ._image_io import _HALF_MAX, SUPPORTED_EXTENSIONS, format_problem, save_image
+    from ._image_io import SUPPORTED_EXTENSIONS, format_problem, half_overflow, save_image
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
@@ -149,10 +149,10 @@ def _cmd_render(args) -> int:
                        f"inf) of {image.shape[0] * image.shape[1]}: with clamp = false the "
                        f"scene's values (emission, light colours, global ambient) can "
                        f"overflow {dtype.name}; nothing written")
-    over = int(np.sum(np.abs(np.asarray(image)) > _HALF_MAX)) if args.half else 0
+    over = half_overflow(image) if args.half else None
     if over:  # (save_image's message names its keyword, half=False; a review)
-        raise CLIError(f"-o {args.output}: {over} value(s) exceed the half-float range "
-                       f"(|x| > {_HALF_MAX}); drop --half to save float32; nothing written")
+        raise CLIError(f"-o {args.output}: {over}; drop --half to save float32; nothing "
+                       f"written")
     o = scene.options
     settings = (f"model={o.model} samples={o.samples} shadows={o.shadows} clamp={o.clamp} "
                 f"ambient_attenuation={o.ambient_attenuation}")
@@ -357,7 +357,7 @@ def _cmd_fit(args) -> int:
         msg = _named_targets(str(exc), targets)
         if args.mask and msg.startswith("every pixel is masked out"):
             # (the mask is a file here: name it, a review)
-            msg += f" (--mask {args.mask})"
+            msg += f" (--mask {args.mask}{', --nan mask' if args.nan == 'mask' else ''})"
         raise CLIError(msg) from None
     print(result.table())
     absolute = " (in noise sigmas: ~1 when the noise model fits)" \

@@ -1278,11 +1278,9 @@ def _narrower(a: ParamSpec, b: ParamSpec) -> ParamSpec:
     a spot's cutoff is bounded by its own fixed smooth band, [smooth, 90], and a cutoff
     shared by spots of different bands had taken the first scene's, so that a fit could
     end below another scene's smooth, a scene files refuse (a review)."""
-    (x, y) = (a.bound, b.bound)
-    if x.kind in ("box", "scaled") and y.kind in ("box", "scaled") and x.hi == y.hi:
-        return a if x.lo >= y.lo else b  # (a scaled bound's lo is 0)
-    raise FitError(f"{a.name} is bounded {x.describe()} in one scene and {y.describe()} in "
-                   f"another: a shared parameter needs one bound")
+    # (only a cutoff's bound differs between scenes: box [smooth, 90] or scaled (0, 90],
+    # whose lo is 0)
+    return a if a.bound.lo >= b.bound.lo else b
 
 
 def free_specs(scenes, free, boxes=None):
@@ -1401,7 +1399,15 @@ def _setup(targets, scenes, free, *, boxes=None, **prep) -> _Setup:
                 notes.append(s.name)
     notes = [f"{n} is shared by the scenes but their initial values differ: the fit "
              f"started from the first scene's that has it" for n in notes]
-    check_initial(view, theta0)
+    try:
+        check_initial(view, theta0)
+    except FitError as e:
+        shared = [s.name for s in specs if s.name.endswith(".cutoff")
+                  and sum(s.name in [t.name for t in f] for f in per_scene) > 1]
+        if any(str(e).startswith(f"initial value of {n} ") for n in shared):
+            raise FitError(f"{e} (a cutoff the scenes share: at least the widest smooth band "
+                           f"among them)") from None
+        raise
     if not TRUSTED.get():  # (after the free values' bounds, named as parameters)
         loadable(scenes)
     ys, ws, sats, n_used = [], [], [], 0
@@ -1676,10 +1682,10 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
     """A :class:`FitError` naming the first option with a value the fit cannot use."""
     def bad(name, value, what):
         # (an image's worth of sigmas had been printed whole)
-        shown = (f"an array of shape {np.shape(value)}"
-                 if isinstance(value, np.ndarray | jax.Array) and np.ndim(value) > 0
-                 else repr(value))
-        raise FitError(f"{name} = {shown}: must be {what}")
+        text = (f"an array of shape {np.shape(value)}"
+                if isinstance(value, np.ndarray | jax.Array) and np.ndim(value) > 0
+                else shown(value))
+        raise FitError(f"{name} = {text}: must be {what}")
 
     if not (_number(starts) and float(starts).is_integer() and 1 <= starts <= MAX_STARTS):
         bad("starts", starts, f"an integer in [1, {MAX_STARTS}]")
@@ -1703,14 +1709,14 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
                 "1 / sigma)")
     if not (_number(poisson_floor) and 0 < poisson_floor < np.inf):
         bad("poisson_floor", poisson_floor, "a finite number > 0")
-    if noise == "poisson" and space != "linear":
+    if noise == "poisson" and space == "srgb":  # (another space: _prepare names it)
         # (the linear values' shot-noise weights had been put on sRGB-encoded residuals,
         # whose noise the encoding's slope scales: the estimates' spread was 0.42-1.55x
         # their scaled standard errors, a 95 % interval of the light's x
         # covered 44 % of 200 draws, and the background's zero residuals counted; a review)
-        raise FitError(f"noise = 'poisson' weights by the shot noise of linear values: it "
-                       f"does not go with space = {space!r} (whose residuals are "
-                       f"sRGB-encoded); fit the linear values (space = 'linear')")
+        raise FitError("noise = 'poisson' weights by the shot noise of linear values: it "
+                       "does not go with space = 'srgb' (whose residuals are "
+                       "sRGB-encoded); fit the linear values (space = 'linear')")
     if not (_number(clip) and 0 < clip < np.inf):
         bad("clip", clip, "a finite number > 0 (the value clipped targets saturate at)")
     if nan_policy not in ("error", "mask"):

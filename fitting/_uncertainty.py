@@ -58,16 +58,23 @@ class Uncertainty:
         return not self.null_directions
 
 
+def _main(n: np.ndarray, w: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """A direction's main components (share ``w``, in column-scaled units, above a tenth
+    of the largest), largest share first, and the direction ``n`` in natural units scaled
+    so that their largest coefficient is +-1."""
+    order = np.argsort(-np.abs(w))
+    big = [int(i) for i in order if abs(w[i]) > 0.1 * abs(w[order[0]])]
+    return big, n / np.abs(n[big]).max()
+
+
 def _describe_direction(n: np.ndarray, w: np.ndarray, names: list[str],
                         bases: list[str]) -> tuple[str, str, list[int]]:
     """``(what, along, big)``: which parameters a null direction ``n`` (natural units)
     involves (``big``: its components whose share ``w``, in column-scaled units, is above
     a tenth of the largest), as the start of a warning, and the direction in natural
     units."""
-    order = np.argsort(-np.abs(w))
-    big = [i for i in order if abs(w[i]) > 0.1 * abs(w[order[0]])]
+    big, natural = _main(n, w)
     involved = sorted({bases[i] for i in big}, key=lambda b: bases.index(b))
-    natural = n / np.abs(n[big]).max()
     terms = ", ".join(f"{natural[i]:+.3g} {names[i]}" for i in big if abs(natural[i]) >= 1e-3)
     if len(involved) >= 2:
         return (f"{' and '.join(involved)} are identifiable only in combination; the images "
@@ -85,8 +92,7 @@ def directions(basis: tuple[list[np.ndarray], list[np.ndarray]],
     order."""
     out = []
     for n, w in zip(*basis):
-        big = np.abs(w) > 0.1 * np.abs(w).max()
-        natural = n / np.abs(n[big]).max()
+        natural = _main(n, w)[1]
         out.append({names[i]: float(natural[i]) for i in np.flatnonzero(np.abs(w) > 1e-3)})
     return out
 
@@ -100,7 +106,7 @@ def _canonical(basis: tuple[list[np.ndarray], list[np.ndarray]]):
     fit of the same data with sigma given (a review)."""
     keyed = []
     for n, w in zip(*basis):
-        big = tuple(int(i) for i in np.flatnonzero(np.abs(w) > 0.1 * np.abs(w).max()))
+        big = tuple(sorted(_main(n, w)[0]))
         sign = -1.0 if n[big[0]] < 0 else 1.0
         keyed.append((big, sign * n, sign * w))
     keyed.sort(key=lambda t: t[0])

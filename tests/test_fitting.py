@@ -1572,6 +1572,10 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(seed=-1), "seed = -1: must be an integer in [0, 2**32)"),
         # (a numpy scalar had read np.int64(0) once numpy's legacy printing was off)
         (dict(max_steps=np.int64(0)), "max_steps = 0: must be an integer in [1, 100000000]"),
+        # (and those _check_options names: they had read np.int64(0) still)
+        (dict(starts=np.int64(0)), "starts = 0: must be an integer in [1, 100000]"),
+        (dict(seed=np.int64(-1)), "seed = -1: must be an integer in [0, 2**32)"),
+        (dict(rcond=np.float32(2.0)), "rcond = 2.0: must be a number in (0, 1)"),
         (dict(rcond=2.0), "rcond = 2.0: must be a number in (0, 1)"),
         (dict(rtol=float("nan")), "rtol = nan: must be a finite number >= 0"),
         (dict(learning_rate=-0.1), "learning_rate = -0.1: must be a finite number > 0"),
@@ -1584,6 +1588,8 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
         (dict(noise="poisson", space="srgb"), "noise = 'poisson' weights by the shot noise "
          "of linear values: it does not go with space = 'srgb' (whose residuals are "
          "sRGB-encoded)"),
+        # (an unknown space with poisson had been called sRGB-encoded)
+        (dict(noise="poisson", space="log"), "space = 'log': must be one of linear, srgb"),
         (dict(nan_policy="drop"), "nan_policy = 'drop': must be 'error' or 'mask'"),
         # clip: "x" was a bare TypeError, nan censored nothing, 0 censored everything
         (dict(clip="x"), "clip = 'x': must be a finite number > 0"),

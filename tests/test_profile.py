@@ -436,7 +436,7 @@ def test_a_spots_cutoff_is_fitted_down_to_its_fixed_smooth_and_profiled(tmp_path
 
 def test_a_cutoff_shared_by_spots_of_different_smooth_bands_keeps_above_both(tmp_path):
     """A cutoff shared by two scenes' spots (fit_multi) is bounded by the wider smooth
-    band, [20, 90]: it had taken the first scene's, [10, 90], and ended at 12.2, below
+    band, [20, 90]: it had taken the first scene's, [10, 90], and ended at 14.2, below
     the second scene's smooth 20, a scene files refuse. In either order of the scenes."""
     target = dp.render(dp.loads_scene(SPOT % (12, 2)))
     narrow, wide = dp.loads_scene(SPOT % (30, 10)), dp.loads_scene(SPOT % (30, 20))
@@ -447,6 +447,12 @@ def test_a_cutoff_shared_by_spots_of_different_smooth_bands_keeps_above_both(tmp
         for k in range(2):
             result.save_scene(tmp_path / f"fit{k}.toml", overwrite=True, index=k)
             assert float(dp.load_scene(tmp_path / f"fit{k}.toml").lights.cutoff[0]) >= 20.0
+    # a start below the wider band is refused, saying why the bound is not its own scene's
+    low = dp.loads_scene(SPOT % (15, 10))
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "initial value of lights.0.cutoff = [15.0] is outside its bounds [20, 90] (a "
+            "cutoff the scenes share: at least the widest smooth band among them)")):
+        fitting.fit_multi([target, target], [low, wide], ["lights.0.cutoff"])
 
 
 FLAT = """

@@ -299,7 +299,7 @@ def test_a_sample_file_without_a_checksum_is_refused(tmp_path):
     del manifest["files"]["00001_scene.toml"]
     (out / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ds.DatasetError, match=r"malformed manifest: '00001_scene.toml' has no "
-                                              r"checksum in its files"):
+                                              r"checksum in its \"files\""):
         ds.Dataset(out)
 
 

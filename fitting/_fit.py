@@ -1731,9 +1731,9 @@ def _check_options(*, starts, seed, rtol, atol, rcond, learning_rate, sigma, noi
         if noise != "gaussian" or sigma is not None:
             given = f"sigma = {shown(sigma)}" if sigma is not None else f"noise = {shown(noise)}"
             raise FitError(f"variance gives the noise model: it does not go with {given}")
-        if space != "linear":
-            raise FitError(f"variance gives the noise of linear values: it does not go with "
-                           f"space = {shown(space)} (whose residuals are sRGB-encoded)")
+        if space == "srgb":  # (another space: _prepare names it, as for poisson)
+            raise FitError("variance gives the noise of linear values: it does not go with "
+                           "space = 'srgb' (whose residuals are sRGB-encoded)")
     names = [free] if isinstance(free, str) else free
     if not (isinstance(names, list | tuple) and all(isinstance(n, str) for n in names)):
         bad("free", free, "parameter names: a list of strings or a comma-separated string")

@@ -436,6 +436,9 @@ def test_variance_option_errors(scene_a, target_a):
          "variance gives the noise model: it does not go with noise = 'poisson'"),
         (dict(variance=shot_variance, space="srgb"), "variance gives the noise of linear "
          "values: it does not go with space = 'srgb' (whose residuals are sRGB-encoded)"),
+        # (an unknown space had been called sRGB-encoded)
+        (dict(variance=shot_variance, space="log"), "space = 'log': must be one of linear, "
+         "srgb"),
         (dict(variance=lambda mu: mu[..., 0]), "variance returned an array of shape (32, 32) "
          "for values of shape (32, 32, 3): it must give one variance per value"),
         (dict(variance=lambda mu: mu - mu), "variance returned 3072 value(s) that are not "

@@ -1814,8 +1814,19 @@ def _run(targets_b, scenes_b, free, *, solver="lm", starts=1, seed=0, rtol=None,
                 raise FitError(f"every item of a batch must have one scene structure: item "
                                f"{k}'s scene differs from item 0's in {diff} (fit them in "
                                f"separate batches)")
-    for st in setups[1:]:
+    for k, st in enumerate(setups[1:], 1):
         if st.residual != s0.residual:
+            # (a spot's cutoff bound by its own smooth band: two items' bands differed, and
+            # the error had not said how the items differ)
+            bounds = [(a.name, a.bound, b.bound) for a, b in zip(s0.residual.specs,
+                                                                 st.residual.specs)
+                      if a.name == b.name and a.bound != b.bound]
+            if bounds:
+                name, b0, bk = bounds[0]
+                raise FitError(f"every item of a batch must bound its values alike: item {k}'s "
+                               f"{name} is bounded {bk.describe()}, item 0's {b0.describe()} "
+                               f"(a cutoff by its spot's smooth band); fit them in separate "
+                               f"batches")
             raise FitError("every item of a batch must have the same scene structure and "
                            "free set")
     dtype = scenes_b[0][0].camera.eye.dtype

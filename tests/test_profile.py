@@ -447,6 +447,11 @@ def test_a_cutoff_shared_by_spots_of_different_smooth_bands_keeps_above_both(tmp
         for k in range(2):
             result.save_scene(tmp_path / f"fit{k}.toml", overwrite=True, index=k)
             assert float(dp.load_scene(tmp_path / f"fit{k}.toml").lights.cutoff[0]) >= 20.0
+    # a batch's items are separate fits of one program: bands that differ are named
+    with pytest.raises(fitting.FitError, match=re.escape(
+            "every item of a batch must bound its values alike: item 1's lights.0.cutoff "
+            "is bounded [20, 90], item 0's [10, 90] (a cutoff by its spot's smooth band)")):
+        fitting.fit_batch([target, target], [narrow, wide], ["lights.0.cutoff"])
     # a start below the wider band is refused, saying why the bound is not its own scene's
     low = dp.loads_scene(SPOT % (15, 10))
     with pytest.raises(fitting.FitError, match=re.escape(

@@ -39,7 +39,10 @@ def _check_outputs(outputs, force: bool, inputs=()) -> None:
                 raise CLIError(f"{flag} {path} is the input {in_flag} {source}: an output "
                                f"never replaces an input, even with --force; give "
                                f"another name")
-        check_output(path, force)
+        try:
+            check_output(path, force)
+        except OSError as exc:  # (named by its path alone: the flag too, a review)
+            raise CLIError(f"{flag} {exc}") from None
 
 
 def _same_file(a, b) -> bool:

@@ -944,12 +944,12 @@ def test_outputs_in_an_unwritable_directory_are_refused_before_any_work(
     _unwritable(monkeypatch, ro)
     fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd"]
     cases = [
-        (["render", str(scene_file), "-o", str(ro / "x.exr")], f"{ro / 'x.exr'}: its "),
-        ([*fit, "-o", str(ro / "f.toml")], f"{ro / 'f.toml'}: its "),
+        (["render", str(scene_file), "-o", str(ro / "x.exr")], f"-o {ro / 'x.exr'}: its "),
+        ([*fit, "-o", str(ro / "f.toml")], f"-o {ro / 'f.toml'}: its "),
         ([*fit, "-o", str(tmp_path / "f.toml"), "--report", str(ro / "r.json")],
-         f"{ro / 'r.json'}: its "),
+         f"--report {ro / 'r.json'}: its "),
         ([*fit, "-o", str(tmp_path / "f.toml"), "--plot", str(ro / "p.png")],
-         f"{ro / 'p.png'}: its "),
+         f"--plot {ro / 'p.png'}: its "),
         (["demo", "--size", "8", "--out", str(ro)], f"--out {ro}: "),
         (["demo", "--size", "8", "--out", str(ro / "sub")], f"--out {ro / 'sub'}: its "),
         # (synth had failed as "[Errno 30] Read-only file system: 'ro/d/progress'")

@@ -64,7 +64,9 @@ def _check_writable(path: Path, directory: Path, flag: str = "") -> None:
     """A :class:`PermissionError` naming ``path`` when files cannot be made in the existing
     ``directory`` (``os.access`` also answers for a read-only file system)."""
     if not os.access(directory, os.W_OK | os.X_OK):
-        where = "" if directory == path else f"its directory {directory} "
+        where = ("" if directory == path else f"its directory {directory} "
+                 if directory == path.parent else
+                 f"{directory}, the nearest directory that exists, ")
         raise PermissionError(f"{flag}{path}: {where}is not writable (no permission, or a "
                               f"read-only file system)")
 

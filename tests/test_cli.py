@@ -952,6 +952,9 @@ def test_outputs_in_an_unwritable_directory_are_refused_before_any_work(
          f"--plot {ro / 'p.png'}: its "),
         (["demo", "--size", "8", "--out", str(ro)], f"--out {ro}: "),
         (["demo", "--size", "8", "--out", str(ro / "sub")], f"--out {ro / 'sub'}: its "),
+        # (a grandparent had been called "its directory")
+        (["demo", "--size", "8", "--out", str(ro / "a" / "b")],
+         f"--out {ro / 'a' / 'b'}: {ro}, the nearest directory that exists, "),
         # (synth had failed as "[Errno 30] Read-only file system: 'ro/d/progress'")
         (["synth", "--n", "1", "--out", str(ro / "d"), "--quiet"], f"--out {ro / 'd'}: its "),
     ]

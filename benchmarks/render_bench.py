@@ -98,7 +98,8 @@ def _sphere_t(o, d, c, r):
     disc = r * r - np.sum(perp * perp, axis=-1)  # = b^2 - (|oc|^2 - r^2), stably
     ok = disc > 0
     root = np.sqrt(np.where(ok, disc, 0))
-    q = -(b + np.where(b >= 0, 1, -1) * root)
+    q = -(b + np.where(b >= 0, root, -root))  # (not sign * root: an int64 sign had
+    # promoted the whole baseline to float64)
     c_ = np.sum(oc * oc, axis=-1) - r * r
     with np.errstate(divide="ignore", invalid="ignore"):
         t0, t1 = q, c_ / q

@@ -35,6 +35,8 @@ import numpy as np
 
 SECTIONS = ("render_speed", "gradient_cost", "recovery", "efficiency", "throughput")
 TARGET_RUNTIME_S = {"tiny": 60.0, "quick": 120.0, "full": 1200.0}
+#: The noise draws at which the efficiency targets are judged (the full level's).
+EFFICIENCY_DRAWS = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +116,8 @@ LEVELS = {
         combos=_grid((1, 2, 4, 8), (1, 4, 16), (False,))
         + _grid((1, 2, 4, 8), (1, 4), (True,)) + ((1, 16, True),),
         grid_vg=False,
-        grad_size=64, grad_ps=tuple(range(1, 14)), grad_vg_ps=(1, 4, 7, 10, 13),
+        # (at fit_bench's 128^2, the size of the Jacobian target: at 64^2 its mark was n/a)
+        grad_size=128, grad_ps=tuple(range(1, 14)), grad_vg_ps=(1, 4, 7, 10, 13),
         fit_size=32, n_problems=50, solvers=("lm", "gn", "bfgs", "adam"),
         max_steps=(("lm", 128), ("gn", 32), ("bfgs", 256), ("adam", 512)),
         eff_size=32, draws=100, batches=(1, 4, 16, 64), eff_max_steps=100,
@@ -216,9 +219,13 @@ def targets(results: dict) -> list[dict]:
         fwd = min(r["fwd_over_numpy"] for r in rows if r["size"] == at)
         add(f"render forward speed-up over numpy at {at}^2", fwd, ">= 50x at 512^2",
             fwd >= 50 if at == 512 else None)
-        vg = [r["vg_over_fwd"] for r in rows if "vg_over_fwd" in r]
+        vg = [r for r in rows if "vg_over_fwd" in r]
         if vg:
-            add("render value_and_grad / forward (worst size)", max(vg), "<= 3", max(vg) <= 3)
+            # (n/a unless 512^2 is among the sizes: at the tiny level's 16^2, where dispatch
+            # dominates, 2.6 had been marked as passing the target render_bench misses)
+            worst = max(r["vg_over_fwd"] for r in vg)
+            add("render value_and_grad / forward (worst size)", worst, "<= 3 (up to 512^2)",
+                worst <= 3 if any(r["size"] == 512 for r in vg) else None)
     gc = results.get("gradient_cost")
     if isinstance(gc, dict) and "rows" in gc:  # fit_bench's target
         last = gc["rows"][-1]
@@ -228,11 +235,15 @@ def targets(results: dict) -> list[dict]:
             ratio <= 6 if (gc["size"], last["p"]) == (128, 13) else None)
     ef = results.get("efficiency")
     if isinstance(ef, dict) and "params" in ef:
-        add("RMSE / Cramér-Rao bound (worst parameter)", ef["rmse_over_crb_max"], "<= 1.2",
-            ef["rmse_over_crb_max"] <= 1.2)
+        # (n/a below the full level's 100 draws: from 4 draws a coverage of 0.94 had been
+        # marked as passing and an RMSE / CRB of 1.64 as failing)
+        enough = ef["draws"] >= EFFICIENCY_DRAWS
+        add("RMSE / Cramér-Rao bound (worst parameter)", ef["rmse_over_crb_max"],
+            f"<= 1.2 ({EFFICIENCY_DRAWS} draws)",
+            ef["rmse_over_crb_max"] <= 1.2 if enough else None)
         c = ef["coverage_mean"]
-        add("95 % interval coverage (mean over parameters)", c, "0.93-0.97",
-            0.93 <= c <= 0.97)
+        add("95 % interval coverage (mean over parameters)", c,
+            f"0.93-0.97 ({EFFICIENCY_DRAWS} draws)", 0.93 <= c <= 0.97 if enough else None)
     tp = results.get("throughput")
     if isinstance(tp, dict) and "rows" in tp:
         # (fit_bench's target is at 64^2 on noise-free targets; the suite's are noisy)

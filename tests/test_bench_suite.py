@@ -191,3 +191,42 @@ def test_cramer_rao_bound_of_a_lambertian_plane_matches_the_closed_form():
     crb, _ = _problem.cramer_rao(scene, ["materials.floor.kd"], sigma)
     closed_form = sigma / np.sqrt(n_pixels * (ld * n_dot_l) ** 2)
     np.testing.assert_allclose(crb, closed_form, rtol=1e-6)
+
+
+def _synthetic_results(level: str) -> dict:
+    """Results shaped as ``level`` measures them, with numbers that would pass every
+    target, for :func:`suite.targets` alone."""
+    lv = suite.LEVELS[level]
+    res = [dict(size=s, shadows=sh, fwd_over_numpy=60.0,
+                **({"vg_over_fwd": 2.5} if s in lv.vg_sizes and sh in lv.vg_shadows else {}))
+           for s in lv.sizes for sh in lv.shadows]
+    return dict(meta=dict(level=level, elapsed_s=1.0),
+                render_speed=dict(resolution=res),
+                gradient_cost=dict(size=lv.grad_size,
+                                   rows=[dict(p=p, jacobian_over_forward=2.0)
+                                         for p in lv.grad_ps]),
+                efficiency=dict(params=[{}], draws=lv.draws, fits_used=lv.draws,
+                                rmse_over_crb_max=1.0, coverage_mean=0.95),
+                throughput=dict(size=lv.eff_size, rows=[dict(batch=b, fits_per_s=100.0)
+                                                        for b in lv.batches]))
+
+
+def test_targets_are_judged_at_their_conditions_only():
+    # The full level judges every target it measures at the target's conditions (its
+    # Jacobian ratio had been measured at 64^2, so the 128^2 target was always n/a); the
+    # tiny level's 16^2 value-and-grad ratio and its 4-draw statistics are n/a (they had
+    # been marked pass or fail: a review).
+    def marks(level):
+        return {t["name"].split(" (")[0].split(" at ")[0].split(" with ")[0]: t["passed"]
+                for t in suite.targets(_synthetic_results(level))}
+
+    full = marks("full")
+    for name in ("render forward speed-up over numpy", "render value_and_grad / forward",
+                 "Jacobian / forward", "RMSE / Cramér-Rao bound", "95 % interval coverage"):
+        assert full[name] is True, name
+    assert full["batch fits / s"] is None  # (fit_bench's target: noise-free, 64^2)
+    tiny = marks("tiny")
+    for name in ("render forward speed-up over numpy", "render value_and_grad / forward",
+                 "Jacobian / forward", "RMSE / Cramér-Rao bound", "95 % interval coverage",
+                 "batch fits / s"):
+        assert tiny[name] is None, name

@@ -91,3 +91,28 @@ def test_squared_error_loss_and_its_gradient():
     fd = (at(kd + h) - at(kd - h)) / (2 * h)
     assert abs(fd) > 1.0
     np.testing.assert_allclose(float(grads.materials.kd[0, 2]), fd, rtol=1e-3)
+
+
+def test_numpy_baseline_computes_in_float32_throughout(monkeypatch):
+    # "Both sides work in float32": the baseline's colour, before its final cast, is float32
+    # (an int64 sign in the sphere test had promoted every array downstream of it to
+    # float64, a slower baseline and an inflated speed-up), and agrees with the render.
+    seen = []
+    clip = np.clip
+
+    def spy(x, *args, **kwargs):
+        seen.append(np.asarray(x).dtype)
+        return clip(x, *args, **kwargs)
+
+    monkeypatch.setattr(np, "clip", spy)
+    for shadows in (False, True):
+        ref = rb.numpy_render(32, shadows)
+        monkeypatch.setattr(np, "clip", clip)
+        img = np.asarray(dp.render(rb.make_scene(32, shadows)))
+        monkeypatch.setattr(np, "clip", spy)
+        assert np.abs(img - ref).max() < 1e-4
+    assert seen == [np.float32, np.float32]
+    o, d = np.zeros(3, np.float32), np.ones((4, 3), np.float32) / np.float32(3**0.5)
+    c = np.array([0.0, 0.0, -3.0], np.float32)
+    assert rb._sphere_t(o, d, c, np.float32(1)).dtype == np.float32
+    assert rb._plane_t(o, d, rb.PLANE).dtype == np.float32

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
         )
     except (ConfigError, DatasetExistsError) as exc:
-        _error(str(exc))
+        _error(str(exc).replace(" (force=True)", ""))  # (the API's keyword: not a flag)
         return 2
     except (DatasetError, ImageIOError, OSError) as exc:
         _error(str(exc))

@@ -41,8 +41,9 @@ def _check_outputs(outputs, force: bool, inputs=()) -> None:
                                f"another name")
         try:
             check_output(path, force)
-        except OSError as exc:  # (named by its path alone: the flag too, a review)
-            raise CLIError(f"{flag} {exc}") from None
+        except OSError as exc:  # (named by its path alone: the flag too, a review; and
+            # without the API's keyword, "(overwrite=True)")
+            raise CLIError(f"{flag} {exc}".replace(" (overwrite=True)", "")) from None
 
 
 def _same_file(a, b) -> bool:
@@ -349,8 +350,9 @@ def _cmd_fit(args) -> int:
                            "free as a whole, whose components have flat profiles (their "
                            "lengths are not identifiable); the fit's table gives their "
                            "angles' standard errors: leave out --profile")
-    print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...",
-          file=sys.stderr)
+    # (on stdout, before the table: on stderr it had made an error that follows, an
+    # unknown --free name, two lines there; a fresh-user review)
+    print(f"fitting {args.free} to {len(images)} image(s) with {args.solver} ...")
     try:
         if len(images) == 1:
             result = fitting.fit(images[0], scenes[0], args.free, **opts)
@@ -548,12 +550,18 @@ def _add_demo(sub):
     p = sub.add_parser("demo", help="the main job: recover 13 parameters from a noisy image",
                        description="Render a noisy target, fit ka, kd, ks (RGB), alpha and "
                        "the light position from a perturbed start, print true / initial / "
-                       "fitted +- std. error and write target, fit and residual images.")
-    p.add_argument("--out", default="demo_out", metavar="DIR")
-    p.add_argument("--size", type=_positive_int("--size"), default=96)
-    p.add_argument("--sigma", type=_positive_float("--sigma"), default=0.01)
-    p.add_argument("--seed", type=_seed, default=0)
-    p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"))
+                       "fitted +- std. error and write target, fit and residual images (EXR), "
+                       "a side-by-side PNG, the fitted scene (fit.toml) and a JSON report.")
+    p.add_argument("--out", default="demo_out", metavar="DIR",
+                   help="output directory (default demo_out)")
+    p.add_argument("--size", type=_positive_int("--size"), default=96,
+                   help="image width and height in pixels (default 96)")
+    p.add_argument("--sigma", type=_positive_float("--sigma"), default=0.01,
+                   help="Gaussian noise level of the target (default 0.01)")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="seed of the noise and the perturbed start (default 0)")
+    p.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs", "adam"),
+                   help="solver (default lm)")
     p.add_argument("--force", action="store_true", help="overwrite earlier demo outputs")
     p.set_defaults(func=_cmd_demo)
 

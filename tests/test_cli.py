@@ -977,8 +977,27 @@ def test_a_mask_that_masks_everything_is_named(tmp_path, scene_file, capsys):
     dp.save_image(mask, np.zeros((20, 24, 3), np.float32))
     assert main(["fit", str(target), "--scene", str(scene_file), "--free",
                  "materials.red.kd", "--mask", str(mask), "-o", str(tmp_path / "f.toml")]) == 2
-    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+    assert capsys.readouterr().err.strip() == (
         f"diffphong fit: error: every pixel is masked out: nothing to fit (--mask {mask})")
+
+
+def test_refusals_to_overwrite_name_the_flag_not_the_api_keyword(tmp_path, scene_file, capsys):
+    """"pass --force (overwrite=True)" / "(force=True)": the Python keyword means nothing
+    on the command line (a fresh-user review)."""
+    out = tmp_path / "a.png"
+    out.write_bytes(b"mine")
+    assert main(["render", str(scene_file), "-o", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (f"diffphong render: error: -o {out} already "
+                                               f"exists; pass --force to replace it")
+    data = tmp_path / "d"
+    args = ["synth", "--n", "1", "--out", str(data), "--quiet"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(args) == 2
+    assert capsys.readouterr().err.strip() == (f"diffphong synth: error: {data}: already "
+                                               f"holds a complete dataset; pass --force to "
+                                               f"overwrite it, or choose another directory")
+    assert out.read_bytes() == b"mine"
 
 
 def test_render_never_replaces_its_scene(tmp_path, capsys):

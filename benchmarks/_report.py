@@ -310,8 +310,8 @@ def _efficiency_md(ef: dict, plots: dict) -> list[str]:
                     "stderr / CRB", "coverage", "scaled"], rows), ""]
     out += [f"RMSE / CRB: median {ef['rmse_over_crb_median']:.3g}, max "
             f"{ef['rmse_over_crb_max']:.3g}; coverage mean {ef['coverage_mean']:.1%} (range "
-            f"{ef['coverage_min']:.0%} - {ef['coverage_max']:.0%}; {ef['draws']} draws give "
-            f"a binomial standard error of about "
+            f"{ef['coverage_min']:.0%} - {ef['coverage_max']:.0%}; the {ef['fits_used']} fits "
+            f"used of {ef['draws']} draws give a binomial standard error of about "
             f"{(0.95 * 0.05 / max(ef['fits_used'], 1)) ** 0.5:.1%}).", ""]
     if "crb" in plots:
         out += [f"![RMSE over CRB]({plots['crb']})", "", f"![coverage]({plots['coverage']})",

@@ -589,9 +589,13 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:
         bench_args = None
     if bench_args is not None:
-        p = sub.add_parser("bench", help="run the benchmark suite and write its report")
+        p = sub.add_parser("bench", help="run the benchmark suite and write its report",
+                           description="Run the speed and recovery-accuracy benchmarks "
+                           "against their baselines (measured in the same run) and write "
+                           "results.json, report.md and plots to --out.")
         bench_args(p)
         p.set_defaults(func=_cmd_bench)
+    parser.commands = sub.choices  # (main: a command's own usage for its stray arguments)
     return parser
 
 
@@ -609,7 +613,9 @@ def _version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, stray = parser.parse_known_args(argv)
+    if stray:  # (the top level's usage had been printed for a command's unknown flag)
+        parser.commands[args.command].error(f"unrecognized arguments: {' '.join(stray)}")
     if args.x64:
         import jax
 

@@ -1000,6 +1000,17 @@ def test_refusals_to_overwrite_name_the_flag_not_the_api_keyword(tmp_path, scene
     assert out.read_bytes() == b"mine"
 
 
+def test_a_commands_unknown_flag_gets_the_commands_usage(scene_file, capsys):
+    """``fit ... --bogus`` had printed the top level's usage (``diffphong [-h] [--x64]
+    ... COMMAND``), which does not show fit's flags (a fresh-user review)."""
+    with pytest.raises(SystemExit) as info:
+        main(["render", str(scene_file), "-o", "x.png", "--bogus", "1"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: diffphong render ") and err.strip().endswith(
+        "diffphong render: error: unrecognized arguments: --bogus 1")
+
+
 def test_render_never_replaces_its_scene(tmp_path, capsys):
     """A scene file named like an image (render checked no inputs): ``render s.png -o s.png
     --force`` had rendered over its own scene."""

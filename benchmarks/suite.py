@@ -224,7 +224,8 @@ def targets(results: dict) -> list[dict]:
             # (n/a unless 512^2 is among the sizes: at the tiny level's 16^2, where dispatch
             # dominates, 2.6 had been marked as passing the target render_bench misses)
             worst = max(r["vg_over_fwd"] for r in vg)
-            add("render value_and_grad / forward (worst size)", worst, "<= 3 (up to 512^2)",
+            add("render value_and_grad / forward (worst size)", worst,
+                "<= 3 (512^2 among the sizes)",
                 worst <= 3 if any(r["size"] == 512 for r in vg) else None)
     gc = results.get("gradient_cost")
     if isinstance(gc, dict) and "rows" in gc:  # fit_bench's target

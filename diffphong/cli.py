@@ -42,8 +42,10 @@ def _check_outputs(outputs, force: bool, inputs=()) -> None:
         try:
             check_output(path, force)
         except OSError as exc:  # (named by its path alone: the flag too, a review; and
-            # without the API's keyword, "(overwrite=True)")
-            raise CLIError(f"{flag} {exc}".replace(" (overwrite=True)", "")) from None
+            # without the API's keyword, "(overwrite=True)"; the system's own errors, a
+            # name too long to stat, as "PATH: reason": they had read "-o [Errno 36] ...")
+            text = str(exc) if exc.strerror is None else f"{path}: {exc.strerror}"
+            raise CLIError(f"{flag} {text}".replace(" (overwrite=True)", "")) from None
 
 
 def _same_file(a, b) -> bool:
@@ -373,7 +375,7 @@ def _cmd_fit(args) -> int:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if profiled:
-        print(f"profiling {len(profiled)} component(s) ...", file=sys.stderr)
+        print(f"profiling {len(profiled)} component(s) ...")  # (stdout, as the fit's own line)
         many = len(images) > 1
         # (--sensor: profiled with the weights held at the fit's predictions)
         profiles = fitting.profile(images if many else images[0], scenes if many else scenes[0],

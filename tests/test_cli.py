@@ -1011,6 +1011,16 @@ def test_a_commands_unknown_flag_gets_the_commands_usage(scene_file, capsys):
         "diffphong render: error: unrecognized arguments: --bogus 1")
 
 
+def test_an_output_name_the_system_refuses_is_named_with_its_flag(tmp_path, scene_file,
+                                                                 capsys):
+    """A name longer than any file system's 255 bytes fails its stat (ENAMETOOLONG) before
+    check_output's own checks: it had read "-o [Errno 36] File name too long: '...'"."""
+    out = tmp_path / ("a" * 300 + ".png")
+    assert main(["render", str(scene_file), "-o", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"diffphong render: error: -o {out}: File name too long")
+
+
 def test_render_never_replaces_its_scene(tmp_path, capsys):
     """A scene file named like an image (render checked no inputs): ``render s.png -o s.png
     --force`` had rendered over its own scene."""

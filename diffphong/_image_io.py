@@ -48,6 +48,7 @@ import re
 import secrets
 from pathlib import Path
 
+import jax
 import numpy as np
 import OpenImageIO as oiio
 
@@ -126,7 +127,11 @@ def _validate_image(path: Path, image) -> np.ndarray:
             f"{path}: image must have shape (H, W, 3) with H, W > 0, got shape {arr.shape}"
         )
     if arr.dtype.kind != "f":
-        raise ImageIOError(f"{path}: image must have a floating dtype, got {arr.dtype}")
+        if not jax.dtypes.issubdtype(arr.dtype, np.floating):
+            raise ImageIOError(f"{path}: image must have a floating dtype, got {arr.dtype}")
+        # (bfloat16 and the other ml_dtypes floats, which NumPy's kind calls "V": they had
+        # been refused as "must have a floating dtype, got bfloat16")
+        arr = arr.astype(np.float32)
     bad = ~np.isfinite(arr).all(axis=-1)
     n_bad = int(bad.sum())
     if n_bad:

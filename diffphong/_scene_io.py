@@ -284,9 +284,17 @@ def joined(left: str, parts, right: str, depth: int, limit: int = _MAX_VALUE_CHA
     return left + ", ".join(out) + right
 
 
+def _plain(v: Any) -> Any:
+    """A NumPy or JAX array (not traced) as Python values: a 0-d one as its number (a
+    0-d array, ``np.asarray(scene.camera.fov_y)``, had been "must be a number, not a
+    list", and as an RGB a bare TypeError); anything else as it is."""
+    if isinstance(v, np.ndarray | jax.Array) and not isinstance(v, jax.core.Tracer):
+        return np.asarray(v).tolist()
+    return v
+
+
 def _fmt_full(v: Any, depth: int = 0) -> str:
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
+    v = _plain(v)
     if isinstance(v, bool | np.bool_):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -423,8 +431,7 @@ def _p_str(v) -> str:
 
 
 def _as_list(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
+    v = _plain(v)
     if isinstance(v, list | tuple):
         return list(v)
     return None
@@ -440,7 +447,7 @@ def _p_vec(n: int) -> Callable[[Any], tuple[float, ...]]:
         if len(items) != n:
             raise _Bad(f"{what}, not {len(items)}")
         out = []
-        for x in items:
+        for x in map(_plain, items):
             if _is_bool(x) or not isinstance(x, numbers.Real):
                 raise _Bad(f"{what} (found {_type_name(x)} {_fmt(x)})")
             f = _to_float(x, f"{what}, all {_range_note()}")
@@ -638,7 +645,7 @@ class _Reader:
     def get(self, table: str, data: Mapping, key: str, parse, default=None):
         if key not in data:
             return default
-        value = data[key]
+        value = _plain(data[key])
         try:
             return parse(value)
         except _Bad as e:
@@ -758,6 +765,9 @@ class _Reader:
         names: list[str] = []
         rows: dict[str, list] = {k: [] for k in MATERIAL_KEYS}
         for name, m in (ms or {}).items():
+            if not isinstance(name, str):  # (a dict's key; had been a bare TypeError)
+                raise self.error("[materials]", f"{_fmt(name)}: a material name must be a "
+                                 f"string, not {_type_name(name)}", key=name)
             if not isinstance(m, Mapping):
                 raise self.error(
                     "[materials]",
@@ -869,7 +879,18 @@ class _Reader:
             self.check(t, p, "normal", any(x != 0.0 for x in n), "must not be zero")
             self.check(t, p, "normal", not _too_short(n), f"is {_short_note()}")
             p0 = point
-        return (n[0], n[1], n[2], -_dot(n, p0))
+        eq = (n[0], n[1], n[2], -_dot(n, p0))
+        if not all(_in_range(x) for x in eq):
+            # (the derived d = -n . p0 had become inf in float32: the file loaded, and the
+            # plane rendered as no such plane)
+            key = "points" if forms == ["points"] else "normal"
+            s = max(abs(x) for x in n)
+            unit = [x / s for x in n]  # (d from it: -n . p0 itself may overflow float64)
+            raise self.bad(t, key, p[key],
+                           f"the plane's equation [a, b, c, d] = {_fmt(eq)} does not lie "
+                           f"{_range_note()}; give the plane as equation = "
+                           f"{_fmt(unit + [-_dot(unit, p0)])} (the same plane)")
+        return eq
 
     def lights(self, data) -> Lights:
         kinds: list[str] = []

@@ -591,3 +591,13 @@ def test_float64_beyond_float32_is_an_error_without_a_numpy_warning(tmp_path):
         warnings.simplefilter("error")
         with pytest.raises(ImageIOError, match="1 pixel\\(s\\) overflow float32"):
             save_image(tmp_path / "big.exr", np.full((1, 1, 3), 1e300))
+
+
+def test_save_accepts_bfloat16(tmp_path):
+    # a floating type NumPy calls kind "V": it had been "must have a floating dtype, got
+    # bfloat16"
+    img = jnp.full((2, 3, 3), 0.5, jnp.bfloat16)
+    save_image(tmp_path / "a.exr", img)
+    assert np.array_equal(load_image(tmp_path / "a.exr"), np.full((2, 3, 3), 0.5, np.float32))
+    with pytest.raises(ImageIOError, match="must have a floating dtype, got int32"):
+        save_image(tmp_path / "b.exr", np.ones((2, 3, 3), np.int32))

@@ -1134,3 +1134,55 @@ def test_an_up_nearer_the_view_than_the_renderers_floor_is_refused_in_float64():
             with pytest.raises(SceneError, match=r"\[camera\] up = .*: must be non-zero and "
                                                  r"not parallel to target - eye"):
                 loads_scene(text)
+
+
+# --------------------------------------------------------------------------------------
+# Review (scene IO): derived plane equations in range; array scalars in dicts
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype, form, key", [
+    ("float32", "point = [0, -1e9, 0]\nnormal = [0, 1e30, 0]\n", "normal"),
+    ("float32", "points = [[0, -1e13, 0], [0, -1e13, 1e13], [1e13, -1e13, 0]]\n", "points"),
+    ("float64", "point = [0, -1e150, 0]\nnormal = [0, 1e200, 0]\n", "normal"),
+])
+def test_error_derived_plane_equation_beyond_range(dtype, form, key):
+    # d = -n . p0 (1e39, 1e350) is beyond the float type, each given value within its
+    # limits: it had loaded as d = inf and rendered no such plane (save_scene then refused
+    # the scene load_scene had returned)
+    from diffphong._scene_io import working_as
+
+    with working_as(dtype):
+        msg = fails(CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\n' + form,
+                    f"[[planes]] #0 {key} = ")
+        assert f"does not lie within {dtype}'s range" in msg
+        assert "equation = [0.0, 1.0, 0.0, " in msg  # the same plane, which loads
+        s = plane_scene(re.search(r"(equation = \[[^\]]*\])", msg).group(1) + "\n")
+    assert np.isfinite(a(s.planes.equation)).all()
+
+
+def test_dict_values_may_be_array_scalars():
+    # a 0-d array (np.asarray(scene.camera.fov_y)) had been "must be a number, not a list",
+    # and as an RGB a bare TypeError; a JAX array "not a ArrayImpl"
+    d = scene_to_dict(loads_scene(EXAMPLE))
+    d["camera"]["fov_y"] = np.asarray(45.0)
+    d["camera"]["width"] = np.asarray(16)
+    d["materials"]["red"]["ka"] = np.asarray(0.25)
+    d["materials"]["red"]["kd"] = jax.numpy.asarray([0.5, 0.25, 0.125])
+    d["spheres"][0]["center"] = [np.asarray(1.0), 0.5, 0.0]
+    s = scene_from_dict(d)
+    assert float(s.camera.fov_y) == 45.0 and s.camera.width == 16
+    np.testing.assert_array_equal(a(s.materials.ka[0]), [0.25, 0.25, 0.25])
+    np.testing.assert_array_equal(a(s.materials.kd[0]), [0.5, 0.25, 0.125])
+    np.testing.assert_array_equal(a(s.spheres.center[0]), [1.0, 0.5, 0.0])
+    d["materials"]["red"]["ka"] = np.asarray(1.5)
+    with pytest.raises(SceneError, match=re.escape("[materials.red] ka = 1.5: must be in [0, 1]")):
+        scene_from_dict(d)
+
+
+def test_dict_material_name_not_a_string():
+    d = scene_to_dict(loads_scene(EXAMPLE))
+    d["materials"][5] = d["materials"]["red"]
+    with pytest.raises(SceneError, match=re.escape(
+            "<dict>: [materials] 5: a material name must be a string, not an integer")):
+        scene_from_dict(d)

@@ -68,7 +68,7 @@ def spot_factor(l: V3, axis, cutoff_deg, exponent, smooth_deg):
     cos_t = -dot(l, s)
     cos_cut = jnp.cos(jnp.deg2rad(cutoff_deg))
     cos_in = jnp.cos(jnp.deg2rad(cutoff_deg - smooth_deg))
-    falloff = safe_pow(jnp.minimum(cos_t, 1.0), exponent)  # (rounding: see specular_lobe)
+    falloff = safe_pow(_cosine_cap(cos_t), exponent)  # (rounding: see specular_lobe)
     edge = smoothstep(cos_cut, cos_in, cos_t)
     hard = jnp.where(cos_t >= cos_cut, 1.0, 0.0)
     return falloff * jnp.where(smooth_deg > 0, edge, hard)
@@ -83,7 +83,20 @@ def specular_lobe(model: str, l: V3, n: V3, v: V3, ln, alpha):
     # A cosine of unit vectors is at most 1, but its rounding is not: at a mirror-aligned
     # pixel r.v reached 1 + 1e-7 in float32, which alpha = 1e8 raised to 1e10 (and 1e12
     # to inf, with NaN derivatives). Capped at 1, S <= 1 for every alpha.
-    return safe_pow(jnp.where(ln > 0, jnp.minimum(c, 1.0), 0.0), alpha)
+    return safe_pow(jnp.where(ln > 0, _cosine_cap(c), 0.0), alpha)
+
+
+def _cosine_cap(c):
+    """``min(c, 1)`` for a cosine of unit vectors, with a zero derivative where ``c >= 1``.
+
+    A cosine is at most 1, so where it rounds to 1 (or above) it is at its maximum and its
+    derivative is 0; what autodiff computes there is rounding noise (``jnp.minimum`` also
+    passes half of it at ``c == 1``). A power ``c^alpha`` multiplies that noise by
+    ``alpha``: at a mirror-aligned pixel the gradient was ``~1e-16 alpha`` in float64
+    (``1e84`` at alpha = 1e100), and NaN where ``alpha`` times the cotangent overflowed
+    (float32 alpha = 3e37; the reverse pass multiplies by ``alpha`` before the zero).
+    """
+    return jnp.where(c < 1.0, c, 1.0)
 
 
 def _lit(o: V3, d: V3, t_max, spheres, planes):

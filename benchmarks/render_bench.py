@@ -5,8 +5,9 @@ its directional light), rendered at several square sizes with shadows off and on
 numpy reference below implements the same equation (SPEC sections 1-4) directly, with
 vectorised arrays: primary rays, sphere and plane intersection, Phong shading and a shadow
 ray. Both sides work in float32. Each timing is the best of ``repeats`` interleaved rounds
-(numpy once per round, the JAX programs best of 5 per round) after a warm-up (which also
-compiles the JAX programs), with ``block_until_ready``.
+(every program, the numpy baseline included, best of 5 per round: as many calls each, so
+that neither side's minimum is taken over more draws of the machine's noise) after a
+warm-up (which also compiles the JAX programs), with ``block_until_ready``.
 
 Two value-and-grads are timed, both with respect to every float value of the scene:
 ``mean(render)`` (the ``v&g`` columns) and a fitting loss, ``sum((render - target)^2)``
@@ -171,13 +172,13 @@ def numpy_render(size: int, shadows: bool, dtype=np.float32) -> np.ndarray:
 # ----------------------------------------------------------------------------- timing
 
 
-def _best_ms(fns, repeats: int, inner=(1, 5, 5)) -> list[float]:
+def _best_ms(fns, repeats: int, inner=(5, 5, 5)) -> list[float]:
     """Best-of seconds (as ms) of each of ``fns``, called in interleaved rounds.
 
     The machine may be shared: load from other processes only ever adds time, so the
     minimum is the least-disturbed measurement, and interleaving exposes the baseline and
     the JAX programs to the same conditions. Each round calls ``fns[i]`` ``inner[i]``
-    times (the numpy baseline, ~100x slower, once).
+    times.
     """
     for fn in fns:
         jax.block_until_ready(fn())  # warm-up (and compile)
@@ -352,7 +353,7 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
             np_ms, fwd_ms, vg_ms, l2_ms = _best_ms(
                 [lambda: numpy_render(size, shadows), lambda: dp.render(scene),
                  lambda: _mean_image(scene), lambda: _squared_error_image(scene, target)],
-                repeats, inner=(1, 5, 5, 5))
+                repeats, inner=(5, 5, 5, 5))
             rows.append(
                 dict(
                     size=size,

@@ -330,6 +330,17 @@ def cmyk_to_rgb(cmyk) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
+def _check_jax_real(x, name: str) -> None:
+    """A ValueError for input that is not a real number array (complex input had been cast
+    to its real part without a word: 0.5 + 1j encoded as 0.5, a review; strings and
+    ``None`` had given JAX's own TypeError)."""
+    dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
+    dtype = np.asarray(x).dtype if dtype is None else dtype
+    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
+            or jnp.issubdtype(dtype, jnp.bool_)):
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {dtype}")
+
+
 def _as_jax_float(x) -> jnp.ndarray:
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.floating):
@@ -355,6 +366,7 @@ def srgb_encode_jax(x) -> jnp.ndarray:
     is promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
     traced (see :func:`srgb_encode`).  Works under ``jit``/``vmap``/``grad``.
     """
+    _check_jax_real(x, "srgb_encode_jax")
     _refuse_codes(x, "srgb_encode_jax", "linear")
     x = _as_jax_float(x)
     linear = x <= SRGB_ENCODE_BREAKPOINT
@@ -378,6 +390,7 @@ def srgb_decode_jax(x) -> jnp.ndarray:
     promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
     traced (see :func:`srgb_decode`).  Works under ``jit``/``vmap``/``grad``.
     """
+    _check_jax_real(x, "srgb_decode_jax")
     _refuse_codes(x, "srgb_decode_jax")
     x = _as_jax_float(x)
     linear = x <= SRGB_DECODE_BREAKPOINT

@@ -411,3 +411,18 @@ def test_importing_diffphong_leaves_numpy_printing_alone():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
     assert len(out) == 2 and out[0] == out[1], out
+
+
+@pytest.mark.parametrize("fn", ["srgb_encode_jax", "srgb_decode_jax"])
+@pytest.mark.parametrize("bad", [np.array([0.5 + 1j]), "abc", None, np.array([0.5], object)])
+def test_srgb_jax_rejects_non_real(fn, bad):
+    import diffphong._colour as colour_module
+
+    with pytest.raises(ValueError, match="real numeric array"):
+        getattr(colour_module, fn)(bad)
+
+
+def test_srgb_jax_keeps_bfloat16_and_tracers():
+    x = jnp.asarray([0.5], jnp.bfloat16)
+    assert srgb_encode_jax(x).dtype == jnp.bfloat16
+    assert np.isfinite(float(jax.jit(jax.grad(lambda v: srgb_encode_jax(v)))(0.5)))

@@ -172,20 +172,20 @@ def numpy_render(size: int, shadows: bool, dtype=np.float32) -> np.ndarray:
 # ----------------------------------------------------------------------------- timing
 
 
-def _best_ms(fns, repeats: int, inner=(5, 5, 5)) -> list[float]:
+def _best_ms(fns, repeats: int, inner: int = 5) -> list[float]:
     """Best-of seconds (as ms) of each of ``fns``, called in interleaved rounds.
 
     The machine may be shared: load from other processes only ever adds time, so the
     minimum is the least-disturbed measurement, and interleaving exposes the baseline and
-    the JAX programs to the same conditions. Each round calls ``fns[i]`` ``inner[i]``
-    times.
+    the JAX programs to the same conditions. Each round calls every one of ``fns``
+    ``inner`` times (the numpy baseline as often as the JAX programs).
     """
     for fn in fns:
         jax.block_until_ready(fn())  # warm-up (and compile)
     best = [float("inf")] * len(fns)
     for _ in range(repeats):
         for i, fn in enumerate(fns):
-            for _ in range(inner[i]):
+            for _ in range(inner):
                 t0 = time.perf_counter()
                 jax.block_until_ready(fn())
                 best[i] = min(best[i], time.perf_counter() - t0)
@@ -318,7 +318,7 @@ def run_groups(sizes=(128, 512), repeats: int = 5) -> list[dict]:
         loss, backward = _vjp_forward(scene)
         ct = jnp.ones_like(loss)
         fns += [lambda: _vjp_forward(scene), lambda: _vjp_backward(backward, ct)]
-        ms = _best_ms([lambda: dp.render(scene)] + fns, repeats, inner=(5,) * (len(fns) + 1))
+        ms = _best_ms([lambda: dp.render(scene)] + fns, repeats)
         n_values = [sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(
             eqx.filter(GROUPS.get(n, lambda s: s)(scene), eqx.is_inexact_array)))
             for n in names]
@@ -353,7 +353,7 @@ def run(sizes=(128, 512, 1024), repeats: int = 5) -> list[dict]:
             np_ms, fwd_ms, vg_ms, l2_ms = _best_ms(
                 [lambda: numpy_render(size, shadows), lambda: dp.render(scene),
                  lambda: _mean_image(scene), lambda: _squared_error_image(scene, target)],
-                repeats, inner=(5, 5, 5, 5))
+                repeats)
             rows.append(
                 dict(
                     size=size,

@@ -101,12 +101,18 @@ def _as_channels(x, n: int, name: str) -> tuple[np.ndarray, np.dtype]:
     return arr, out_dtype
 
 
-def _refuse_codes(x, name: str, what: str = "encoded") -> None:
-    """A ValueError for integer input above 1 to an sRGB decoding, which takes encoded
-    fractions, or an encoding (``what = "linear"``), which takes linear ones (0 and 1 are
-    fractions; a traced integer is not looked at)."""
+def _check_fractions(x, name: str, what: str = "encoded") -> None:
+    """A ValueError for input that is not real numbers (complex input had been cast to its
+    real part by the JAX functions without a word, 0.5 + 1j encoded as 0.5, and strings
+    or ``None`` had given JAX's own TypeError; a review), or for integer input above 1 to
+    an sRGB decoding, which takes encoded fractions, or an encoding (``what =
+    "linear"``), which takes linear ones (0 and 1 are fractions; a traced integer is not
+    looked at)."""
     dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
     dtype = np.asarray(x).dtype if dtype is None else dtype
+    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
+            or jnp.issubdtype(dtype, jnp.bool_)):  # (jnp's: bfloat16 is a float)
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {dtype}")
     if (np.dtype(dtype).kind in "iu" and not isinstance(x, jax.core.Tracer)
             and np.any(np.asarray(x) > 1)):
         raise ValueError(f"{name}: integer input (dtype {np.dtype(dtype)}): the {what} "
@@ -141,7 +147,7 @@ def srgb_encode(linear) -> np.ndarray:
         ValueError: integer input above 1 (codes are not linear values).
     """
     # (codes of 128 had been encoded as linear values: 7.9)
-    _refuse_codes(linear, "srgb_encode", "linear")
+    _check_fractions(linear, "srgb_encode", "linear")
     arr, out_dtype = _as_float64(linear, "srgb_encode")
     with domain_range_scale("reference"):
         # (at least 1-d: colour-science's scalar path turns NaN into a number)
@@ -166,7 +172,7 @@ def srgb_decode(encoded) -> np.ndarray:
             by 255 or 65535 first: taken as encoded values, a code of 128 had decoded to
             1e5).
     """
-    _refuse_codes(encoded, "srgb_decode")
+    _check_fractions(encoded, "srgb_decode")
     arr, out_dtype = _as_float64(encoded, "srgb_decode")
     with domain_range_scale("reference"):
         # (at least 1-d: colour-science's scalar path turns NaN into a number)
@@ -330,17 +336,6 @@ def cmyk_to_rgb(cmyk) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def _check_jax_real(x, name: str) -> None:
-    """A ValueError for input that is not a real number array (complex input had been cast
-    to its real part without a word: 0.5 + 1j encoded as 0.5, a review; strings and
-    ``None`` had given JAX's own TypeError)."""
-    dtype = getattr(x, "dtype", None)  # (a tracer has one: not converted)
-    dtype = np.asarray(x).dtype if dtype is None else dtype
-    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
-            or jnp.issubdtype(dtype, jnp.bool_)):
-        raise ValueError(f"{name}: expected a real numeric array, got dtype {dtype}")
-
-
 def _as_jax_float(x) -> jnp.ndarray:
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.floating):
@@ -366,8 +361,7 @@ def srgb_encode_jax(x) -> jnp.ndarray:
     is promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
     traced (see :func:`srgb_encode`).  Works under ``jit``/``vmap``/``grad``.
     """
-    _check_jax_real(x, "srgb_encode_jax")
-    _refuse_codes(x, "srgb_encode_jax", "linear")
+    _check_fractions(x, "srgb_encode_jax", "linear")
     x = _as_jax_float(x)
     linear = x <= SRGB_ENCODE_BREAKPOINT
     safe = jnp.where(linear, jnp.ones_like(x), x)
@@ -390,8 +384,7 @@ def srgb_decode_jax(x) -> jnp.ndarray:
     promoted to JAX's default float dtype, and a ``ValueError`` above 1 where it is not
     traced (see :func:`srgb_decode`).  Works under ``jit``/``vmap``/``grad``.
     """
-    _check_jax_real(x, "srgb_decode_jax")
-    _refuse_codes(x, "srgb_decode_jax")
+    _check_fractions(x, "srgb_decode_jax")
     x = _as_jax_float(x)
     linear = x <= SRGB_DECODE_BREAKPOINT
     safe = jnp.where(linear, jnp.ones_like(x), x)

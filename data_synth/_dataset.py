@@ -265,9 +265,14 @@ def _prepare(out: Path, header: dict, force: bool) -> bool:
         if what and (not force or clash):
             # --force replaces a diffphong dataset only: never files that are not one's
             shown = ", ".join(clash[:5]) + (", ..." if len(clash) > 5 else "")
+            # (a dataset whose manifest was removed had been called "not a diffphong
+            # dataset's" too: nothing there says whose files they are)
+            whose = ("they are not a diffphong dataset's" if what.startswith(f"holds a {MANIFEST}")
+                     else f"nothing there says they are a dataset's (if its {MANIFEST} was "
+                          f"removed, delete its files yourself)")
             raise DatasetExistsError(
                 f"{out}: {what}; "
-                + (f"{shown} would be replaced, and they are not a diffphong dataset's: "
+                + (f"{shown} would be replaced, and {whose}: "
                    f"choose an empty or new directory" if clash
                    else "pass --force (force=True) to write the dataset beside its files "
                         "(they stay), or choose another directory"

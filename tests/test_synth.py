@@ -1052,6 +1052,25 @@ def test_refuses_to_overwrite_without_force(tmp_path):
     assert (tmp_path / "file").read_text() == "mine"
 
 
+def test_dataset_without_its_manifest_is_not_replaced(tmp_path):
+    """A complete dataset whose manifest.json was removed: nothing shows its files are a
+    dataset's, so --force refuses to replace them; the error had called them "not a
+    diffphong dataset's", and it now says what to do."""
+    out = generate(tmp_path / "d", n=3).path
+    (out / "manifest.json").unlink()
+    before = tree_hashes(out)
+    with pytest.raises(ds.DatasetExistsError) as info:
+        generate(out, n=3, force=True)
+    msg = str(info.value)
+    assert msg.startswith(f"{out}: directory is not empty and holds no diffphong dataset; "
+                          "00000_clean.exr, 00000_noise.json")
+    assert msg.endswith("would be replaced, and nothing there says they are a dataset's (if "
+                        "its manifest.json was removed, delete its files yourself): choose an "
+                        "empty or new directory")
+    assert "not a diffphong dataset's" not in msg
+    assert tree_hashes(out) == before
+
+
 def test_force_replaces_only_a_diffphong_dataset(tmp_path):
     """--force had deleted a foreign manifest, a user's config.toml, files named like
     samples and a user folder progress/ (it deleted by name)."""

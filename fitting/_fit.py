@@ -1099,7 +1099,8 @@ def _prepare(target, scene: Scene, *, mask, weights, noise, sigma, saturation_aw
     bad = None if np.isfinite(y).all() else ~np.isfinite(y).all(axis=-1)
     if bad is not None:
         if nan_policy == "error":
-            raise FitError(f"target image has {int(bad.sum())} pixels with NaN or inf "
+            k = int(bad.sum())
+            raise FitError(f"target image has {k} pixel{'s' * (k != 1)} with NaN or inf "
                            f"values: mask them (nan_policy='mask', --nan mask) or fix the "
                            f"image")
         m = m & ~bad  # nan_policy == "mask" (the options are checked by _check_options)

@@ -1408,6 +1408,10 @@ def test_nan_pixels_are_an_error_by_default(scene_a, target_a):
         fitting.fit(bad, scene_a, KD)
     with pytest.raises(FitError, match=r"nan_policy = 'drop'"):
         fitting.fit(bad, scene_a, KD, nan_policy="drop")
+    one = target_a.copy()
+    one[0, 0, 2] = -np.inf  # (had read "1 pixels")
+    with pytest.raises(FitError, match=r"^target image has 1 pixel with NaN or inf values"):
+        fitting.fit(one, scene_a, KD)
 
 
 def test_nan_pixels_can_be_masked(scene_a, target_a):

@@ -67,12 +67,26 @@ ROLES = ("clean", "observed", "scene", "noise")
 #: 32-bit index.
 MAX_SAMPLES = 2**32
 
-_SAMPLE_FILE = re.compile(r"^(\d+)_(clean|observed|scene|noise)\.[a-z]+$")
+#: A sample file: its index, role and the extension that role is written with (clean:
+#: EXR; observed: PNG or EXR; scene: TOML; noise: JSON). Other extensions are not the
+#: dataset's (``00000_observed.jpg``, ``00001_scene.bak`` had been removed by --force).
+_SAMPLE_FILE = re.compile(
+    r"^(\d+)_(?:clean\.exr|observed\.(?:png|exr)|scene\.toml|noise\.json)$")
+
+#: The temporary files of the dataset's atomic writes, and only those: ``.NAME.<hex>.tmp``
+#: (``write_atomic``), ``.STEM.<hex>.tmp.exr`` (:func:`write_exr`) and
+#: ``.STEM.tmp-<hex>.png`` (``save_image``), NAME a dataset file's name or STEM its stem.
+#: Any hidden name holding ".tmp" had been taken for one, so that a user's ``.env.tmpl``
+#: was deleted, and ignored when a directory was checked for other files (a review).
+_TEMP_FILE = re.compile(
+    r"^\.(?:\d+_(?:clean|observed|scene|noise)(?:\.[a-z]+)?|manifest\.json|config\.toml"
+    r"|header\.json|\d+\.json)\.(?:.*\.)?tmp(?:-[0-9a-f]+)?(?:\.[a-z]+)?$")
 
 
 def is_temp_file(name: str) -> bool:
-    """Whether ``name`` is a temporary file of an atomic write (``.NAME.XXXX.tmp``...)."""
-    return name.startswith(".") and ".tmp" in name
+    """Whether ``name`` is a temporary file of the dataset's atomic writes
+    (``.NAME.XXXX.tmp``...; :data:`_TEMP_FILE`)."""
+    return _TEMP_FILE.match(name) is not None
 
 
 def sha256_file(path: str | os.PathLike) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -26,6 +27,7 @@ from ._dataset import (
     PROGRESS_DIR,
     ROLES,
     bad_files,
+    sample_files,
 )
 from ._errors import ConfigError, DatasetError
 from ._noise import SensorModel
@@ -102,6 +104,21 @@ class Dataset:
                 if missing:
                     raise ValueError(f"sample {e.get('index', '?')} has no "
                                      f"{', '.join(missing)}")
+            # the manifest agrees with itself: its configuration with config_sha256 (of
+            # the configuration as written, so later defaults do not matter), its sample
+            # table with n and the names the generator gives (sample 1 naming sample 2's
+            # observed image had loaded, and paired it with sample 1's scene: a review)
+            written = json.dumps(manifest["config"], sort_keys=True, separators=(",", ":"))
+            if hashlib.sha256(written.encode()).hexdigest() != manifest["config_sha256"]:
+                raise ValueError("its config does not match its config_sha256")
+            n = manifest["n"]
+            if n != len(self._samples):
+                raise ValueError(f"n = {n!r} but {len(self._samples)} samples are listed")
+            for i, e in enumerate(self._samples):
+                expected = {"index": i, **sample_files(i, n, self.config)}
+                if e != expected:
+                    shown_e = {k: e.get(k) for k in expected} if isinstance(e, dict) else e
+                    raise ValueError(f"sample {i} is listed as {shown_e}, not {expected}")
             # file names, never paths: nothing outside the directory is read
             names = list(self._files) + [e[r] for e in self._samples for r in ROLES]
             stray = [n for n in names if not isinstance(n, str) or Path(n).name != n

@@ -1184,3 +1184,82 @@ def test_batched_renders_check_each_camera_as_render_does():
     images = ds.render_batch([scene] + near)
     for k, s in enumerate(near, start=1):
         np.testing.assert_allclose(images[k], np.asarray(dp.render(s)), atol=1e-6)
+
+
+def test_hidden_user_files_are_neither_deleted_nor_ignored(tmp_path):
+    """Any hidden name containing ".tmp" had been taken for a temporary file of the
+    dataset's: a directory holding only ``.env.tmpl`` counted as empty, was written into
+    without --force and lost the file (and --force deleted such files beside a dataset).
+    Only the names of the dataset's own atomic writes are its temporary files."""
+    mine = {".env.tmpl": "SECRET=1", ".notes.tmp": "keep", ".tmpfile": "keep"}
+    user = tmp_path / "u"
+    user.mkdir()
+    for name, text in mine.items():
+        (user / name).write_text(text)
+    with pytest.raises(ds.DatasetExistsError, match="directory is not empty"):
+        generate(user, n=2)
+    assert {p.name for p in user.iterdir()} == set(mine)
+    generate(user, n=2, force=True)  # beside them: they stay
+    generate(user, n=2, seed=1, force=True)  # replacing the dataset: they still stay
+    for name, text in mine.items():
+        assert (user / name).read_text() == text
+    # the dataset's own leftovers (each writer's pattern) are still cleaned up
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        generate(out, n=3, on_sample=_stop_after(1))
+    stale = [".00002_clean.0a1b2c3d.tmp.exr", ".00002_observed.tmp-0a1b2c3d.png",
+             ".00002_scene.toml.0123456789ab.tmp", ".manifest.json.0123456789ab.tmp",
+             "progress/.00002.json.0123456789ab.tmp"]
+    for name in stale:
+        (out / name).write_bytes(b"partial")
+    generate(out, n=3)
+    assert not [name for name in stale if (out / name).exists()]
+    ds.Dataset(out)
+
+
+def test_force_keeps_user_files_named_like_samples_of_other_types(tmp_path):
+    """--force removed every ``<index>_<role>.<any letters>`` below the old n, so a user's
+    ``00000_observed.jpg`` (a figure), ``00001_scene.bak`` or ``00001_noise.txt`` beside
+    the dataset was deleted; the dataset writes only .exr, .png, .toml and .json."""
+    out = generate(tmp_path / "d", n=2).path
+    mine = {"00000_observed.jpg": "figure", "00001_scene.bak": "edited", "00001_noise.txt": "n",
+            "00000_clean.tiff": "t"}
+    for name, text in mine.items():
+        (out / name).write_text(text)
+    generate(out, n=2, seed=3, force=True)
+    for name, text in mine.items():
+        assert (out / name).read_text() == text
+    assert ds.Dataset(out).seed == 3
+    # and in a directory that holds no dataset they are not a clash (nothing replaces them)
+    other = tmp_path / "o"
+    other.mkdir()
+    (other / "00000_observed.jpg").write_text("figure")
+    generate(other, n=1, force=True)
+    assert (other / "00000_observed.jpg").read_text() == "figure"
+
+
+def test_loader_refuses_a_manifest_inconsistent_with_itself(tmp_path):
+    """The manifest's own content was not checked: a sample table whose sample 1 named
+    sample 2's observed image (one character changed) loaded, pairing sample 2's image
+    with sample 1's scene, and a config value changed under its config_sha256 became
+    ``Dataset.config``."""
+    out = generate(tmp_path / "d", n=3).path
+    path = out / "manifest.json"
+    good = json.loads(path.read_text())
+
+    def load_with(change):
+        m = json.loads(json.dumps(good))
+        change(m)
+        path.write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+        return ds.Dataset(out)
+
+    with pytest.raises(ds.DatasetError, match=r"sample 1 .*00002_observed\.png"):
+        load_with(lambda m: m["samples"][1].update(observed="00002_observed.png"))
+    with pytest.raises(ds.DatasetError, match="sample 0"):
+        load_with(lambda m: m["samples"][0].update(index=2))
+    with pytest.raises(ds.DatasetError, match=r"n = 2 .* 3 samples"):
+        load_with(lambda m: m.update(n=2))
+    with pytest.raises(ds.DatasetError, match="config_sha256"):
+        load_with(lambda m: m["config"]["noise"].update(photons=808.0))
+    data = load_with(lambda m: None)
+    assert data.config == TINY and len(data) == 3

@@ -321,12 +321,20 @@ def _cmd_fit(args) -> int:
             raise CLIError(f"{target} is {image.shape[1]}x{image.shape[0]} pixels, but "
                            f"{path} renders {cam.width}x{cam.height} ([camera] width and "
                            f"height): give a scene of the target's size")
+    mask = args.mask
+    if mask is not None:  # read once, its errors named by the flag (a fresh-user review:
+        from fitting._fit import _load_mask  # "mask = 'm.png': m.png: file does not exist")
+
+        try:
+            mask = _load_mask(mask, images[0].shape)
+        except fitting.FitError as exc:  # "mask PATH: ..."
+            raise CLIError(f"--{exc}") from None
     for target, image, scene, path in zip(targets, images, scenes, args.scenes):
         note = _settings_mismatch(target, image, scene, path, args.saturation_aware,
-                                  args.space, args.mask)
+                                  args.space, mask)
         if note:
             print(f"warning: {note}", file=sys.stderr)
-    opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=args.mask,
+    opts = dict(solver=args.solver, starts=args.starts, seed=args.seed, mask=mask,
                 noise=args.noise, sigma=args.sigma, saturation_aware=args.saturation_aware,
                 space=args.space, nan_policy=args.nan, max_steps=args.max_steps)
     if args.sigma is not None:

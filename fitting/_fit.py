@@ -1057,7 +1057,11 @@ def _load_mask(mask, shape) -> np.ndarray:
         try:
             m = load_image(mask).mean(axis=-1) > 0.5
         except ImageIOError as e:  # (had been the image reader's error, naming no option)
-            raise FitError(f"mask = {os.fspath(mask)!r}: {e}") from None
+            # "mask PATH: ...", as the shape error below (the reader's error names the
+            # path: "mask = 'm.png': m.png: file does not exist" had named it twice)
+            text, where = str(e), os.fspath(mask)
+            raise FitError(f"mask {text}" if text.startswith(f"{where}: ")
+                           else f"mask {where}: {text}") from None
     else:
         m = np.asarray(mask)
         if m.dtype != bool and not np.issubdtype(m.dtype, np.number):

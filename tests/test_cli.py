@@ -283,7 +283,7 @@ def test_fit_errors(tmp_path, scene_file, capsys):
         if many:
             args += ["--target", str(tmp_path / "nan.exr"), "--scene", str(scene_file)]
         assert main(args + ["--free", "materials.red.kd", "-o", str(tmp_path / "n.toml")]) == 2
-        assert (f"error: {tmp_path / 'nan.exr'}: target image has 1 pixels with NaN"
+        assert (f"error: {tmp_path / 'nan.exr'}: target image has 1 pixel with NaN"
                 in capsys.readouterr().err)
 
 
@@ -1075,3 +1075,23 @@ def test_synth_out_of_memory_is_a_one_line_error(tmp_path, capsys, monkeypatch):
     assert err == ("diffphong synth: error: out of memory (INTERNAL: Error dispatching "
                    "computation: Out of memory allocating 38400000000 bytes.); try a "
                    "smaller image, fewer samples or fewer objects")
+
+
+def test_fit_mask_errors_name_the_flag_once(tmp_path, scene_file, capsys):
+    """A missing or wrong-sized --mask is named by its flag and path once (it had read
+    "mask = 'm.png': m.png: file does not exist", the API's keyword)."""
+    target = tmp_path / "t.exr"
+    dp.save_image(target, np.zeros((20, 24, 3), np.float32))
+    fit = ["fit", str(target), "--scene", str(scene_file), "--free", "materials.red.kd",
+           "-o", str(tmp_path / "f.toml")]
+    missing = tmp_path / "nomask.png"
+    assert main(fit + ["--mask", str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"diffphong fit: error: --mask {missing}: file does not exist"
+    wrong = tmp_path / "m.png"
+    dp.save_image(wrong, np.ones((8, 8, 3), np.float32))
+    assert main(fit + ["--mask", str(wrong)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"diffphong fit: error: --mask {wrong}: shape (8, 8) does not match the "
+                   f"target image (20, 24)")
+    assert not (tmp_path / "f.toml").exists()

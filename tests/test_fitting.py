@@ -1427,12 +1427,16 @@ def test_a_mask_file_that_cannot_be_read_is_a_fit_error(scene_a, target_a, tmp_p
     """A mask path that does not exist, or is not an image, is a FitError naming option
     mask (it had been the image reader's ImageIOError, which names no option)."""
     missing = tmp_path / "missing.png"
-    with pytest.raises(FitError, match=r"^mask = '.*missing\.png': .*does not exist"):
+    # the path once (it had read "mask = '.../missing.png': .../missing.png: file does ...")
+    with pytest.raises(FitError) as info:
         fitting.fit(target_a, scene_a, KD, mask=missing)
+    assert str(info.value) == f"mask {missing}: file does not exist"
     junk = tmp_path / "junk.png"
     junk.write_text("not an image")
-    with pytest.raises(FitError, match=r"^mask = '.*junk\.png': "):
+    with pytest.raises(FitError) as info:
         fitting.fit(target_a, scene_a, KD, mask=str(junk))
+    assert str(info.value).startswith(f"mask {junk}: ")
+    assert str(info.value).count(str(junk)) == 1
 
 
 def test_unknown_parameter_name_lists_valid_names(scene_a, target_a):

@@ -828,6 +828,18 @@ def least_squares(residual: Residual, solver, u0, args, max_steps: int, gate):
                               max_steps=max_steps, throw=False)
 
 
+#: Residuals within this many float epsilons of the target's values (in RMS) are at the
+#: rounding level of the renders (two compiled programs of one scene differ by up to
+#: ~1e-5 relative in float32 highlights): a noise-free target's.
+ROUNDING_EPS = 64
+
+
+def at_rounding(rss: float, args) -> bool:
+    """Whether ``rss`` (``|r|^2``) is at the rounding level of the targets in ``args``:
+    at most ``sum (ROUNDING_EPS eps w y)^2`` (see :func:`loss_floor`)."""
+    return rss <= 2 * ROUNDING_EPS**2 * float(loss_floor(args))
+
+
 def loss_floor(args):
     """``0.5 sum (eps w y)^2``: the rounding level of the loss ``0.5 |r|^2`` for targets
     ``y`` and weights ``w`` in ``args`` (a relative error ``eps`` on every prediction);
@@ -1486,6 +1498,17 @@ def _finish(setup: _Setup, fitted_scenes, thetas, codes, steps, losses, gram, rs
                        spans=np.where(bounded, hi - lo, np.abs(theta) + 1.0),
                        check_chi2=name == "successful", gauges=gauges)
     warnings = list(setup.notes) + list(unc.warnings)
+    if not absolute and n_used > theta.size and at_rounding(rss, setup.args):
+        # (a noise-free target had been given standard errors of ~1e-10 without a word,
+        # and its profile intervals, in units of that variance, excluded the estimate: a
+        # fresh-user review)
+        dtype = np.dtype(setup.args[1][0].dtype).name
+        warnings.insert(0, f"the residuals are at the rounding level of the target's values "
+                           f"(RMS {np.sqrt(rss / n_used):.3g}, within {ROUNDING_EPS} {dtype} "
+                           f"epsilons of them): the target looks noise-free, and the "
+                           f"standard errors, scaled by the residual variance, measure "
+                           f"rounding, not noise; give sigma (the noise level) for errors "
+                           f"in noise units")
     if setup.residual.saturation_aware and all(
             np.all(np.asarray(sat)[np.asarray(w) > 0])
             for w, sat in zip(setup.args[2], setup.args[3])):

@@ -35,9 +35,11 @@ from diffphong._scene import shown
 from ._bounds import component_bounds
 from ._fit import (
     PREPARATION,
+    ROUNDING_EPS,
     _each,
     _setup,
     absolute_weights,
+    at_rounding,
     counted,
     fit,
     fit_multi,
@@ -258,13 +260,20 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
             raise FitError(f"result was fitted with other options than these: {key} = "
                            f"{_short(theirs)} in the fit, {_short(given.get(key))} here; "
                            f"pass profile the fit's options")
-    _check_data(targets, result, free, options, prep)
+    rounding = _check_data(targets, result, free, options, prep)
     lo, hi = component_bounds(view)
     dof = result.dof
     if dof == 0 and not absolute:  # (F(1, 0) has no quantile: a zero-width interval)
         raise FitError(f"the fit has no degree of freedom left ({result.n_residuals} "
                        f"residuals for as many free values): intervals scaled by its "
                        f"residual variance are undefined; give sigma")
+    if rounding and not absolute:
+        # (its intervals, in units of a variance of rounding, had excluded the estimate:
+        # ka = [0.0493, 0.0493] about a fit's 0.0993, a fresh-user review)
+        raise FitError(f"the fit's residuals are at the rounding level of the target's "
+                       f"values (loss {result.loss:.3g}; a noise-free target?): intervals "
+                       f"scaled by its residual variance would measure rounding, not "
+                       f"noise; give sigma (the noise level)")
     q = float(stats.chi2.ppf(level, 1) if absolute else stats.f.ppf(level, 1, dof))
     # (a noise-free fit's variance may be 0: every step then leaves the interval)
     scale = 1.0 if absolute else max(result.loss / dof, np.finfo(np.float64).tiny)
@@ -321,8 +330,10 @@ def profile(target, scene, free, components=None, *, result: FitResult | None = 
     return out
 
 
-def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> None:
-    """A ``FitError`` unless ``result``'s loss is that of its scenes on these targets (a
+def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> bool:
+    """Whether ``result``'s loss is at the rounding level of these targets
+    (:func:`~fitting._fit.at_rounding`); a ``FitError`` unless its loss is that of its
+    scenes on these targets (a
     fit of other data, given as ``result``, had been profiled without a word: an interval
     7e-8 wide about the other data's estimate, a review). Up to the renders' rounding:
     the fit's program and this one differ by ~1e-5 relative per value in float32."""
@@ -334,12 +345,13 @@ def _check_data(targets, result: FitResult, free, options: dict, prep: dict) -> 
     rss = float(_rss(residual, list(result.scenes), st.args))
     # the loss's change, at most, from predictions off by 64 eps relative each: e2 =
     # sum (64 eps w y)^2, from the fit's rounding level 0.5 sum (eps w y)^2
-    e2 = 2 * 64**2 * float(loss_floor(st.args))
+    e2 = 2 * ROUNDING_EPS**2 * float(loss_floor(st.args))
     tol = 1e-3 * result.loss + 2.0 * math.sqrt(result.loss * e2) + e2
     if not abs(rss - result.loss) <= tol:
         raise FitError(f"result is not a fit of these data: its loss is {result.loss:.6g}, "
                        f"its scenes' loss on this target is {rss:.6g} (with these options); "
                        f"pass the FitResult of a fit of this target, or leave result out")
+    return at_rounding(result.loss, st.args)
 
 
 def _same(a, b) -> bool:

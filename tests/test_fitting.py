@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import re
 
 import equinox as eqx
@@ -71,6 +72,22 @@ def rel_err(result, truth_scene, names) -> float:
     truth = theta_of(truth_scene, names)
     got = flat(result.value, names)
     return float(np.max(np.abs(got - truth) / np.abs(truth)))
+
+
+ROUNDING = ("the residuals are at the rounding level of the target's values (RMS {rms}, "
+            "within 64 {dtype} epsilons of them): the target looks noise-free, and the "
+            "standard errors, scaled by the residual variance, measure rounding, not noise; "
+            "give sigma (the noise level) for errors in noise units")
+
+
+def only_rounding(result, count: int = 1) -> bool:
+    """Whether ``result``'s first of ``count`` warnings is the one a fit of a noise-free
+    target gets (its RMS residual, from the loss here, within 64 epsilons of the target's
+    values), and the only one with ``count = 1``."""
+    rms = f"{math.sqrt(result.loss / result.n_residuals):.3g}"
+    dtype = "float64" if jax.config.jax_enable_x64 else "float32"
+    return (len(result.warnings) == count
+            and result.warnings[0] == ROUNDING.format(rms=rms, dtype=dtype))
 
 
 def with_leaves(scene, **changes):
@@ -163,11 +180,11 @@ def test_noise_free_recovery(group, solver, scene_a, target_a, spot_scene, mater
         assert np.allclose(got / np.linalg.norm(got), want / np.linalg.norm(want), atol=1e-6)
         assert np.allclose(res.scale_free["lights.0.direction"]["unit"],
                            want / np.linalg.norm(want), atol=1e-6)
-        assert res.identifiable and not res.warnings
+        assert res.identifiable and only_rounding(res)
         assert np.all(np.isfinite(res.stderr["lights.0.direction"]))
     else:
         assert rel_err(res, truth, names) < RECOVERY_RTOL
-        assert res.identifiable and not res.warnings
+        assert res.identifiable and only_rounding(res)
         assert all(np.all(np.isfinite(res.stderr[n])) for n in names)
 
 
@@ -1049,7 +1066,7 @@ def test_float32_fit_uses_the_solvers_gram_only_where_rounding_cannot_matter(sce
 
 
 def test_identifiable_fit_reports_no_warnings(material_fit):
-    assert material_fit.identifiable and material_fit.warnings == []
+    assert material_fit.identifiable and only_rounding(material_fit)
     assert material_fit.unconstrained == []
     assert np.all(np.isfinite(material_fit.covariance))
     assert np.allclose(np.diag(material_fit.correlation), 1.0)
@@ -1400,6 +1417,29 @@ def test_negative_targets_are_an_error_under_poisson_noise(scene_a, target_a):
         fitting.fit(dark, scene_a, KD, noise="poisson", mask=mask, max_steps=1)
 
 
+def test_a_noise_free_fit_says_its_errors_measure_rounding(scene_a, target_a):
+    """A noise-free target (rendered by the model) fitted without sigma: the residual
+    variance is rounding, so the scaled standard errors (~1e-10 in float32) measure
+    rounding; the fit says so, and profile refuses intervals in units of that variance
+    (they had excluded the estimate: ka[g] = [0.0493, 0.0493] about a fit's 0.0993).
+    Noise 1e-3 (~1e4 epsilons of the values) gets no such warning; with sigma given the
+    profile is in noise units and runs."""
+    clean = fitting.fit(target_a, scene_a, KD)
+    assert only_rounding(clean)
+    with pytest.raises(FitError, match=r"^the fit's residuals are at the rounding level of "
+                                       r"the target's values \(loss .*; a noise-free "
+                                       r"target\?\): .*give sigma \(the noise level\)$"):
+        fitting.profile(target_a, scene_a, KD, ["materials.red.kd[r]"], result=clean)
+    noisy = target_a + 1e-3 * np.random.default_rng(3).standard_normal(target_a.shape)
+    res = fitting.fit(noisy, scene_a, KD)
+    assert not any("rounding level" in w for w in res.warnings), res.warnings
+    given = fitting.fit(target_a, scene_a, KD, sigma=1e-3)
+    assert not any("rounding level" in w for w in given.warnings), given.warnings
+    p = fitting.profile(target_a, scene_a, KD, ["materials.red.kd[r]"], result=given,
+                        sigma=1e-3)["materials.red.kd[r]"]
+    assert p.lower < clean.value["materials.red.kd"][0] < p.upper
+
+
 def test_nan_pixels_are_an_error_by_default(scene_a, target_a):
     bad = target_a.copy()
     bad[3, 5, 1] = np.nan
@@ -1665,7 +1705,7 @@ def test_option_values_the_fit_cannot_use_are_named(scene_a, target_a):
     # which of several targets is wrong
     bad = np.asarray(target_a).copy()
     bad[0, 0, 0] = np.nan
-    with pytest.raises(FitError, match=re.escape("targets[1]: target image has 1 pixels "
+    with pytest.raises(FitError, match=re.escape("targets[1]: target image has 1 pixel "
                                                  "with NaN")):
         fitting.fit_multi([target_a, bad], [scene_a, scene_a], KD)
 
@@ -2122,7 +2162,8 @@ def test_a_direction_seen_only_through_a_lambertian_plane_is_named_with_its_free
                                 "lights.specular": np.zeros((2, 3))})
     res = fitting.fit(render(s), s, ["lights.1.direction"])
     assert not res.identifiable
-    assert res.warnings in (
+    assert only_rounding(res, 2)  # (a noise-free target)
+    assert res.warnings[1:] in (
         ["lights.1.direction is identifiable only up to a change along +1 "
          "lights.1.direction[z], -0.5 lights.1.direction[x]"],
         ["lights.1.direction is identifiable only up to a change along -1 "

@@ -605,6 +605,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "results.json, report.md and plots to --out.")
         bench_args(p)
         p.set_defaults(func=_cmd_bench)
+    for p in sub.choices.values():  # after the command too (it had been "unrecognized
+        # arguments: --x64" there, a fresh-user review); absent, the top level's value
+        p.add_argument("--x64", action="store_true", default=argparse.SUPPRESS,
+                       help="compute in float64 (as diffphong --x64 COMMAND)")
     parser.commands = sub.choices  # (main: a command's own usage for its stray arguments)
     return parser
 

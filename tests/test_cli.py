@@ -869,10 +869,11 @@ def test_x64_flag_computes_in_float64(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
     runs = {}
     for x64 in (False, True):
-        argv = [sys.executable, "-m", "diffphong.cli", *(["--x64"] if x64 else []), "fit",
+        # (--x64 after the command: it had been "unrecognized arguments: --x64" there)
+        argv = [sys.executable, "-m", "diffphong.cli", "fit",
                 str(tmp_path / "t.exr"), "--scene", str(tmp_path / "init.toml"), "--free",
                 "materials.red.kd", "-o", str(tmp_path / f"fit{x64}.toml"), "--report",
-                str(tmp_path / f"r{x64}.json")]
+                str(tmp_path / f"r{x64}.json"), *(["--x64"] if x64 else [])]
         runs[x64] = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=env)
     for x64, proc in runs.items():
@@ -886,6 +887,18 @@ def test_x64_flag_computes_in_float64(tmp_path):
         assert is_f32 == [not x64] * 4, (x64, loss, values)
         if x64:
             assert all(float(np.float32(v)) != v for v in values)
+
+
+def test_x64_goes_before_or_after_the_command():
+    from diffphong.cli import build_parser
+
+    parser = build_parser()
+    for command in (["render", "s.toml", "-o", "x.png"], ["fit", "t.exr", "--scene", "s.toml",
+                    "--free", "materials.red.kd", "-o", "f.toml"], ["synth", "--out", "d"],
+                    ["demo"], ["bench", "--tiny"]):
+        assert parser.parse_args(command).x64 is False
+        assert parser.parse_args(["--x64", *command]).x64 is True
+        assert parser.parse_args([*command, "--x64"]).x64 is True
 
 
 def test_synth_parses_chunk_and_quiet(tmp_path, monkeypatch):

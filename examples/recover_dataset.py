@@ -8,11 +8,12 @@ true scene, with sphere 0's material reset to a neutral guess (kd = 0.5, ks = 0.
 alpha = 20), is fitted to the observed image with ``fitting.fit``, weighted by the
 sample's recorded sensor model (``Dataset.sensor(i)``: the observed image over its
 exposure, ``fit_inputs``, and ``1 / sigma`` weights from the noise variance at the model's
-predictions, ``target_variance``; shot noise makes highlights
-noisier than shadows, so one pooled residual variance would understate the errors of ks
-and alpha by up to 2-3x); the script prints the truth, the fit and its standard error, and
-a summary of the errors over the dataset, with the median of |error| / standard error
-(0.67 for correct standard errors: the median of |N(0, 1)|).
+predictions, ``target_variance``; shot noise makes highlights noisier than shadows, so
+one pooled residual variance would understate the errors of ks and alpha by up to
+2-3x), the pixels that see no object masked out (see ``recover``); the script prints the
+truth, the fit and its standard error, any warnings of the fit, and a summary of the
+errors over the dataset, with the median of |error| / standard error (0.67 for correct
+standard errors: the median of |N(0, 1)|).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import equinox as eqx
 import numpy as np
 
 import data_synth as ds
+import diffphong as dp
 import fitting
 
 FREE = ["materials.m0.kd", "materials.m0.ks", "materials.m0.alpha"]
@@ -75,18 +77,26 @@ def recover(out: Path, n: int, size: int, seed: int, force: bool = False) -> lis
     result = ds.generate_dataset(out, make_config(size), n=n, seed=seed, force=force)
     print(result.summary())
     data = ds.Dataset(out)
-    rows = []
+    rows, warned = [], 0
     for i, (observed, _clean, scene) in enumerate(data):
         # the render's scale (observed / exposure), weighted by the sensor's noise
         sensor = data.sensor(i)
         target, _ = sensor.fit_inputs(observed)
-        fit = fitting.fit(target, neutral_guess(scene), free=FREE,
-                          variance=sensor.target_variance)
+        # Pixels that see no object (the black background) are left out: they do not
+        # depend on the material, and their clean value 0 clips under read noise, so
+        # the sensor's variance formula overstates their noise and chi^2 / dof came out
+        # 0.84-0.91 in every fit (a warning each); the values and errors are the same.
+        guess = neutral_guess(scene)
+        fit = fitting.fit(target, guess, free=FREE, variance=sensor.target_variance,
+                          mask=np.asarray(dp.render_aux(guess).hit))
         truth, value, stderr = truth_of(scene), fitted_values(fit), fit.stderr
         print(f"sample {i}: status {fit.status}, {fit.iterations} iterations")
         for name in FREE:
             se = np.atleast_1d(np.asarray(stderr[name]))
             print(f"  {name:<20} true {fmt(truth[name])}  fit {fmt(value[name])}  +- {fmt(se)}")
+        for w in fit.warnings:  # (values at a bound, unidentifiable directions, chi^2)
+            print(f"  warning: {w}")
+        warned += bool(fit.warnings)
         rows.append(
             {
                 name: (truth[name], value[name], np.atleast_1d(np.asarray(stderr[name])))
@@ -95,6 +105,9 @@ def recover(out: Path, n: int, size: int, seed: int, force: bool = False) -> lis
         )
     print(f"recovered {len(rows)} samples in {time.perf_counter() - t0:.1f} s "
           "(median |error|/stderr is 0.67 for correct standard errors)")
+    if warned:  # (the fits' warnings had not been shown: a sample's ks at a bound, a review)
+        print(f"  {warned} of {len(rows)} fits warned (above): their standard errors may "
+              f"not describe their uncertainty")
     for name in FREE:
         err = np.concatenate([np.abs(r[name][1] - r[name][0]) for r in rows])
         z = np.concatenate([np.abs(r[name][1] - r[name][0]) / r[name][2] for r in rows])

@@ -1161,6 +1161,13 @@ def test_recover_dataset_example_keeps_a_dataset_it_did_not_write(tmp_path, caps
     assert example.main(["--n", "1", "--size", "8", "--seed", "-1"]) == 2
     assert capsys.readouterr().err.strip() == ("recover_dataset.py: error: seed = -1: must be "
                                                "an integer in [0, 2**32)")
+    # and it runs: one sample at 16^2, fitted with the background masked out
+    assert example.main(["--n", "1", "--size", "16", "--out", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "recovered 1 samples in" in out
+    for name in example.FREE:
+        assert re.search(rf"^  {re.escape(name)} +median \|error\| [0-9.]+, median "
+                         rf"\|error\|/stderr [0-9.]+$", out, re.M), out
 
 
 def test_batched_renders_check_each_camera_as_render_does():

@@ -21,7 +21,8 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     try:
         return run(args)
-    except FileExistsError as exc:
+    except OSError as exc:  # (the output checks': not only FileExistsError, as
+        # diffphong bench reports them; --out FILE had been a NotADirectoryError traceback)
         print(f"python -m benchmarks: error: {exc}", file=sys.stderr)
         return 2
 

@@ -26,7 +26,15 @@ import diffphong as dp
 import fitting
 from diffphong._compile import jit
 from fitting._bounds import to_natural, to_unconstrained
-from fitting._fit import _default_tols, _setup, least_squares, resolve_batch_mode, step_capped
+from fitting._fit import (
+    _default_tols,
+    _lm_state,
+    _setup,
+    keeps_jacobian,
+    least_squares,
+    resolve_batch_mode,
+    step_capped,
+)
 
 from . import _problem as P
 
@@ -36,9 +44,15 @@ def _solve(residual, solver, u0, args, max_steps: int, gate, batch_mode: str):
     """``u0`` ``(B, p)``, ``args`` batched: fitted ``u``, steps, converged flags.
     ``gate``: ``jnp.asarray(True)`` (see ``fitting._fit._FusedJacobian``)."""
 
+    keep = keeps_jacobian(solver)
+
     def one(u, a):
         sol = least_squares(residual, solver, u, a, max_steps, gate)
-        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+        # LevenbergMarquardt's steps are its trials, as fitting reports them and as the cap
+        # counts them: its first loop trip only evaluates the start, so num_steps is one
+        # more (a cap of 1 step had been reported as 2 steps taken)
+        steps = _lm_state(sol.state).trials if keep else sol.stats["num_steps"]
+        return sol.value, steps, sol.result == optx.RESULTS.successful
 
     if batch_mode == "vmap":
         return jax.vmap(one)(u0, args)
@@ -183,5 +197,5 @@ def run(size: int, n: int, noise_levels, solvers, max_steps: dict, tta_level: fl
         log(f"  {name:5s} compile {compile_s:5.1f} s; at noise {tta_level:.0%}: median "
             f"worst-group error {shown['worst_group']['median']:.2e}, success "
             f"{shown['success_rate']:.0%}, {shown['mean_iterations']:.0f} its, "
-            f"{shown['wall_s_per_fit'] * 1e3:.0f} ms/fit")
+            f"{shown['wall_s_per_fit'] * 1e3:.3g} ms/fit")
     return result

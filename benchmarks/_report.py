@@ -432,7 +432,7 @@ def summary(results: dict) -> str:
             lv = next(lv for lv in s["levels"] if lv["noise"] == rec["tta_noise"])
             lines.append(f"  recovery {name:4s} at {lv['noise']:.0%} noise: median worst-group "
                          f"error {lv['worst_group']['median']:.2g}, success "
-                         f"{lv['success_rate']:.0%}, {1e3 * lv['wall_s_per_fit']:.0f} ms/fit")
+                         f"{lv['success_rate']:.0%}, {1e3 * lv['wall_s_per_fit']:.3g} ms/fit")
     if _ok(results, "throughput"):
         lines.append("  throughput: " + ", ".join(
             f"batch {r['batch']} {r['fits_per_s']:.2g} fits/s"

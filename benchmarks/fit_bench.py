@@ -27,7 +27,8 @@ values with respect to the truth.
   size; best of 30 interleaved calls each (the machine may be shared).
 
 ``run(size, batch)`` returns everything as a dict. Targets: LM warm <= 0.5 s at 128^2;
-LM >= 10x faster than Adam to equal error; >= 50 batch fits/s; Jacobian/forward <= 6.
+LM >= 10x faster than Adam to equal error; >= 50 batch fits/s; Jacobian/forward <= 6 at
+128^2 (the size-bound two are n/a at another ``--size``: :func:`verdicts`).
 """
 
 from __future__ import annotations
@@ -217,7 +218,27 @@ def run(size: int = 128, batch: int = 64, repeats: int = 3) -> dict:
                 batch=batch_fits(batch, repeats), jacobian=jacobian_ratio(size, repeats))
 
 
-def _verdict(ok: bool) -> str:
+#: The image side at which the LM warm-time and Jacobian / forward targets are set (the
+#: suite's "(13 parameters, 128^2)"); at another ``--size`` they are not judged.
+TARGET_SIZE = 128
+
+
+def verdicts(out: dict) -> dict:
+    """Each target of :data:`TARGETS`: ``True`` (met), ``False`` or ``None`` (n/a: measured
+    at another size than the target's; a 16^2 warm fit had been printed as meeting the
+    128^2 target, a review)."""
+    lm = next(r for r in out["solvers"] if r["solver"] == "lm")
+    at = out["size"] == TARGET_SIZE
+    return dict(
+        lm_warm_s=(lm["warm_s"] <= TARGETS["lm_warm_s"]) if at else None,
+        lm_vs_adam=out["lm_vs_adam"]["ratio"] >= TARGETS["lm_vs_adam"],
+        batch_fits_per_s=out["batch"]["fits_per_s"] >= TARGETS["batch_fits_per_s"],
+        jac_over_fwd=(out["jacobian"]["ratio"] <= TARGETS["jac_over_fwd"]) if at else None)
+
+
+def _verdict(ok: bool | None) -> str:
+    if ok is None:
+        return f"n/a (the target is at {TARGET_SIZE}x{TARGET_SIZE})"
     return "meets target" if ok else "MISSES target"
 
 
@@ -228,6 +249,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3, help="warm repetitions (best of)")
     a = ap.parse_args(argv)
     out = run(a.size, a.batch, a.repeats)
+    ok = verdicts(out)
     print(f"device: {out['device']}   float32   {a.size}x{a.size}   13 free parameters")
     print(f"{'solver':<8}{'cold s':>9}{'warm s':>9}{'solve s':>9}{'iters':>7}"
           f"{'max rel err':>13}  status")
@@ -236,13 +258,13 @@ def main(argv=None) -> dict:
               f"{r['iterations']:>7d}{r['max_rel_err']:>13.2e}  {r['status']}")
     lm = next(r for r in out["solvers"] if r["solver"] == "lm")
     print(f"LM warm {lm['warm_s']:.3f} s (target <= {TARGETS['lm_warm_s']} s): "
-          f"{_verdict(lm['warm_s'] <= TARGETS['lm_warm_s'])}")
+          f"{_verdict(ok['lm_warm_s'])}")
     c = out["lm_vs_adam"]
     print(f"LM vs Adam at equal error: Adam {c['adam_warm_s']:.3f} s ({c['adam_iterations']} "
           f"steps) to error {c['adam_err']:.2e}; LM {c['lm_warm_s']:.3f} s "
           f"({c['lm_iterations']} steps) to {c['lm_err']:.2e}; "
           f"ratio {c['ratio']:.1f}x (target >= {TARGETS['lm_vs_adam']:g}x): "
-          f"{_verdict(c['ratio'] >= TARGETS['lm_vs_adam'])}; the compiled solves alone "
+          f"{_verdict(ok['lm_vs_adam'])}; the compiled solves alone "
           f"(result.time_s): {c['adam_solve_s']:.3f} s vs {c['lm_solve_s']:.3f} s = "
           f"{c['solve_ratio']:.1f}x")
     b = out["batch"]
@@ -251,12 +273,12 @@ def main(argv=None) -> dict:
           f"{b['solve_fits_per_s']:.1f} fits/s); {b['converged']}/{b['batch']} successful, "
           f"median err {b['median_err']:.1e}, max {b['max_err']:.1e} "
           f"(target >= {TARGETS['batch_fits_per_s']:g} fits/s): "
-          f"{_verdict(b['fits_per_s'] >= TARGETS['batch_fits_per_s'])}")
+          f"{_verdict(ok['batch_fits_per_s'])}")
     j = out["jacobian"]
     print(f"Jacobian/forward at {j['size']}x{j['size']}, {j['params']} params: forward "
           f"{j['fwd_ms']:.2f} ms, value+Jacobian {j['jac_ms']:.2f} ms, ratio {j['ratio']:.2f} "
           f"(target <= {TARGETS['jac_over_fwd']:g}): "
-          f"{_verdict(j['ratio'] <= TARGETS['jac_over_fwd'])}")
+          f"{_verdict(ok['jac_over_fwd'])}")
     return out
 
 

@@ -254,8 +254,13 @@ def targets(results: dict) -> list[dict]:
             best["fits_per_s"] >= 50 if tp["size"] == 64 else None)
     meta = results["meta"]
     goal = TARGET_RUNTIME_S[meta["level"]]
-    add(f"suite runtime ({meta['level']})", meta["elapsed_s"], f"< {goal:g} s",
-        meta["elapsed_s"] < goal)
+    # (the goal is the whole suite's: a run of some sections had been marked as passing
+    # it, e.g. --sections recovery in 9 s against the tiny level's 60 s)
+    ran = list(meta.get("sections", SECTIONS))
+    whole = sorted(ran) == sorted(SECTIONS)
+    add(f"suite runtime ({meta['level']}" + ("" if whole else f"; only {', '.join(ran)}")
+        + ")", meta["elapsed_s"], f"< {goal:g} s (every section)",
+        meta["elapsed_s"] < goal if whole else None)
     return out
 
 
@@ -266,12 +271,15 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
     from . import _report
 
     lv = LEVELS[level]
-    sections = list(SECTIONS if sections is None else sections)
+    # (each section once: --sections recovery,recovery had run it twice)
+    sections = list(dict.fromkeys(SECTIONS if sections is None else sections))
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown:
         raise ValueError(f"unknown section(s) {unknown}: choose from {', '.join(SECTIONS)}")
     from diffphong._files import check_output_dir
 
+    if not os.fspath(out_dir):  # (had been "[Errno 2] No such file or directory: ''")
+        raise FileNotFoundError("--out '': an empty path; give a directory")
     check_output_dir(out_dir)
     path = os.path.join(out_dir, "results.json")
     outputs = [path, os.path.join(out_dir, "report.md")] + [
@@ -343,7 +351,7 @@ def run_suite(out_dir: str = "bench_out", level: str = "full", force: bool = Fal
 
 
 def _section_list(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
+    names = list(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
     bad = [s for s in names if s not in SECTIONS]
     if bad or not names:
         raise argparse.ArgumentTypeError(f"--sections {text!r}: choose from "

@@ -230,3 +230,77 @@ def test_targets_are_judged_at_their_conditions_only():
                  "Jacobian / forward", "RMSE / Cramér-Rao bound", "95 % interval coverage",
                  "batch fits / s"):
         assert tiny[name] is None, name
+
+
+def test_suite_runtime_target_is_judged_on_a_whole_suite_run_only():
+    # The runtime goal (< 60 s at the tiny level) is the whole suite's: a run of one
+    # section in 9 s had been marked as passing it (a review). Each section runs once.
+    def runtime(sections, elapsed):
+        res = _synthetic_results("tiny")
+        res["meta"].update(sections=sections, elapsed_s=elapsed)
+        (t,) = [t for t in suite.targets(res) if t["name"].startswith("suite runtime")]
+        return t
+
+    assert runtime(list(suite.SECTIONS), 30.0)["passed"] is True
+    assert runtime(list(suite.SECTIONS), 90.0)["passed"] is False
+    part = runtime(["recovery"], 9.0)
+    assert part["passed"] is None and "recovery" in part["name"]
+    parser = argparse.ArgumentParser()
+    suite.add_arguments(parser)
+    args = parser.parse_args(["--sections", "recovery,recovery,efficiency"])
+    assert args.sections == ["recovery", "efficiency"]
+
+
+def test_recovery_counts_levenberg_marquardt_steps_as_the_cap_does():
+    # A solve capped at k steps takes k steps (none of these problems converges in one or
+    # two), and reports k, as fitting.fit reports a max_steps=k fit's iterations; LM's
+    # optimistix num_steps, one more (its first trip only evaluates the start), had been
+    # reported: 2 steps at a cap of 1 in the time-to-accuracy curve (a review).
+    import fitting
+    from benchmarks import _recovery
+
+    problems = _recovery.Problems(12, 2, seed=0)
+    batch = problems.batch(problems.targets(0.0))
+    runner = _recovery.Runner(problems, "lm", 64)
+    for cap in (1, 2):
+        out = runner.solve(batch, cap=cap)
+        assert out["steps"].tolist() == [cap, cap], cap
+        assert not out["converged"].any()
+    one = fitting.fit(problems.targets(0.0)[0], problems.start_scenes[0],
+                      list(_problem.FREE_NAMES), solver="lm", max_steps=1)
+    assert one.iterations == 1
+    out = runner.solve(batch)
+    assert out["converged"].all() and (out["steps"] < 64).all()
+
+
+def test_fit_bench_judges_its_128_targets_at_128_only():
+    # fit_bench's LM warm-time (<= 0.5 s) and Jacobian / forward (<= 6) targets are set at
+    # 128^2: at --size 16 a 0.005 s fit had been printed as meeting the first (a review).
+    from benchmarks import fit_bench
+
+    def out(size):
+        return dict(size=size, solvers=[dict(solver="lm", warm_s=0.005)],
+                    lm_vs_adam=dict(ratio=12.0), batch=dict(fits_per_s=300.0),
+                    jacobian=dict(ratio=2.0))
+
+    assert fit_bench.verdicts(out(128)) == dict(lm_warm_s=True, lm_vs_adam=True,
+                                                batch_fits_per_s=True, jac_over_fwd=True)
+    small = fit_bench.verdicts(out(16))
+    assert small["lm_warm_s"] is None and small["jac_over_fwd"] is None
+    assert "n/a" in fit_bench._verdict(small["lm_warm_s"])
+
+
+def test_bad_out_directories_are_errors_that_name_the_flag(tmp_path, monkeypatch, capsys):
+    # python -m benchmarks reports the output checks' errors as diffphong bench does (exit
+    # 2, a line naming --out): --out FILE had been a NotADirectoryError traceback, and
+    # --out '' "[Errno 2] No such file or directory: ''" (a review). Nothing is run.
+    from benchmarks.__main__ import main
+
+    monkeypatch.chdir(tmp_path)
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    for out in (str(a_file), ""):
+        assert main(["--tiny", "--out", out]) == 2, out
+        err = capsys.readouterr().err
+        assert err.startswith("python -m benchmarks: error: --out") and "\n" == err[-1], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

@@ -1031,7 +1031,18 @@ def stalled(view, theta, gram, grad, rss: float, n_used: int, absolute: bool,
     i = int(np.argmax(drops))
     if drops[i] > drop:
         best, drop = np.where(np.arange(p) == i, alone, 0.0), float(drops[i])
-    if not (drop > STALL_SIGMAS**2 * var and drop > 1e-2 * rss and drop > 100.0 * floor):
+    # A value left where a start's nudge put it, beside a closed bound, with the loss
+    # falling inward: the reparameterisation's derivative there (~NUDGE) leaves its column
+    # of the Jacobian ~NUDGE^2 of the others' in J^T J, so the damped step barely moves it
+    # and the solve "converges" on the bound (a float32 fit of a spot's exponent started at
+    # 0 stayed at 1e-4, 0.61 variances above the minimum at 0.084, and a profile fit
+    # beside such a bound likewise, its interval ~20 % narrow): a drop of a tenth of a
+    # variance along such a value is a stall (resumed from RESUME_NUDGE inside).
+    near = (((theta - lo <= 2.0 * NUDGE * width) & (g < 0))
+            | ((hi - theta <= 2.0 * NUDGE * width) & (g > 0))) & free
+    inward = bool(near.any()) and float(np.max(np.where(near, drops, 0.0))) > 0.1 * var
+    if not ((inward or (drop > STALL_SIGMAS**2 * var and drop > 1e-2 * rss))
+            and drop > 100.0 * floor):
         return None
     share = -(g * best) - 0.5 * best * (h @ best)  # each component's part of drop / 2
     order = [int(i) for i in np.argsort(-share) if share[i] > 0.1 * share.max()]

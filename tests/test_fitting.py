@@ -1847,8 +1847,15 @@ def test_stall_test_by_hand():
                                              ["materials.red.ks"]))
     assert view.size == 3 and STALL_SIGMAS**2 == 25
     theta, h = np.zeros(3), np.eye(3)
-    # -g = 3: d = 1 (the bound), 2 * 3 - 1 = 5 per component, 15 in all: < 25 variances
-    assert stalled(view, theta, h, np.full(3, -3.0), 1e3, 10**6, absolute=True) is None
+    # -g = 3: d = 1 (the bound), 2 * 3 - 1 = 5 per component, 15 in all: < 25 variances,
+    # but the values sit on their bound with the loss falling inward (a drop of more than
+    # 0.1 variances along one of them): stalled
+    drop, moved = stalled(view, theta, h, np.full(3, -3.0), 1e3, 10**6, absolute=True)
+    assert drop == pytest.approx(15.0) and sorted(moved) == [0, 1, 2]
+    # inside the bounds (0.5), 15 variances are no stall; nor a drop of 0.1 at the bound
+    assert stalled(view, np.full(3, 0.5), h, np.full(3, -3.0), 1e3, 10**6,
+                   absolute=True) is None
+    assert stalled(view, theta, h, np.full(3, -0.03), 1e3, 10**6, absolute=True) is None
     # -g = 20: 39 per component, 117 in all (> 1 % of rss = 10)
     drop, moved = stalled(view, theta, h, np.full(3, -20.0), 1e3, 10**6, absolute=True)
     assert drop == pytest.approx(117.0) and sorted(moved) == [0, 1, 2]
@@ -1860,8 +1867,9 @@ def test_stall_test_by_hand():
     # ... and 100 times the rounding level of rss must be below the drop
     assert stalled(view, theta, h, np.full(3, -20.0), 1e3, 10**6, absolute=True,
                    floor=2.0) is None
-    # pooled variance rss / (n - p) = 1, but 117 is below 1 % of rss = 200
-    assert stalled(view, theta, h, np.full(3, -20.0), 2e4, 2 * 10**4 + 3,
+    # pooled variance rss / (n - p) = 1, but 117 is below 1 % of rss = 200 (at 0.5: the
+    # values on their bound, pulled inward, are a stall whatever rss)
+    assert stalled(view, np.full(3, 0.5), h, np.full(3, -20.0), 2e4, 2 * 10**4 + 3,
                    absolute=False) is None
     # a target reproduced within the solver's tolerance (rss at or below ``exact``) is
     # not stalled, however large the step's drop in units of its (tiny) variance

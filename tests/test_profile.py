@@ -493,3 +493,40 @@ def test_a_profile_of_fov_y_stops_short_of_180():
     p = fitting.profile(y, s, ["camera.fov_y", "materials.floor.kd"], ["camera.fov_y"],
                         max_fits=12)
     assert p["camera.fov_y"].upper_at_bound
+
+
+def test_a_value_started_on_its_bound_leaves_it_when_the_loss_falls_inward():
+    """A spot's exponent started at 0 (its SPEC default) and free: softplus's derivative at
+    the start's nudge (1e-4) left its Jacobian column ~1e-8 of kd's in J^T J, the damped
+    steps did not move it, and the fit ended 'successful' at 1e-4, 0.61 variances above
+    the minimum at 0.084 (found here independently: kd by linear least squares per
+    channel, the clamp off, and a bounded scalar search over the exponent). The stall
+    test, at 25 variances, had let it pass; a profile fit that starts beside such a bound
+    (its neighbour's fit) ends the same way and narrows the interval."""
+    from scipy.optimize import minimize_scalar
+
+    def spot(exponent, kd=0.8):
+        text = SPOT.replace("specular = 0", f"specular = 0\nexponent = {exponent}")
+        return dp.loads_scene(text.replace("kd = 0.8", f"kd = {kd}") % (25, 8)) \
+            .replace_options(clamp=False).astype(jnp.float32)  # (the library's default)
+
+    clean = np.asarray(dp.render(spot(0.1)))
+    y = (clean + SIGMA * np.random.default_rng(2).standard_normal(clean.shape)).astype(np.float32)
+
+    def loss(e):
+        one = np.asarray(dp.render(spot(float(e), 1.0)), np.float64)
+        zero = np.asarray(dp.render(spot(float(e), 0.0)), np.float64)
+        total = 0.0
+        for c in range(3):
+            x, r = (one - zero)[..., c].ravel(), (y - zero)[..., c].ravel()
+            total += np.sum((r - (x @ r) / (x @ x) * x) ** 2)
+        return total / SIGMA**2
+
+    best = minimize_scalar(loss, bounds=(0.0, 1.0), method="bounded",
+                           options=dict(xatol=1e-5))
+    assert 0.05 < best.x < 0.12 and loss(0.0) - best.fun > 0.3  # (inside, and it matters)
+    res = fitting.fit(y, spot(0.0), ["lights.0.exponent", "materials.floor.kd"],
+                      sigma=SIGMA)
+    assert res.success, res.status
+    assert res.value["lights.0.exponent"][0] == pytest.approx(best.x, abs=2e-3)
+    assert res.loss <= best.fun + 0.02

@@ -566,11 +566,21 @@ def _short_note() -> str:
             "magnitude)")
 
 
+def _unit_scaled(a):
+    """``a`` divided by its largest ``|component|`` (not zero)."""
+    m = max(abs(x) for x in a)
+    return tuple(x / m for x in a)
+
+
 def _parallel(a, b) -> bool:
     """True if ``a`` or ``b`` is zero (or too short to normalise) or they are
     (anti)parallel."""
     if _too_short(a) or _too_short(b):
         return True
+    # (each divided by its largest component first, as the renderer does: the squared
+    # lengths of a float64 scene's up = [0, 1e-200, 0] or [0, 1e200, 0] had under- or
+    # overflowed, and such an up, or plane points 1e-100 apart, had read as parallel)
+    a, b = _unit_scaled(a), _unit_scaled(b)
     na, nb = _norm(a), _norm(b)
     # (and the renderer's own floor: the camera's right vector normalises a cross product
     # of unit vectors, which counts as zero below TINY = 1e-12; in float64 an up 1e-13
@@ -858,6 +868,14 @@ class _Reader:
             self.check(t, p, "equation", any(x != 0.0 for x in eq[:3]),
                        "(a, b, c) must not be all zero")
             self.check(t, p, "equation", not _too_short(eq[:3]), f"(a, b, c) is {_short_note()}")
+            # the renderer divides the equation by its largest |a|, |b|, |c| (Planes.rescaled):
+            # d beyond the float type there had loaded, and the plane rendered as none
+            # (equation = [0, 1e-30, 0, 1e10] in float32: a black image)
+            r = _rounded(eq)
+            s = max(abs(x) for x in r[:3])
+            self.check(t, p, "equation", _in_range(r[3] / s),
+                       f"d / max(|a|, |b|, |c|) = {r[3] / s:.3g} must lie {_range_note()} "
+                       f"(the renderer divides the equation by the largest of |a|, |b|, |c|)")
             return eq
         if forms == ["points"]:
             p0, p1, p2 = self.get(t, p, "points", _coordinates(_p_points3))

@@ -1186,3 +1186,56 @@ def test_dict_material_name_not_a_string():
     with pytest.raises(SceneError, match=re.escape(
             "<dict>: [materials] 5: a material name must be a string, not an integer")):
         scene_from_dict(d)
+
+
+# --------------------------------------------------------------------------------------
+# Review (scene IO): plane offsets beyond the float type; directions of extreme length
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype, equation, quotient", [
+    ("float32", "[0, 1e-30, 0, 1e10]", "1e+40"),   # y = -1e40: beyond float32's 3.4e38
+    ("float32", "[1e-20, 0, 0, -1e19]", "-1e+39"),
+    ("float64", "[0, 1e-300, 0, 1e10]", "inf"),    # y = -1e310: beyond float64
+])
+def test_error_plane_equation_offset_beyond_range(dtype, equation, quotient):
+    # the renderer divides an equation by its largest |a|, |b|, |c| (Planes.rescaled): d
+    # there is d / 1e-30 = 1e40, inf in float32, and such a plane had loaded and rendered
+    # as no plane at all (a black image)
+    from diffphong._scene_io import working_as
+
+    with working_as(dtype):
+        msg = fails(CAMERA + MATERIAL + '[[planes]]\nmaterial = "red"\nequation = '
+                    + equation + "\n", "[[planes]] #0 equation = ")
+    assert f"d / max(|a|, |b|, |c|) = {quotient} must lie within {dtype}'s range" in msg
+
+
+def test_plane_equation_offset_within_range_loads():
+    # d / max(|a|, |b|, |c|) = 0.5 / 1e-30 = 5e29 and 3e8 / 1e-30 = 3e38: within float32
+    from diffphong._scene_io import working_as
+
+    with working_as("float32"):
+        for eq in ([0, 1e-30, 0, 0.5], [0, 1e-30, 0, 3e8]):
+            s = plane_scene(f"equation = [{eq[0]}, {eq[1]}, {eq[2]}, {eq[3]}]\n")
+            assert a(s.planes.equation)[0].tolist() == eq
+
+
+@pytest.mark.parametrize("up", ["[0, 1e-200, 0]", "[0, 1e200, 0]", "[0, 3e307, 0]"])
+def test_float64_up_of_extreme_length_is_not_parallel(up):
+    # (x64, as in every test here) |up|^2 under- or overflows float64 for these, which had
+    # made the parallel test 0 <= 0 or inf <= inf ("up must be non-zero and not
+    # parallel"), though each is the y axis, as [0, 1, 0] is, and the renderer divides up by
+    # its largest component. The camera's right vector: f = (0, -1, -5) /
+    # sqrt(26), r = normalize(cross(f, y)) = normalize((5, 0, 0) / sqrt(26)) = (1, 0, 0).
+    assert jax.config.jax_enable_x64
+    s = loads_scene(CAMERA.replace("up = [0, 1, 0]", f"up = {up}"))
+    r = dp.camera_frame(s.camera)[1]
+    np.testing.assert_allclose(np.asarray(r), [1.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_float64_plane_points_close_together_are_not_collinear():
+    # edges (1e-100, 0, 0) and (0, 0, 1e-100): cross = (0, -1e-200, 0), a normal float64
+    # (|cross|^2 = 1e-400 underflows: it had read "the three points are collinear")
+    assert jax.config.jax_enable_x64
+    s = plane_scene("points = [[0, 0, 0], [1e-100, 0, 0], [0, 0, 1e-100]]\n")
+    assert a(s.planes.equation)[0].tolist() == [0.0, -1e-200, 0.0, 0.0]

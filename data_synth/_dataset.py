@@ -46,7 +46,7 @@ from tqdm.auto import tqdm
 
 import diffphong
 from diffphong._files import write_atomic
-from diffphong._image_io import save_image
+from diffphong._image_io import path_problem, printable_path, save_image
 from diffphong._scene_io import dumps_scene
 
 from ._batch import render_stacked, stack_host
@@ -398,6 +398,7 @@ def generate_dataset(
             and ``force`` is false; or, even with ``force``, files that are not a
             dataset's and that the dataset would replace.
         ConfigError: Bad ``seed``, or spheres that cannot be placed.
+        DatasetError: ``out`` is not valid UTF-8 (OpenImageIO cannot open its files).
         ValueError: ``n`` outside ``[1, 2**32]`` or ``chunk`` < 1.
         TypeError: ``config`` is not a :class:`SynthConfig` (a path, say).
     """
@@ -420,6 +421,9 @@ def generate_dataset(
     # be sampled (spheres that cannot be placed) is refused before --force clears an
     # earlier dataset (it had been removed, then the run refused; a review).
     sample_host_scene(config, sample_keys(seed, range(1))[0, 0])
+    problem = path_problem(out)  # (OpenImageIO takes UTF-8 names only: a bare TypeError)
+    if problem:
+        raise DatasetError(f"{printable_path(out)}: {problem}")
     created = _new_directories(out)
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())

@@ -148,6 +148,7 @@ def _validate_metadata(path: Path, metadata) -> dict[str, str]:
     if not isinstance(metadata, dict):
         raise ImageIOError(f"{path}: metadata must be a dict[str, str], got {type(metadata)}")
     out = {}
+    names: dict[str, str] = {}
     for key, value in metadata.items():
         if not isinstance(key, str) or not isinstance(value, str):
             raise ImageIOError(
@@ -167,6 +168,10 @@ def _validate_metadata(path: Path, metadata) -> dict[str, str]:
         problem = _text_problem(value, _extension(path))
         if problem:
             raise ImageIOError(f"{path}: metadata {key!r}: {problem}")
+        if name in names:  # ("scene" and "diffphong:scene": one had been dropped silently)
+            raise ImageIOError(f"{path}: metadata keys {names[name]!r} and {key!r} are both "
+                               f"the attribute {name!r}")
+        names[name] = key
         if value:  # OpenEXR drops empty strings; skip them everywhere for consistency
             out[name] = value
     return out
@@ -215,6 +220,32 @@ def format_problem(ext: str, bits, half: bool, *, bits_name: str = "bits=",
     if bits == 16 and ext not in _SIXTEEN_BIT_EXTENSIONS:
         return f"{ext} supports only 8 bits per channel, got {bits_name}16"
     return None
+
+
+def path_problem(path) -> str | None:
+    """Why OpenImageIO cannot open ``path``, or ``None``: its Python binding takes UTF-8
+    text only, so a name with bytes that are not UTF-8 (held by Python as lone
+    surrogates) had given pybind11's bare TypeError, a traceback after the render."""
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return ("the path is not valid UTF-8 (a byte that is not UTF-8 in a name), which "
+                "OpenImageIO cannot open; rename it")
+    return None
+
+
+def printable_path(path) -> str:
+    """``path`` with its bytes that are not UTF-8 shown as ``\\xff`` (printable by any
+    stream: a lone surrogate is not)."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def _oiio_name(path: Path) -> str:
+    """``path`` as the text OpenImageIO takes, or an :class:`ImageIOError` naming it."""
+    problem = path_problem(path)
+    if problem:
+        raise ImageIOError(f"{printable_path(path)}: {problem}")
+    return str(path)
 
 
 def half_overflow(arr) -> str | None:
@@ -350,6 +381,7 @@ def save_image(
             f"{path}: unsupported image extension {ext or '(none)'!r}; "
             f"supported: {', '.join(SUPPORTED_EXTENSIONS)}"
         )
+    _oiio_name(path)
     try:
         check_output(path, overwrite)
     except (IsADirectoryError, FileNotFoundError, NotADirectoryError, NameTooLongError,
@@ -374,7 +406,7 @@ def save_image(
 
     tmp = _temp_path(path)
     try:
-        out = oiio.ImageOutput.create(str(tmp))
+        out = oiio.ImageOutput.create(_oiio_name(tmp))
         if out is None:
             raise ImageIOError(f"{path}: OpenImageIO has no writer: {_oiio_error()}")
         if not out.open(str(tmp), spec):
@@ -405,6 +437,7 @@ def _open_input(path: Path, config: oiio.ImageSpec | None = None):
         raise ImageIOError(f"{path}: file does not exist")
     if not path.is_file():
         raise ImageIOError(f"{path}: not a regular file")
+    name = _oiio_name(path)
     if config is None:
         config = oiio.ImageSpec()
     # Return colour channels exactly as stored: without this hint OIIO premultiplies the
@@ -412,7 +445,7 @@ def _open_input(path: Path, config: oiio.ImageSpec | None = None):
     config.attribute("oiio:UnassociatedAlpha", 1)
     if _extension(path) == ".pfm":
         config.attribute("pnm:pfmflip", 1)
-    inp = oiio.ImageInput.open(str(path), config)
+    inp = oiio.ImageInput.open(name, config)
     if inp is None:
         raise ImageIOError(f"{path}: cannot read image: {_oiio_error()}")
     return inp
@@ -446,6 +479,27 @@ def _colour_channels(path: Path, names: list[str]) -> tuple[int, ...]:
                        f"grey (Y, with at most an alpha A)")
 
 
+def _display_orientation(rgb: np.ndarray, orientation: int) -> np.ndarray:
+    """The stored pixels ``rgb`` as displayed, by the file's EXIF/TIFF ``Orientation``
+    (1-8: where the stored row 0 and column 0 go; a phone photo with Orientation 3 had
+    loaded upside down, 6 and 8 on their side, and row 0 was not the top of the image)."""
+    if orientation == 2:  # row 0 at the top, column 0 on the right
+        return rgb[:, ::-1]
+    if orientation == 3:  # row 0 at the bottom, column 0 on the right
+        return rgb[::-1, ::-1]
+    if orientation == 4:  # row 0 at the bottom, column 0 on the left
+        return rgb[::-1]
+    if orientation == 5:  # row 0 on the left, column 0 at the top
+        return rgb.transpose(1, 0, 2)
+    if orientation == 6:  # row 0 on the right, column 0 at the top
+        return rgb.transpose(1, 0, 2)[:, ::-1]
+    if orientation == 7:  # row 0 on the right, column 0 at the bottom
+        return rgb.transpose(1, 0, 2)[::-1, ::-1]
+    if orientation == 8:  # row 0 on the left, column 0 at the bottom
+        return rgb.transpose(1, 0, 2)[::-1]
+    return rgb
+
+
 def load_image(path: str | os.PathLike) -> np.ndarray:
     """Load an image as a float32 ``(H, W, 3)`` array of linear RGB.
 
@@ -458,7 +512,8 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     or grey Y, replicated to three channels; alpha and any other channels are
     dropped, leaving the colour channels exactly as stored in the file (OIIO's
     automatic premultiplication of unassociated-alpha formats such as PNG is
-    disabled).  Only the first subimage is read.
+    disabled).  Only the first subimage is read.  A file's ``Orientation`` (EXIF/TIFF,
+    as phone photos carry) is applied, so that row 0 is the top of the image as displayed.
 
     Raises:
         ImageIOError: The file is missing or unreadable, has neither R, G, B nor Y
@@ -487,6 +542,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
                 f"not its display window ({spec.full_width}x{spec.full_height} at "
                 f"{spec.full_x}, {spec.full_y}): crop or pad it to the display window first")
         colorspace = spec.get_string_attribute("oiio:ColorSpace")
+        orientation = spec.get_int_attribute("Orientation", 1)
         inp.geterror()  # (clears what opening left; has_error below is the read's own)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, read_as)
         # A truncated JPEG reads as pixels (the missing part grey) with the error pending:
@@ -501,7 +557,8 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         pixels = pixels[:, :, None]
     if pixels.shape[-1] == 0:
         raise ImageIOError(f"{path}: image has no channels")
-    rgb = pixels[..., list(_colour_channels(path, list(spec.channelnames)))]
+    rgb = _display_orientation(pixels[..., list(_colour_channels(path, list(spec.channelnames)))],
+                               orientation)
 
     if is_float:
         return np.ascontiguousarray(rgb, dtype=np.float32)

@@ -122,7 +122,14 @@ def _add_render(sub):
 def _cmd_render(args) -> int:
     import numpy as np
 
-    from ._image_io import SUPPORTED_EXTENSIONS, format_problem, half_overflow, save_image
+    from ._image_io import (
+        SUPPORTED_EXTENSIONS,
+        format_problem,
+        half_overflow,
+        path_problem,
+        printable_path,
+        save_image,
+    )
     from ._render import render
     from ._scene_io import dumps_scene, load_scene
 
@@ -130,8 +137,9 @@ def _cmd_render(args) -> int:
                    [("SCENE", args.scene)])
     problem = format_problem(os.path.splitext(args.output)[1].lower(), args.bits, args.half,
                              bits_name="--bits ", half_name="--half")
+    problem = problem or path_problem(args.output)  # (before the render, not after)
     if problem:
-        raise CLIError(f"-o {args.output}: {problem}")
+        raise CLIError(f"-o {printable_path(args.output)}: {problem}")
     scene = load_scene(args.scene)
     changes = {}
     if args.samples:

@@ -1108,3 +1108,21 @@ def test_fit_mask_errors_name_the_flag_once(tmp_path, scene_file, capsys):
     assert err == (f"diffphong fit: error: --mask {wrong}: shape (8, 8) does not match the "
                    f"target image (20, 24)")
     assert not (tmp_path / "f.toml").exists()
+
+
+def test_render_non_utf8_output_name_is_one_line_error_before_rendering(
+        tmp_path, scene_file, capsys, monkeypatch):
+    # (a name with a byte that is not UTF-8 had been pybind11's TypeError, a traceback
+    # after the render: OpenImageIO's Python binding takes UTF-8 text only)
+    import diffphong._render
+
+    def no_render(scene):
+        raise AssertionError("rendered before the output name was checked")
+
+    monkeypatch.setattr(diffphong._render, "render", no_render)
+    out = os.fsdecode(os.fsencode(str(tmp_path)) + b"/\xff.exr")
+    assert main(["render", str(scene_file), "-o", out]) == 2
+    err = capsys.readouterr().err
+    assert "\\xff.exr: the path is not valid UTF-8" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not os.path.lexists(out)

@@ -601,3 +601,51 @@ def test_save_accepts_bfloat16(tmp_path):
     assert np.array_equal(load_image(tmp_path / "a.exr"), np.full((2, 3, 3), 0.5, np.float32))
     with pytest.raises(ImageIOError, match="must have a floating dtype, got int32"):
         save_image(tmp_path / "b.exr", np.ones((2, 3, 3), np.int32))
+
+
+# A review (2027): file names that are not UTF-8, the EXIF/TIFF Orientation, and two
+# metadata keys naming one attribute.
+def test_non_utf8_file_names_are_a_clear_error(tmp_path):
+    name = os.fsdecode(os.fsencode(str(tmp_path)) + b"/\xff\xfe.png")
+    with pytest.raises(ImageIOError, match="not valid UTF-8"):
+        save_image(name, np.zeros((1, 1, 3), np.float32))
+    assert os.listdir(tmp_path) == []  # no temporary file left
+    open(os.fsencode(name), "wb").write(b"\x89PNG")
+    for read in (load_image, load_metadata):
+        with pytest.raises(ImageIOError, match="not valid UTF-8"):
+            read(name)
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_orientation_is_applied_on_loading(tmp_path, orientation):
+    # stored 2 x 3: one white pixel at stored row 0, column 0, one of code 128 at row 0,
+    # column 2; EXIF says where stored row 0 and column 0 are displayed
+    stored = np.zeros((2, 3, 3), np.uint8)
+    stored[0, 0] = 255
+    stored[0, 2] = 128
+    path = str(tmp_path / "o.tif")
+    spec = oiio.ImageSpec(3, 2, 3, "uint8")
+    spec.attribute("Orientation", orientation)
+    out = oiio.ImageOutput.create(path)
+    assert out.open(path, spec) and out.write_image(stored) and out.close()
+    # (displayed shape, displayed position of the white pixel, of the grey one) by the
+    # EXIF table: row 0 top/bottom/left/right side, column 0 left/right/top/bottom
+    expected = {1: ((2, 3), (0, 0), (0, 2)), 2: ((2, 3), (0, 2), (0, 0)),
+                3: ((2, 3), (1, 2), (1, 0)), 4: ((2, 3), (1, 0), (1, 2)),
+                5: ((3, 2), (0, 0), (2, 0)), 6: ((3, 2), (0, 1), (2, 1)),
+                7: ((3, 2), (2, 1), (0, 1)), 8: ((3, 2), (2, 0), (0, 0))}[orientation]
+    image = load_image(path)
+    assert image.shape[:2] == expected[0]
+    grey = ((128 / 255 + 0.055) / 1.055) ** 2.4  # IEC 61966-2-1 by hand
+    want = np.zeros(expected[0] + (3,))
+    want[expected[1]] = 1.0
+    want[expected[2]] = grey
+    np.testing.assert_allclose(image, want, atol=1e-6)
+
+
+def test_metadata_keys_naming_one_attribute_are_refused(tmp_path):
+    path = tmp_path / "m.exr"
+    with pytest.raises(ImageIOError, match="'scene' and 'diffphong:scene'"):
+        save_image(path, np.zeros((1, 1, 3), np.float32),
+                   metadata={"scene": "a = 1", "diffphong:scene": "a = 2"})
+    assert not path.exists()

@@ -290,6 +290,15 @@ def test_a_config_refused_while_drawing_leaves_nothing_behind(tmp_path):
     assert tree_hashes(new) == before
 
 
+def test_an_output_directory_that_is_not_utf8_is_refused_before_writing(tmp_path):
+    """OpenImageIO's binding takes UTF-8 names only: a directory named with a byte that is
+    not UTF-8 had given its bare TypeError on the first sample (a review)."""
+    out = Path(os.fsdecode(os.fsencode(tmp_path) + b"/data\xff"))
+    with pytest.raises(ds.DatasetError, match=r"data\\xff: the path is not valid UTF-8"):
+        generate(out, n=1)
+    assert list(tmp_path.iterdir()) == []  # (nothing made)
+
+
 def test_a_sample_file_without_a_checksum_is_refused(tmp_path):
     """The loader verifies the files of the manifest's "files": a sample file left out of
     them had been read unverified."""

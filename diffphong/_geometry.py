@@ -10,6 +10,8 @@ triples of arrays; the public functions take and return the usual ``(..., 3)`` l
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -148,9 +150,17 @@ class Hit(eqx.Module):
     normal: object
 
 
-@jax.custom_jvp
-def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes):
+def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = False):
     """``(t, object index)`` of the nearest hit (``inf``, ``-1`` where none).
+
+    ``stored``: each object's distance goes through :func:`materialise` before the
+    selection (up to :data:`UNROLL_OBJECTS` objects of each kind), as the distance and
+    the index are two loops that XLA:CPU would each fill by re-evaluating every
+    object's intersection (a sphere's ~40 operations per point); from the stored
+    distances each is a few comparisons (the forward render without shadows 1.04-1.07x
+    faster at 128^2 and 512^2, 2026-12-25, seventh session). Only the value is stored:
+    a derivative's primal, which :func:`_nearest_distance_jvp` computes, re-evaluates
+    them (stored there, value-and-grad had been 0.95-0.98x as fast).
 
     Differentiated implicitly: the hit point ``p = o + t d`` stays on the surface it hit,
     ``F(p) = 0``, so ``dt = -(dF/d(scene) + grad F . (do + t dd)) / (grad F . d)`` with
@@ -161,15 +171,22 @@ def nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes):
     (value-and-grad with respect to the geometry 1.24-1.29x faster, the camera
     1.34-1.43x, every value 1.07-1.15x, 2026-12-18).
     """
-    return _nearest(o, d, spheres, planes)
+    return _nearest_distance(o, d, spheres, planes, stored)
 
 
-def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _nearest_distance(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool):
+    return _nearest(o, d, spheres, planes, stored)
+
+
+def _nearest(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = False):
     ns, n_pl = len(spheres), len(planes)
     if looped(ns) or looped(n_pl):
         return _nearest_looped(o, d, spheres, planes)
     shape = jnp.shape(d.x)
     ts = object_distances(o, d, spheres, planes)
+    if stored and ts:
+        ts = list(materialise(tuple(ts)))
     t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
     idx = jnp.full(shape, -1, jnp.int32)
     for i, t in enumerate(ts):
@@ -209,10 +226,10 @@ def _tangent_v3(v) -> V3 | None:
     return V3(*(0.0 if _zero(c) else c for c in v))
 
 
-def _nearest_distance_jvp(primals, tangents):
+def _nearest_distance_jvp(stored, primals, tangents):
     o, d, spheres, planes = primals
     do, dd, dsph, dpl = tangents  # a value not differentiated is a SymbolicZero
-    t, idx = _nearest(o, d, spheres, planes)
+    t, idx = _nearest(o, d, spheres, planes)  # (not stored: see nearest_distance)
     ts = jnp.where(idx >= 0, t, 0.0)
     p = o + d * ts
     # do + t dd: the change of the point at distance t along the moved ray (None: 0)
@@ -254,7 +271,7 @@ def _nearest_distance_jvp(primals, tangents):
     return (t, idx), (dt, np.zeros(jnp.shape(idx), jax.dtypes.float0))
 
 
-nearest_distance.defjvp(_nearest_distance_jvp, symbolic_zeros=True)
+_nearest_distance.defjvp(_nearest_distance_jvp, symbolic_zeros=True)
 
 
 def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = False,
@@ -267,7 +284,7 @@ def nearest_hit(o: V3, d: V3, spheres: Spheres, planes: Planes, stored: bool = F
     if given is not None:
         t_best, idx = given
     else:
-        t_best, idx = nearest_distance(o, d, spheres, planes)
+        t_best, idx = nearest_distance(o, d, spheres, planes, stored)
         if stored:
             t_best, idx = materialise((t_best, idx))
     hit = idx >= 0

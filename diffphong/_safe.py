@@ -124,6 +124,31 @@ def _inv_sqrt_jvp(primals, tangents):
     return y, (-0.5 * (y * y * y)) * dsq
 
 
+@jax.custom_jvp
+def unit_and_length(v: V3):
+    """``(v / |v|, |v|)``, and ``(0, 0)`` for ``|v| <= TINY``.
+
+    Differentiated as ``dl = (dv - l (l . dv)) / |v|``, ``d|v| = l . dv``, not through
+    ``1 / |v|``'s ``-|v|^-3 / 2``: for a point ~1e-12 from a light, the reverse pass
+    multiplied by |v|^-3 = 1e36 and overflowed in float32 (a light 1.4e-12 from a
+    visible point, diffuse 3e7: inf / NaN gradients where the true ones are ~1e27; a
+    review). The value is the same computation as ``v * safe_inv_norm(v)``.
+    """
+    sq = dot(v, v)
+    inv = inv_sqrt(sq)
+    return v * inv, sq * inv
+
+
+@unit_and_length.defjvp
+def _unit_and_length_jvp(primals, tangents):
+    (v,), (dv,) = primals, tangents
+    sq = dot(v, v)
+    inv = inv_sqrt(sq)
+    l = v * inv
+    along = dot(l, dv)
+    return (l, sq * inv), ((dv - l * along) * inv, along)
+
+
 def safe_normalize(v: V3) -> V3:
     """``v / |v|``; the zero vector maps to the zero vector."""
     return v * safe_inv_norm(v)

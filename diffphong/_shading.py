@@ -27,9 +27,9 @@ from ._safe import (
     V3,
     dot,
     materialise,
-    safe_inv_norm,
     safe_normalize,
     safe_pow,
+    unit_and_length,
     unit_direction,
     where3,
 )
@@ -41,10 +41,29 @@ SHADOW_OFFSET = 1e-3
 ATTENUATION_FLOOR = 1e-8
 
 
+@jax.custom_jvp
 def attenuation_denominator(coeffs, q):
     """``a + b q + c q^2``, floored at ``ATTENUATION_FLOOR``: the attenuation is
-    ``1 / attenuation_denominator``."""
+    ``1 / attenuation_denominator``.
+
+    Where the sum overflows (float32 ``c = 1e38`` at ``q > 3.4``, valid in a scene file)
+    the attenuation is 0 and its derivative 0: a custom derivative with a double
+    ``where``, as the overflowed ``b + 2 c q`` had made ``0 * inf`` in the gradients of
+    the light's position and the geometry, and NaN forward-mode tangents (a review). The
+    value is computed as before (``isfinite`` and ``where`` in it had cost the forward
+    render ~10 %).
+    """
     return jnp.maximum(coeffs[0] + coeffs[1] * q + coeffs[2] * q * q, ATTENUATION_FLOOR)
+
+
+@attenuation_denominator.defjvp
+def _attenuation_denominator_jvp(primals, tangents):
+    (coeffs, q), (dc, dq) = primals, tangents
+    raw = coeffs[0] + coeffs[1] * q + coeffs[2] * q * q
+    ok = jnp.isfinite(raw) & (raw > ATTENUATION_FLOOR)  # (at the floor: constant)
+    qs = jnp.where(ok, q, 0.0)
+    dden = (dc[0] + dc[1] * qs + dc[2] * qs * qs) + (coeffs[1] + 2.0 * coeffs[2] * qs) * dq
+    return jnp.maximum(raw, ATTENUATION_FLOOR), jnp.where(ok, dden, 0.0)
 
 
 def smoothstep(e0, e1, x):
@@ -177,9 +196,7 @@ def shade_v3(scene: Scene, hit: Hit, d: V3, material_index, stored: bool = False
             dist = jnp.inf
         else:
             to_light = V3.of(L.position[i]) - p
-            inv = safe_inv_norm(to_light)
-            dist = dot(to_light, to_light) * inv
-            l = to_light * inv
+            l, dist = unit_and_length(to_light)
             den = attenuation_denominator(L.attenuation[i], dist)
             spot = 1.0
             if kind == "spot":

@@ -773,3 +773,35 @@ def test_spot_with_a_very_narrow_smooth_band_is_the_hard_edged_spot(smooth):
     dark = np.asarray(value_and_grad(no_spot, jnp.asarray(WEIGHTS))[0][1])
     assert np.any(lit > dark + 1e-3)  # the hard spot lights some pixels
     np.testing.assert_allclose(img, lit, rtol=1e-12, atol=1e-12)
+
+
+def test_gradient_finite_for_a_point_next_to_a_bright_light_in_float32():
+    """A point light 1.4e-12 from the centre pixel's point (the origin, exactly
+    representable), diffuse 3e7, unclamped: the reverse pass of 1 / sqrt(|p - light|^2)
+    multiplies by |p - light|^-3 ~ 3.5e35 and had overflowed in float32 (light position's
+    gradient -inf and NaN) where the true gradient is ~1e27. The float32 gradient now
+    matches float64's."""
+    kw = down(point=dict(position=[1e-12, 0.0, 1e-12], diffuse=3e7, specular=0.0))
+    scene64 = build(**kw)
+    scene = scene64.astype(jnp.float32)
+    _, grad = assert_finite_gradient(scene, jnp.asarray(WEIGHTS, jnp.float32))
+    _, grad64 = value_and_grad(scene64, jnp.asarray(WEIGHTS))
+    g, g64 = (np.asarray(x.lights.position)[POINT] for x in (grad, grad64))
+    assert np.abs(g64).max() > 1e26  # (the setting: a huge but finite derivative)
+    np.testing.assert_allclose(g[[0, 2]], g64[[0, 2]], rtol=1e-3)
+
+
+@pytest.mark.parametrize("attenuation", [[0.0, 0.0, 1e38], [0.0, 1e38, 1e38],
+                                         [3e38, 3e38, 0.0]])
+def test_gradient_finite_where_the_attenuation_overflows_in_float32(attenuation):
+    """Attenuation coefficients near float32's largest number (valid in a scene file):
+    a + b q + c q^2 overflows to inf (c q already for c = 1e38, q > 3.4), which had made
+    0 * inf in the reverse pass and NaN tangents; the light then adds ~nothing."""
+    kw = down(point=dict(attenuation=attenuation))
+    scene = build(**kw).astype(jnp.float32)
+    img, _ = assert_finite_gradient(scene, jnp.asarray(WEIGHTS, jnp.float32))
+    _, dimg = _jvp_all_leaves(scene)
+    assert np.all(np.isfinite(np.asarray(dimg)))
+    dark = build(**down(point=dict(ambient=0.05, diffuse=0.0, specular=0.0)))
+    np.testing.assert_allclose(img, np.asarray(dp.render(dark.astype(jnp.float32))),
+                               atol=1e-6)

@@ -55,7 +55,9 @@ position and direction, attenuation [0, 0, 1], cutoff 90, exponent 0, smooth 0).
 
 Writing: ``scene_to_dict``, ``dumps_scene`` and ``save_scene`` write every float with full
 precision (Python's shortest round-trip ``repr``), so ``loads_scene(dumps_scene(s))`` has the
-same leaves as ``s`` bit for bit (for float64 and float32 scenes alike). The scene model
+same leaves as ``s`` bit for bit (for float64 and float32 scenes alike) in every field a
+light's type uses; the others are not written and reload as the defaults above (a point
+light built in Python with ``cutoff = 30`` reloads with 90: the same render). The scene model
 stores planes only as equations, so planes are always written in ``equation`` form, whatever
 form the original file used. RGB values with three equal channels are written as a scalar,
 each light is written with only the keys its type uses, and ``[render]`` is written in full.

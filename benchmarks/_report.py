@@ -4,6 +4,7 @@ summary and :func:`readme_sections` (the README's "Performance" and "Recovery ac
 
 from __future__ import annotations
 
+import io
 import math
 import os
 
@@ -61,12 +62,20 @@ def write_plots(results: dict, out_dir: str, log=print) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from diffphong._files import write_atomic
+
     written = {}
 
     def save(fig, kind):
+        # (through memory and write_atomic, as report.md: savefig to the final name had
+        # left a partial plot there when interrupted; run_suite checked --force already)
         fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, PLOTS[kind]), dpi=110)
-        plt.close(fig)
+        buffer = io.BytesIO()
+        try:
+            fig.savefig(buffer, dpi=110, format="png")
+        finally:
+            plt.close(fig)
+        write_atomic(os.path.join(out_dir, PLOTS[kind]), buffer.getvalue(), True)
         written[kind] = PLOTS[kind]
 
     for section, draw in (("render_speed", _plot_render), ("recovery", _plot_recovery),

@@ -413,7 +413,8 @@ def _cmd_fit(args) -> int:
         for k, (image, plot) in enumerate(zip(images, plots)):
             fitted = np.asarray(render(result.scenes[k]))
             where = f", {targets[k]}" if len(images) > 1 else ""
-            plot_fit(image, fitted, plot, title=f"{args.free} ({args.solver}{where})")
+            plot_fit(image, fitted, plot, title=f"{args.free} ({args.solver}{where})",
+                     overwrite=args.force)
             written.append(plot)
     print(f"wrote {', '.join(written)}")
     return 0 if result.success else 1
@@ -633,7 +634,63 @@ def _version() -> str:
     return f"diffphong {__version__}"
 
 
+#: Functions that the interpreter calls from inside whatever code runs (garbage-collector
+#: callbacks): a KeyboardInterrupt raised there is printed as "Exception ignored in ..."
+#: with a traceback and lost, and the command ran on to the end, writing its outputs.
+_UNINTERRUPTIBLE = frozenset({"_xla_gc_callback", "__del__"})
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C as a KeyboardInterrupt, delivered again a moment later where it would land
+    in a garbage-collector callback (JAX registers one), which would swallow it."""
+    if frame is not None and frame.f_code.co_name in _UNINTERRUPTIBLE:
+        import threading
+
+        timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
+        timer.daemon = True
+        timer.start()
+        return
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command; ``argv`` None: the program itself (``sys.argv``), which on Ctrl-C ends
+    at once with status 130, skipping the interpreter's shutdown (run while XLA's threads
+    still held an interrupted computation, it had crashed: "Segmentation fault", -11)."""
+    import signal
+    import threading
+
+    previous = signal.getsignal(signal.SIGINT)
+    # (not where SIGINT is ignored or handled by a caller, nor off the main thread)
+    ours = (previous is signal.default_int_handler
+            and threading.current_thread() is threading.main_thread())
+    try:
+        if ours:
+            signal.signal(signal.SIGINT, _on_sigint)
+        code = _main(argv)
+    except KeyboardInterrupt:  # (also while the parser's and the commands' modules
+        # load, a few seconds: that had been a traceback)
+        print(f"{PROG}{_command_of(argv)}: interrupted", file=sys.stderr)
+        code = 130
+    finally:
+        if ours:
+            signal.signal(signal.SIGINT, previous)
+    if code == 130 and argv is None:  # (also synth's own handling of the interrupt,
+        # which returns 130: it had crashed at shutdown as well, a review)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    return code
+
+
+def _command_of(argv) -> str:
+    """`` COMMAND`` as given in ``argv`` (or ``sys.argv``), '' if none is yet known."""
+    words = sys.argv[1:] if argv is None else argv
+    name = next((w for w in words if not w.startswith("-")), None)
+    return f" {name}" if name in ("render", "fit", "synth", "demo", "bench") else ""
+
+
+def _main(argv) -> int:
     parser = build_parser()
     args, stray = parser.parse_known_args(argv)
     if stray:  # (the top level's usage had been printed for a command's unknown flag)
@@ -665,9 +722,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG} {args.command}: error: out of memory ({first}); try a smaller "
               "image, fewer samples or fewer objects", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

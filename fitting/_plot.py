@@ -7,13 +7,21 @@ import numpy as np
 from diffphong._colour import srgb_encode
 
 
-def plot_fit(target, fitted, path, title: str | None = None) -> None:
+def plot_fit(target, fitted, path, title: str | None = None, overwrite: bool = True) -> None:
     """Save a PNG with the target, the fitted render and their signed residual side by side.
 
     Images are shown sRGB-encoded; the residual is the mean over channels of
-    ``fit - target`` on a symmetric diverging colour scale.
+    ``fit - target`` on a symmetric diverging colour scale. The file is written
+    atomically (:func:`~diffphong._files.write_atomic`; ``overwrite``: replace an existing
+    file): ``savefig`` to the path itself had left a partial plot under its final name
+    when interrupted (Ctrl-C) or failing midway, and had truncated the earlier one.
     """
+    import io
+    import os
+
     import matplotlib
+
+    from diffphong._files import write_atomic
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -33,5 +41,9 @@ def plot_fit(target, fitted, path, title: str | None = None) -> None:
     fig.colorbar(im, ax=axes[2], shrink=0.85)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    buffer = io.BytesIO()
+    try:  # (the type from the name's extension, as savefig(path) had chosen it)
+        fig.savefig(buffer, dpi=110, format=os.path.splitext(os.fspath(path))[1][1:] or None)
+    finally:
+        plt.close(fig)
+    write_atomic(path, buffer.getvalue(), overwrite)

@@ -1126,3 +1126,102 @@ def test_render_non_utf8_output_name_is_one_line_error_before_rendering(
     assert "\\xff.exr: the path is not valid UTF-8" in err, err
     assert len(err.strip().splitlines()) == 1, err
     assert not os.path.lexists(out)
+
+
+def test_interrupt_while_loading_is_one_line(monkeypatch, capsys):
+    """Ctrl-C before the command runs (its modules load for seconds) had been a traceback
+    (main's imports and build_parser were outside its try)."""
+    import diffphong.cli as cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert main(["render", "s.toml", "-o", "x.png"]) == 130
+    assert capsys.readouterr().err == "diffphong render: interrupted\n"
+
+
+def test_interrupt_in_gc_callback_is_delivered_again(monkeypatch):
+    """A KeyboardInterrupt raised in JAX's garbage-collector callback is swallowed
+    ("Exception ignored in _xla_gc_callback") and the command had run on, writing its
+    outputs with status 0: the handler sends the signal again instead of raising there."""
+    import signal
+    import threading
+    import types
+
+    import diffphong.cli as cli
+
+    started = []
+
+    class Timer:
+        def __init__(self, delay, fn, args):
+            started.append((fn, args))
+
+        def start(self):
+            pass
+
+    monkeypatch.setattr(threading, "Timer", Timer)
+    gc_frame = types.SimpleNamespace(f_code=types.SimpleNamespace(co_name="_xla_gc_callback"))
+    cli._on_sigint(signal.SIGINT, gc_frame)  # (no exception: it would be lost there)
+    assert started == [(os.kill, (os.getpid(), signal.SIGINT))]
+    with pytest.raises(KeyboardInterrupt):
+        cli._on_sigint(signal.SIGINT, sys._getframe())
+
+
+def test_plot_interrupted_leaves_no_partial_file(tmp_path, monkeypatch):
+    """plot_fit had saved to the final name itself: interrupted midway, a partial plot
+    stayed there (and --force had truncated the earlier one first)."""
+    from matplotlib.figure import Figure
+
+    from fitting._plot import plot_fit
+
+    def partial(self, fname, **kwargs):
+        (fname.write if hasattr(fname, "write") else open(fname, "wb").write)(b"\x89PNG")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Figure, "savefig", partial)
+    image = np.zeros((4, 4, 3), np.float32)
+    out = tmp_path / "fit.png"
+    out.write_bytes(b"earlier plot")
+    with pytest.raises(KeyboardInterrupt):
+        plot_fit(image, image, out)
+    assert out.read_bytes() == b"earlier plot"
+    assert sorted(os.listdir(tmp_path)) == ["fit.png"]
+    monkeypatch.undo()
+    with pytest.raises(FileExistsError):
+        plot_fit(image, image, out, overwrite=False)
+    plot_fit(image, image, out)
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    assert sorted(os.listdir(tmp_path)) == ["fit.png"]
+
+
+@pytest.mark.parametrize("how", ["raised", "returned"])
+def test_interrupted_program_ends_without_the_interpreter_shutdown(monkeypatch, capsys, how):
+    """Run as the program (``argv`` None), an interrupted command ends with os._exit(130):
+    the interpreter's shutdown, with XLA's threads still busy, had crashed with a
+    segmentation fault (-11), also after synth's own handling (it returns 130; a review).
+    Called with an argv list (in-process), it returns 130."""
+    import diffphong.cli as cli
+
+    def command(argv):
+        if how == "raised":
+            raise KeyboardInterrupt
+        return 130
+
+    exits = []
+
+    def fake_exit(code):
+        exits.append(code)
+        raise SystemExit(code)
+
+    monkeypatch.setattr(cli, "_main", command)
+    monkeypatch.setattr(cli.os, "_exit", fake_exit)
+    monkeypatch.setattr(sys, "argv", ["diffphong", "synth", "--out", "d"])
+    with pytest.raises(SystemExit):
+        cli.main()
+    assert exits == [130]
+    assert cli.main(["synth", "--out", "d"]) == 130
+    assert exits == [130]  # (not again)
+    err = capsys.readouterr().err
+    if how == "raised":
+        assert err == "diffphong synth: interrupted\n" * 2

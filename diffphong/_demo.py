@@ -60,22 +60,36 @@ OUTPUTS = ("target.exr", "fit.exr", "residual.exr", "fit.png", "fit.toml", "repo
 
 def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, seed: int = 0,
              force: bool = False, solver: str = "lm") -> int:
-    import jax.numpy as jnp
-
-    import fitting
-    from diffphong import loads_scene, render, save_image
     from diffphong._files import check_output, check_output_dir
-    from fitting._plot import plot_fit
 
+    if not os.fspath(out_dir):  # (had written into the current directory, a review)
+        raise FileNotFoundError("--out '': an empty path; give a directory")
     paths = {name: os.path.join(out_dir, name) for name in OUTPUTS}
     check_output_dir(out_dir)
     existing = [p for p in paths.values() if os.path.lexists(p)]
     if existing and not force:
         raise FileExistsError(f"{existing[0]} exists; pass --force to overwrite the demo "
                               f"outputs in {out_dir}")
+    made = not os.path.lexists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    for p in paths.values():  # (one a directory: had failed after the fit, the others written)
-        check_output(p, overwrite=True)
+    try:
+        for p in paths.values():  # (one a directory: had failed after the fit, the others
+            check_output(p, overwrite=True)  # written)
+        return _fit_and_write(paths, out_dir, size, sigma, seed, solver)
+    except BaseException:  # (out of memory at --size 100000: the directory it made had
+        # stayed, empty, a review)
+        if made and os.path.isdir(out_dir) and not os.listdir(out_dir):
+            os.rmdir(out_dir)
+        raise
+
+
+def _fit_and_write(paths: dict, out_dir: str, size: int, sigma: float, seed: int,
+                   solver: str) -> int:
+    import jax.numpy as jnp
+
+    import fitting
+    from diffphong import loads_scene, render, save_image
+    from fitting._plot import plot_fit
 
     t_start = time.perf_counter()
     truth = loads_scene(DEMO_SCENE.format(width=size, height=size), source="<demo scene>")

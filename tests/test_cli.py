@@ -422,6 +422,29 @@ def test_demo_too_large_for_memory_is_a_one_line_error(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert proc.stderr.strip().startswith("diffphong demo: error: out of memory")
     assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "demo").exists()  # (the directory it made had stayed, empty)
+
+
+def test_demo_out_empty_is_refused_and_a_directory_it_made_is_not_left(
+        tmp_path, monkeypatch, capsys):
+    """``--out ''`` had written the demo's outputs into the current directory; a demo
+    that fails leaves no directory it made (one a user had is kept)."""
+    import diffphong._demo as demo
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--out", ""]) == 2
+    err = capsys.readouterr().err
+    assert err == "diffphong demo: error: --out '': an empty path; give a directory\n"
+
+    def fails(*args):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(demo, "_fit_and_write", fails)
+    assert main(["demo", "--out", "new"]) == 2
+    assert "disk full" in capsys.readouterr().err
+    (tmp_path / "mine").mkdir()
+    assert main(["demo", "--out", "mine"]) == 2
+    assert sorted(os.listdir(tmp_path)) == ["mine"]
 
 
 def test_demo_does_not_count_unknown_parameters_as_recovered(tmp_path, capsys):

@@ -46,8 +46,9 @@ def attenuation_denominator(coeffs, q):
     """``a + b q + c q^2``, floored at ``ATTENUATION_FLOOR``: the attenuation is
     ``1 / attenuation_denominator``.
 
-    Where the sum overflows (float32 ``c = 1e38`` at ``q > 3.4``, valid in a scene file)
-    the attenuation is 0 and its derivative 0: a custom derivative with a double
+    Where the sum overflows (float32 ``c = 1e38`` at ``q > 3.4``, valid in a scene file),
+    or its square does (the attenuation below ~5e-20 in float32), the derivative is 0
+    (the attenuation 0 or negligible): a custom derivative with a double
     ``where``, as the overflowed ``b + 2 c q`` had made ``0 * inf`` in the gradients of
     the light's position and the geometry, and NaN forward-mode tangents (a review). The
     value is computed as before (``isfinite`` and ``where`` in it had cost the forward
@@ -60,9 +61,18 @@ def attenuation_denominator(coeffs, q):
 def _attenuation_denominator_jvp(primals, tangents):
     (coeffs, q), (dc, dq) = primals, tangents
     raw = coeffs[0] + coeffs[1] * q + coeffs[2] * q * q
-    ok = jnp.isfinite(raw) & (raw > ATTENUATION_FLOOR)  # (at the floor: constant)
+    # 0 also where the sum is finite but its square is not (float32: above ~1.8e19): there
+    # b + 2 c q can overflow (c = 2e38, q = 1.5: a + b q + c q^2 = 4.5e38 is inf but
+    # 3e38 at q = 1.25, where 2 c q = 5e38 is not), and a finite tangent near 1e38 times
+    # the light's term overflows in the division's derivative, -g x / den^2 (b = 1e38:
+    # NaN forward tangents); the attenuation's true derivative, -dden / den^2, is below
+    # 1 / (q den) there
+    ok = jnp.isfinite(raw * raw) & (raw > ATTENUATION_FLOOR)  # (at the floor: constant)
     qs = jnp.where(ok, q, 0.0)
-    dden = (dc[0] + dc[1] * qs + dc[2] * qs * qs) + (coeffs[1] + 2.0 * coeffs[2] * qs) * dq
+    # (c qs + c qs, not 2 c qs: 2 c overflows for c > 1.7e38, inf * 0 where not ok; XLA
+    # moved the 2 of c (2 qs) onto c)
+    cq = coeffs[2] * qs
+    dden = (dc[0] + dc[1] * qs + dc[2] * qs * qs) + (coeffs[1] + cq + cq) * dq
     return jnp.maximum(raw, ATTENUATION_FLOOR), jnp.where(ok, dden, 0.0)
 
 

@@ -792,7 +792,12 @@ def test_gradient_finite_for_a_point_next_to_a_bright_light_in_float32():
 
 
 @pytest.mark.parametrize("attenuation", [[0.0, 0.0, 1e38], [0.0, 1e38, 1e38],
-                                         [3e38, 3e38, 0.0]])
+                                         [3e38, 3e38, 0.0],
+                                         # (a finite sum ~1e38: b's tangent times the
+                                         # light's term had overflowed, NaN tangents)
+                                         [0.0, 1e38, 0.0],
+                                         # (2 c overflows: inf * 0 in the rule)
+                                         [0.0, 0.0, 2e38], [0.0, 0.0, 3e38]])
 def test_gradient_finite_where_the_attenuation_overflows_in_float32(attenuation):
     """Attenuation coefficients near float32's largest number (valid in a scene file):
     a + b q + c q^2 overflows to inf (c q already for c = 1e38, q > 3.4), which had made

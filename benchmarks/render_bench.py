@@ -31,6 +31,7 @@ same rounds, without shadows: what each kind of value adds to the backward pass.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import equinox as eqx
@@ -259,9 +260,12 @@ cutoff, exponent, smooth), which do not act on its image; "every value" is the
 benchmark's value-and-grad."""
 
 
+@functools.cache
 def group_value_and_grad(select):
     """``(loss, grads)`` of ``mean(render(scene))`` with respect to ``select(scene)`` only
-    (the other values are constants), compiled with plain ``jax.jit``."""
+    (the other values are constants), compiled with plain ``jax.jit``; one program per
+    ``select`` (cached: a second run of the groups, or a test beside the benchmark,
+    compiles none again)."""
 
     def loss(values, scene):
         return jnp.mean(dp.render(eqx.tree_at(select, scene, values)))

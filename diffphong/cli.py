@@ -649,8 +649,26 @@ def _on_sigint(signum, frame) -> None:
         timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
         timer.daemon = True
         timer.start()
+        _REDELIVERY.append(timer)
         return
     raise KeyboardInterrupt
+
+
+#: The re-deliveries :func:`_on_sigint` has started (timers).
+_REDELIVERY: list = []
+
+
+def _cancel_redelivery() -> bool:
+    """Cancel the re-deliveries not yet made; whether there was one: a command that
+    ended within their 20 ms had left the signal to arrive after ``main`` restored the
+    previous handler, a KeyboardInterrupt in the caller (a review)."""
+    pending = False
+    for timer in _REDELIVERY:
+        if timer.is_alive():
+            timer.cancel()
+            pending = True
+    _REDELIVERY.clear()
+    return pending
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -667,7 +685,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if ours:
             signal.signal(signal.SIGINT, _on_sigint)
-        code = _main(argv)
+        try:
+            code = _main(argv)
+        finally:
+            pending = _cancel_redelivery()
+        if pending:  # (interrupted, and the command ended before the signal came again)
+            raise KeyboardInterrupt
     except KeyboardInterrupt:  # (also while the parser's and the commands' modules
         # load, a few seconds: that had been a traceback)
         print(f"{PROG}{_command_of(argv)}: interrupted", file=sys.stderr)

@@ -1179,9 +1179,16 @@ def test_interrupt_in_gc_callback_is_delivered_again(monkeypatch):
     class Timer:
         def __init__(self, delay, fn, args):
             started.append((fn, args))
+            self.waiting = False
 
         def start(self):
-            pass
+            self.waiting = True
+
+        def is_alive(self):
+            return self.waiting
+
+        def cancel(self):
+            self.waiting = False
 
     monkeypatch.setattr(threading, "Timer", Timer)
     gc_frame = types.SimpleNamespace(f_code=types.SimpleNamespace(co_name="_xla_gc_callback"))
@@ -1189,6 +1196,13 @@ def test_interrupt_in_gc_callback_is_delivered_again(monkeypatch):
     assert started == [(os.kill, (os.getpid(), signal.SIGINT))]
     with pytest.raises(KeyboardInterrupt):
         cli._on_sigint(signal.SIGINT, sys._getframe())
+    # A command that ends before the signal comes again is reported as interrupted, and
+    # the signal is not sent after main has returned (a KeyboardInterrupt in its caller).
+    timer = cli._REDELIVERY[0]
+    monkeypatch.setattr(cli, "_main", lambda argv: 0)
+    assert main(["render", "s.toml", "-o", "x.png"]) == 130
+    assert not timer.waiting and cli._REDELIVERY == []
+    assert main(["render", "s.toml", "-o", "x.png"]) == 0
 
 
 def test_plot_interrupted_leaves_no_partial_file(tmp_path, monkeypatch):

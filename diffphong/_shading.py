@@ -51,8 +51,7 @@ def attenuation_denominator(coeffs, q):
     (the attenuation 0 or negligible): a custom derivative with a double
     ``where``, as the overflowed ``b + 2 c q`` had made ``0 * inf`` in the gradients of
     the light's position and the geometry, and NaN forward-mode tangents (a review). The
-    value is computed as before (``isfinite`` and ``where`` in it had cost the forward
-    render ~10 %).
+    value is computed as before, bit for bit.
     """
     return jnp.maximum(coeffs[0] + coeffs[1] * q + coeffs[2] * q * q, ATTENUATION_FLOOR)
 

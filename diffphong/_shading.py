@@ -61,11 +61,10 @@ def _attenuation_denominator_jvp(primals, tangents):
     (coeffs, q), (dc, dq) = primals, tangents
     raw = coeffs[0] + coeffs[1] * q + coeffs[2] * q * q
     # 0 also where the sum is finite but its square is not (float32: above ~1.8e19): there
-    # b + 2 c q can overflow (c = 2e38, q = 1.5: a + b q + c q^2 = 4.5e38 is inf but
-    # 3e38 at q = 1.25, where 2 c q = 5e38 is not), and a finite tangent near 1e38 times
-    # the light's term overflows in the division's derivative, -g x / den^2 (b = 1e38:
-    # NaN forward tangents); the attenuation's true derivative, -dden / den^2, is below
-    # 1 / (q den) there
+    # b + 2 c q can overflow while the sum does not (c = 2e38, q = 1.25: c q^2 = 3.1e38,
+    # 2 c q = 5e38), and a tangent near 1e38 overflows in the division's derivative
+    # -g x / den^2 (b = 1e38: NaN tangents); the attenuation's true slope there,
+    # (b + 2 c q) / den^2 <= 2 / (q den), is below 1e-19 / q
     ok = jnp.isfinite(raw * raw) & (raw > ATTENUATION_FLOOR)  # (at the floor: constant)
     qs = jnp.where(ok, q, 0.0)
     # (c qs + c qs, not 2 c qs: 2 c overflows for c > 1.7e38, inf * 0 where not ok; XLA

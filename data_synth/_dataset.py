@@ -45,7 +45,7 @@ import OpenImageIO as oiio
 from tqdm.auto import tqdm
 
 import diffphong
-from diffphong._files import write_atomic
+from diffphong._files import new_directories, write_atomic
 from diffphong._image_io import path_problem, printable_path, save_image
 from diffphong._scene_io import dumps_scene
 
@@ -424,7 +424,7 @@ def generate_dataset(
     problem = path_problem(out)  # (OpenImageIO takes UTF-8 names only: a bare TypeError)
     if problem:
         raise DatasetError(f"{printable_path(out)}: {problem}")
-    created = _new_directories(out)
+    created = new_directories(out)
     resume = _prepare(out, header, force)
     atomic_write(out / CONFIG_FILE, config.dumps().encode())
     try:
@@ -441,17 +441,6 @@ def generate_dataset(
                 if d.is_dir() and not any(d.iterdir()):
                     d.rmdir()
         raise
-
-
-def _new_directories(out: Path) -> list[Path]:
-    """The directories that making ``out`` creates (``out`` and its missing parents),
-    deepest first."""
-    made = []
-    d = out.absolute()
-    while not d.exists() and d != d.parent:
-        made.append(d)
-        d = d.parent
-    return made
 
 
 def _generate(out, config, n, seed, header, resume, size, start, progress, on_sample):

@@ -60,7 +60,7 @@ OUTPUTS = ("target.exr", "fit.exr", "residual.exr", "fit.png", "fit.toml", "repo
 
 def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, seed: int = 0,
              force: bool = False, solver: str = "lm") -> int:
-    from diffphong._files import check_output, check_output_dir
+    from diffphong._files import check_output, check_output_dir, new_directories
 
     if not os.fspath(out_dir):  # (had written into the current directory, a review)
         raise FileNotFoundError("--out '': an empty path; give a directory")
@@ -70,16 +70,17 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
     if existing and not force:
         raise FileExistsError(f"{existing[0]} exists; pass --force to overwrite the demo "
                               f"outputs in {out_dir}")
-    made = not os.path.lexists(out_dir)
+    made = new_directories(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     try:
         for p in paths.values():  # (one a directory: had failed after the fit, the others
             check_output(p, overwrite=True)  # written)
         return _fit_and_write(paths, out_dir, size, sigma, seed, solver)
-    except BaseException:  # (out of memory at --size 100000: the directory it made had
+    except BaseException:  # (out of memory at --size 100000: the directories it made had
         # stayed, empty, a review)
-        if made and os.path.isdir(out_dir) and not os.listdir(out_dir):
-            os.rmdir(out_dir)
+        for d in made:  # (deepest first; only those still empty)
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
         raise
 
 

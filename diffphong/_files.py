@@ -109,3 +109,15 @@ def write_atomic(path: str | os.PathLike, data: bytes, overwrite: bool = False) 
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def new_directories(path: str | os.PathLike) -> list[Path]:
+    """The directories that making ``path`` (``os.makedirs``) creates: ``path`` and its
+    missing parents, deepest first (for removing them again, if still empty, after a
+    failure)."""
+    made = []
+    d = Path(path).absolute()
+    while not d.exists() and d != d.parent:
+        made.append(d)
+        d = d.parent
+    return made

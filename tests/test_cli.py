@@ -442,6 +442,7 @@ def test_demo_out_empty_is_refused_and_a_directory_it_made_is_not_left(
     monkeypatch.setattr(demo, "_fit_and_write", fails)
     assert main(["demo", "--out", "new"]) == 2
     assert "disk full" in capsys.readouterr().err
+    assert main(["demo", "--out", os.path.join("a", "b", "c")]) == 2  # (its parents too)
     (tmp_path / "mine").mkdir()
     assert main(["demo", "--out", "mine"]) == 2
     assert sorted(os.listdir(tmp_path)) == ["mine"]

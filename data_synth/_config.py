@@ -537,8 +537,14 @@ class SynthConfig:
 
     @property
     def sha256(self) -> str:
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()
+        return config_digest(self.to_dict())
+
+
+def config_digest(config: dict) -> str:
+    """SHA-256 of a configuration's dict (:meth:`SynthConfig.to_dict`, or a manifest's
+    ``config`` as written): the manifest's ``config_sha256``."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def loads_config(text: str, source: str = "<string>") -> SynthConfig:

@@ -45,7 +45,7 @@ import OpenImageIO as oiio
 from tqdm.auto import tqdm
 
 import diffphong
-from diffphong._files import new_directories, write_atomic
+from diffphong._files import new_directories, remove_empty, write_atomic
 from diffphong._image_io import path_problem, printable_path, save_image
 from diffphong._scene_io import dumps_scene
 
@@ -437,9 +437,7 @@ def generate_dataset(
         # command was refused as another dataset's (a review).
         if not resume and not any(_is_sample_file(e.name, n) for e in out.iterdir()):
             _clear(out, n)
-            for d in created:  # (deepest first; only those this run made, still empty)
-                if d.is_dir() and not any(d.iterdir()):
-                    d.rmdir()
+            remove_empty(created)  # (only those this run made, still empty)
         raise
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -18,7 +17,7 @@ from diffphong._scene import Scene, shown
 from diffphong._scene_io import load_scene
 
 from ._batch import stack_scenes
-from ._config import SynthConfig
+from ._config import SynthConfig, config_digest
 from ._dataset import (
     FORMAT,
     FORMAT_VERSION,
@@ -108,8 +107,7 @@ class Dataset:
             # the configuration as written, so later defaults do not matter), its sample
             # table with n and the names the generator gives (sample 1 naming sample 2's
             # observed image had loaded, and paired it with sample 1's scene: a review)
-            written = json.dumps(manifest["config"], sort_keys=True, separators=(",", ":"))
-            if hashlib.sha256(written.encode()).hexdigest() != manifest["config_sha256"]:
+            if config_digest(manifest["config"]) != manifest["config_sha256"]:
                 raise ValueError("its config does not match its config_sha256")
             n = manifest["n"]
             if n != len(self._samples):

@@ -60,7 +60,7 @@ OUTPUTS = ("target.exr", "fit.exr", "residual.exr", "fit.png", "fit.toml", "repo
 
 def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, seed: int = 0,
              force: bool = False, solver: str = "lm") -> int:
-    from diffphong._files import check_output, check_output_dir, new_directories
+    from diffphong._files import check_output, check_output_dir, new_directories, remove_empty
 
     if not os.fspath(out_dir):  # (had written into the current directory, a review)
         raise FileNotFoundError("--out '': an empty path; give a directory")
@@ -78,9 +78,7 @@ def run_demo(out_dir: str = "demo_out", size: int = 96, sigma: float = 0.01, see
         return _fit_and_write(paths, out_dir, size, sigma, seed, solver)
     except BaseException:  # (out of memory at --size 100000: the directories it made had
         # stayed, empty, a review)
-        for d in made:  # (deepest first; only those still empty)
-            if d.is_dir() and not any(d.iterdir()):
-                d.rmdir()
+        remove_empty(made)
         raise
 
 

@@ -121,3 +121,11 @@ def new_directories(path: str | os.PathLike) -> list[Path]:
         made.append(d)
         d = d.parent
     return made
+
+
+def remove_empty(directories) -> None:
+    """Remove those of ``directories`` (deepest first, as :func:`new_directories` gives
+    them) that exist and are empty."""
+    for d in directories:
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()

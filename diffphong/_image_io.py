@@ -406,7 +406,7 @@ def save_image(
 
     tmp = _temp_path(path)
     try:
-        out = oiio.ImageOutput.create(_oiio_name(tmp))
+        out = oiio.ImageOutput.create(str(tmp))
         if out is None:
             raise ImageIOError(f"{path}: OpenImageIO has no writer: {_oiio_error()}")
         if not out.open(str(tmp), spec):
